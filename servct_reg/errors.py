@@ -1,0 +1,28 @@
+"""The one exception type for bad input.
+
+Every problem with a user's file or argument is raised as :class:`InputError`,
+whose message is one line naming the file and what is wrong. The CLI prints that
+line and exits with status 2; library users can catch it.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+class InputError(ValueError):
+    """Bad input: an unreadable file, a wrong shape, a NaN, an inconsistent value.
+
+    Parameters
+    ----------
+    source : str or os.PathLike or None
+        The file (or argument name) the problem is in.
+    problem : str
+        What is wrong, in a few words.
+    """
+
+    def __init__(self, source, problem: str):
+        self.source = None if source is None else os.fspath(source)
+        self.problem = " ".join(str(problem).split())
+        message = self.problem if self.source is None else f"{self.source}: {self.problem}"
+        super().__init__(message)

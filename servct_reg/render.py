@@ -1,0 +1,267 @@
+"""Ray casting of a CT surface mesh from pinhole cameras (Open3D RaycastingScene).
+
+Paper section 2.8 uses the OpenGL Z-buffer; here every pixel is an exact ray
+cast, so depth has no Z-buffer quantisation and pixel centres follow OpenCV:
+integer (u, v) is the centre of column u, row v, and its ray in the camera
+frame has direction ((u - cx)/fx, (v - cy)/fy, 1). Because that direction has
+z = 1, the hit distance along it *is* the z-depth.
+
+Open3D stores the scene in float32. To keep millimetre coordinates that sit far
+from the CT origin precise, the mesh is shifted to its own centroid (in float64)
+before the conversion, and rays are shifted the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+from . import frames
+from .errors import InputError
+
+
+@dataclass(frozen=True, eq=False)
+class RayHits:
+    """First intersections of a batch of rays.
+
+    Attributes
+    ----------
+    t : ndarray of float64
+        Hit distance in units of each ray's direction length; ``inf`` where none.
+    triangle_ids : ndarray of int64
+        Index of the hit triangle; -1 where none.
+    barycentric : ndarray of float64, shape (..., 2)
+        (b1, b2) with hit = (1 - b1 - b2) * v0 + b1 * v1 + b2 * v2.
+    """
+
+    t: np.ndarray
+    triangle_ids: np.ndarray
+    barycentric: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        return self.triangle_ids >= 0
+
+
+@dataclass(frozen=True, eq=False)
+class ViewRender:
+    """What one pinhole camera sees of the surface.
+
+    Attributes
+    ----------
+    depth : (H, W) ndarray of float64
+        z-depth in mm in the camera frame; NaN where the ray misses the surface.
+    triangle_ids : (H, W) ndarray of int64
+        Hit triangle per pixel; -1 where none.
+    barycentric : (H, W, 2) ndarray of float64
+        Barycentric coordinates of the hit within its triangle.
+    normals : (H, W, 3) ndarray of float64
+        Unit face normal of the hit triangle in the camera frame (mesh
+        orientation, right-hand rule); NaN where none.
+    directions : (H, W, 3) ndarray of float64
+        Camera-frame ray direction of each pixel, with z = 1.
+    """
+
+    depth: np.ndarray
+    triangle_ids: np.ndarray
+    barycentric: np.ndarray
+    normals: np.ndarray
+    directions: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        return self.triangle_ids >= 0
+
+    def points(self) -> np.ndarray:
+        """Hit points in the camera frame (H, W, 3), mm; NaN where none."""
+        return self.depth[..., None] * self.directions
+
+
+def pinhole_directions(K, image_size) -> np.ndarray:
+    """Camera-frame ray directions (z = 1) through every pixel centre.
+
+    Parameters
+    ----------
+    K : (3, 3) array_like
+        Intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]].
+    image_size : (int, int)
+        (width, height).
+
+    Returns
+    -------
+    (H, W, 3) ndarray of float64
+        Direction of pixel (u, v) at ``[v, u]``; ``cv2.projectPoints`` of
+        any point on it returns (u, v).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    width, height = image_size
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return np.stack([x, y, np.ones_like(x)], axis=-1)
+
+
+class SurfaceScene:
+    """A triangle mesh in CT millimetres, built once for repeated ray casting.
+
+    Parameters
+    ----------
+    vertices : (N, 3) array_like
+        Vertex positions in CT (LPS) millimetres.
+    triangles : (M, 3) array_like of int
+        Vertex indices of each triangle.
+    source : str, optional
+        File name used in error messages.
+
+    Raises
+    ------
+    InputError
+        Empty mesh, wrong shapes, non-finite vertices or out-of-range indices.
+    """
+
+    def __init__(self, vertices, triangles, source: str = "mesh"):
+        vertices = np.asarray(vertices, dtype=np.float64)
+        triangles = np.asarray(triangles)
+        if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+            raise InputError(source, f"vertices must be a non-empty (N, 3) array, got shape {vertices.shape}")
+        if triangles.ndim != 2 or triangles.shape[1] != 3 or len(triangles) == 0:
+            raise InputError(source, f"triangles must be a non-empty (M, 3) array, got shape {triangles.shape}")
+        if not np.issubdtype(triangles.dtype, np.integer):
+            raise InputError(source, "triangle indices must be integers")
+        if not np.all(np.isfinite(vertices)):
+            bad = int(np.flatnonzero(~np.all(np.isfinite(vertices), axis=1))[0])
+            raise InputError(source, f"vertex {bad} is not finite")
+        if triangles.min() < 0 or triangles.max() >= len(vertices):
+            raise InputError(source, "triangle index out of range")
+        self.source = source
+        self.vertices = vertices
+        self.triangles = triangles.astype(np.int64)
+        # A local origin keeps float32 coordinates precise far from the CT origin.
+        self.origin = vertices.mean(axis=0)
+        v0, v1, v2 = (vertices[self.triangles[:, k]] for k in range(3))
+        normals = np.cross(v1 - v0, v2 - v0)
+        norms = np.linalg.norm(normals, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.face_normals = np.where(norms > 0, normals / norms, 0.0)
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3c.Tensor(np.ascontiguousarray(vertices - self.origin, dtype=np.float32)),
+            o3c.Tensor(np.ascontiguousarray(self.triangles, dtype=np.uint32)),
+        )
+
+    @classmethod
+    def from_file(cls, path) -> "SurfaceScene":
+        """Load a mesh file (PLY, STL, OBJ, OFF, GLB) through trimesh."""
+        import trimesh
+
+        path = Path(path)
+        try:
+            mesh = trimesh.load(path, force="mesh", process=False)
+        except Exception as exc:  # trimesh raises many types for bad files
+            raise InputError(path, f"cannot read mesh ({exc})") from None
+        return cls(mesh.vertices, mesh.faces, source=str(path))
+
+    @property
+    def n_triangles(self) -> int:
+        return len(self.triangles)
+
+    def _rays(self, origins, directions) -> o3c.Tensor:
+        origins = np.broadcast_to(np.asarray(origins, dtype=np.float64) - self.origin, np.shape(directions))
+        rays = np.concatenate([origins, np.asarray(directions, dtype=np.float64)], axis=-1)
+        return o3c.Tensor(np.ascontiguousarray(rays, dtype=np.float32))
+
+    def cast(self, origins, directions) -> RayHits:
+        """First hits of rays given in CT coordinates.
+
+        Parameters
+        ----------
+        origins : (..., 3) array_like
+            Ray origins in CT mm (broadcast against ``directions``).
+        directions : (..., 3) array_like
+            Ray directions in CT coordinates, not necessarily unit length.
+
+        Returns
+        -------
+        RayHits
+        """
+        result = self._scene.cast_rays(self._rays(origins, directions))
+        ids = result["primitive_ids"].numpy().astype(np.int64)
+        ids[ids == o3d.t.geometry.RaycastingScene.INVALID_ID] = -1
+        t = result["t_hit"].numpy().astype(np.float64)
+        t[ids < 0] = np.inf
+        return RayHits(t, ids, result["primitive_uvs"].numpy().astype(np.float64))
+
+    def segment_blocked(self, origins, targets, tolerance_mm: float) -> np.ndarray:
+        """Whether the segment from each origin to each target hits the surface
+        more than ``tolerance_mm`` before the target.
+
+        Parameters
+        ----------
+        origins, targets : (..., 3) array_like
+            Segment ends in CT mm (broadcast against each other).
+        tolerance_mm : float
+            Hits within this distance of the target do not count (the target
+            itself lies on the surface).
+
+        Returns
+        -------
+        ndarray of bool
+        """
+        origins = np.asarray(origins, dtype=np.float64)
+        targets = np.asarray(targets, dtype=np.float64)
+        delta = targets - origins
+        length = np.linalg.norm(delta, axis=-1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # Scale each direction so that t = 1 falls tolerance_mm before the target.
+            directions = delta * np.maximum(length - tolerance_mm, 0.0) / length
+        rays = self._rays(np.broadcast_to(origins, delta.shape), directions)
+        return self._scene.test_occlusions(rays, tnear=0.0, tfar=1.0).numpy().astype(bool)
+
+    def surface_points(self, triangle_ids, barycentric) -> np.ndarray:
+        """Points on the mesh in CT mm from triangle ids and barycentric coordinates.
+
+        Computed in float64 from the original vertices, so the points lie on
+        their triangles' planes to double precision; NaN where ``triangle_ids < 0``.
+        """
+        triangle_ids = np.asarray(triangle_ids)
+        hit = triangle_ids >= 0
+        tri = self.triangles[np.where(hit, triangle_ids, 0)]
+        b1, b2 = barycentric[..., 0:1], barycentric[..., 1:2]
+        v = self.vertices
+        pts = (1 - b1 - b2) * v[tri[..., 0]] + b1 * v[tri[..., 1]] + b2 * v[tri[..., 2]]
+        pts[~hit] = np.nan
+        return pts
+
+    def render_view(self, cam_from_ct, K, image_size, directions=None) -> ViewRender:
+        """Render depth, hit triangles and normals for one camera.
+
+        Parameters
+        ----------
+        cam_from_ct : (4, 4) array_like
+            Rigid transform from CT to this camera's frame (OpenCV axes).
+        K : (3, 3) array_like
+            Pinhole intrinsics (ignored when ``directions`` is given).
+        image_size : (int, int)
+            (width, height).
+        directions : (H, W, 3) array_like, optional
+            Camera-frame ray directions with z = 1, for cameras that are not
+            ideal pinholes (for example through lens distortion).
+
+        Returns
+        -------
+        ViewRender
+        """
+        cam_from_ct = frames.validate_rigid(cam_from_ct, "cam_from_ct")
+        if directions is None:
+            directions = pinhole_directions(K, image_size)
+        ct_from_cam = frames.invert(cam_from_ct)
+        hits = self.cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions))
+        depth = np.where(hits.hit, hits.t * directions[..., 2], np.nan)
+        ids = np.where(hits.hit, hits.triangle_ids, 0)
+        normals = frames.rotate(cam_from_ct, self.face_normals[ids])
+        normals[~hits.hit] = np.nan
+        return ViewRender(depth, hits.triangle_ids, hits.barycentric, normals, np.asarray(directions, dtype=np.float64))
