@@ -172,20 +172,19 @@ def _classify(view: ViewRender, other_columns, width, hidden) -> np.ndarray:
     return codes
 
 
-def _hidden_exact(scene, view, other_centre_ct, own_centre_ct, candidates, tol):
+def _hidden_exact(scene, view, ct_from_view, other_centre_ct, candidates, tol):
     hidden = np.zeros(view.depth.shape, dtype=bool)
     if not np.any(candidates):
         return hidden
-    ids = view.triangle_ids[candidates]
-    points = scene.surface_points(ids, view.barycentric[candidates])
-    normals = scene.face_normals[ids]
+    # Points on the ray and on the hit triangle's plane, in float64.
+    points = frames.apply(ct_from_view, view.points()[candidates])
+    normals = scene.face_normals[view.triangle_ids[candidates]]
     # A triangle seen from the front by one camera and from the back by the
     # other hides the point behind tissue even on an open surface.
-    back = np.sign(np.einsum("ij,ij->i", normals, points - own_centre_ct)) != np.sign(
-        np.einsum("ij,ij->i", normals, points - other_centre_ct)
-    )
-    blocked = scene.segment_blocked(other_centre_ct, points, tol)
-    hidden[candidates] = blocked | back
+    own_side = np.einsum("ij,ij->i", normals, points - ct_from_view[:3, 3])
+    other_side = np.einsum("ij,ij->i", normals, points - other_centre_ct)
+    back = np.sign(own_side) != np.sign(other_side)
+    hidden[candidates] = back | scene.segment_blocked(other_centre_ct, points, tol)
     return hidden
 
 
@@ -223,13 +222,13 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
     left_columns = u + disparity_right  # where each right pixel lands in the left image
 
     if options.visibility == "exact":
-        centre_l = frames.camera_centre(cam_from_ct)
-        centre_r = frames.camera_centre(right_from_ct)
+        ct_from_left = frames.invert(cam_from_ct)
+        ct_from_right = frames.invert(right_from_ct)
         cand_l = left.hit & ~_outside(right_columns, w)
         cand_r = right.hit & ~_outside(left_columns, w)
         tol = options.ray_tolerance_mm
-        hidden_l = _hidden_exact(scene, left, centre_r, centre_l, cand_l, tol)
-        hidden_r = _hidden_exact(scene, right, centre_l, centre_r, cand_r, tol)
+        hidden_l = _hidden_exact(scene, left, ct_from_left, ct_from_right[:3, 3], cand_l, tol)
+        hidden_r = _hidden_exact(scene, right, ct_from_right, ct_from_left[:3, 3], cand_r, tol)
     else:
         tol = options.depth_tolerance_mm
         with np.errstate(invalid="ignore"):

@@ -188,11 +188,23 @@ class SurfaceScene:
         -------
         RayHits
         """
+        origins = np.asarray(origins, dtype=np.float64)
+        directions = np.asarray(directions, dtype=np.float64)
         result = self._scene.cast_rays(self._rays(origins, directions))
         ids = result["primitive_ids"].numpy().astype(np.int64)
-        ids[ids == o3d.t.geometry.RaycastingScene.INVALID_ID] = -1
-        t = result["t_hit"].numpy().astype(np.float64)
-        t[ids < 0] = np.inf
+        hit = ids != o3d.t.geometry.RaycastingScene.INVALID_ID
+        ids[~hit] = -1
+        # Embree finds the triangle in float32; the distance to its plane is then
+        # recomputed in float64 so that depth does not inherit float32 rounding of
+        # large triangles or of coordinates far from the scene origin.
+        t = np.full(ids.shape, np.inf)
+        tri = ids[hit]
+        normal = self.face_normals[tri]
+        o = np.broadcast_to(origins, directions.shape)[hit]
+        d = directions[hit]
+        t[hit] = np.einsum("ij,ij->i", normal, self.vertices[self.triangles[tri, 0]] - o) / np.einsum(
+            "ij,ij->i", normal, d
+        )
         return RayHits(t, ids, result["primitive_uvs"].numpy().astype(np.float64))
 
     def segment_blocked(self, origins, targets, tolerance_mm: float) -> np.ndarray:

@@ -1,0 +1,102 @@
+"""Ray-cast rendering against analytic scenes and OpenCV's projection
+(ground truth analytic; pixel convention checked with cv2.projectPoints)."""
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+import analytic
+from servct_reg import frames
+from servct_reg.errors import InputError
+from servct_reg.render import SurfaceScene, pinhole_directions
+
+K = np.array([[1000.0, 0, 360.25], [0, 1010.0, 288.75], [0, 0, 1]])
+
+
+def test_pixel_rays_project_to_their_pixel_centres():
+    dirs = pinhole_directions(K, (720, 576))
+    pts = (dirs * np.linspace(40, 150, 720)[None, :, None]).reshape(-1, 3)
+    uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, None)
+    v, u = np.mgrid[0:576, 0:720]
+    assert np.abs(uv.reshape(576, 720, 2) - np.stack([u, v], -1)).max() < 1e-9
+
+
+def test_plane_depth_and_normals_far_from_ct_origin():
+    ct_from_cam = analytic.ct_from_cam_example()
+    scene = SurfaceScene(*analytic.to_ct(analytic.plane(80.0), ct_from_cam))
+    view = scene.render_view(frames.invert(ct_from_cam), K, (720, 576))
+    assert view.hit.all()
+    assert np.abs(view.depth - 80.0).max() < 1e-4
+    assert np.allclose(view.normals, [0, 0, -1], atol=1e-6)
+
+
+def _analytic_sphere_depth(centre, radius, size):
+    """z of the first ray-sphere intersection, rays from cv2.undistortPoints (independent of ours)."""
+    w, h = size
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    xy = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), K, None).reshape(h, w, 2)
+    d = np.concatenate([xy, np.ones((h, w, 1))], -1)
+    a = (d * d).sum(-1)
+    b = -2 * (d @ centre)
+    c = centre @ centre - radius**2
+    disc = b * b - 4 * a * c
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(disc)) / (2 * a)
+    z = np.where(disc > 0, t, np.nan)  # d has z = 1, so t is the z-depth
+    normal = d * t[..., None] - centre
+    cos = np.abs((normal * d).sum(-1)) / (radius * np.sqrt(a))
+    return z, cos
+
+
+def test_sphere_depth_is_analytic():
+    centre, radius = np.array([12.0, -7.0, 90.0]), 15.0
+    sphere = trimesh.creation.icosphere(subdivisions=7, radius=radius)
+    sphere.apply_translation(centre)
+    ct_from_cam = analytic.ct_from_cam_example()
+    scene = SurfaceScene(*analytic.to_ct(sphere, ct_from_cam))
+    view = scene.render_view(frames.invert(ct_from_cam), K, (720, 576))
+    z, cos = _analytic_sphere_depth(centre, radius, (720, 576))
+    # Silhouettes agree except for pixels grazing the tessellated rim.
+    assert np.count_nonzero(view.hit != np.isfinite(z)) < 0.002 * np.count_nonzero(np.isfinite(z))
+    # Away from the rim, the 327k-triangle sphere is within its sagitta (1.4e-4 mm) of the
+    # analytic one; a half-pixel ray shift would move depth by up to ~0.01 mm here.
+    ok = view.hit & np.isfinite(z) & (cos > 0.5)
+    assert np.abs(view.depth[ok] - z[ok]).max() < 1e-3
+    # Barycentric hit coordinates follow Embree's convention (b1 weights v1, b2 weights v2).
+    pts_cam = frames.apply(frames.invert(ct_from_cam), scene.surface_points(view.triangle_ids, view.barycentric))
+    assert np.abs(pts_cam[ok] - view.points()[ok]).max() < 5e-5  # float32 barycentrics; a swapped convention is ~0.1 mm
+
+
+def test_sphere_centre_projects_where_opencv_says():
+    # On the optical axis the silhouette is a circle centred on the projection of the centre.
+    centre, radius = np.array([0.0, 0.0, 90.0]), 15.0
+    sphere = trimesh.creation.icosphere(subdivisions=6, radius=radius)
+    sphere.apply_translation(centre)
+    scene = SurfaceScene(sphere.vertices, sphere.faces)
+    view = scene.render_view(np.eye(4), K, (720, 576))
+    uv, _ = cv2.projectPoints(centre[None], np.zeros(3), np.zeros(3), K, None)
+    v, u = np.nonzero(view.hit)
+    assert abs(u.mean() - uv[0, 0, 0]) < 0.02 and abs(v.mean() - uv[0, 0, 1]) < 0.02
+
+
+def test_segment_blocked():
+    scene = SurfaceScene(analytic.plane(50.0).vertices, analytic.plane(50.0).faces)
+    origins = np.zeros((3, 3))
+    targets = np.array([[0, 0, 49.0], [0, 0, 50.0], [3, 4, 80.0]])
+    assert scene.segment_blocked(origins, targets, 0.01).tolist() == [False, False, True]
+
+
+def test_bad_meshes_are_refused(tmp_path):
+    v, f = analytic.plane(10.0).vertices.copy(), analytic.plane(10.0).faces
+    v[3, 1] = np.nan
+    with pytest.raises(InputError, match="mesh.ply: vertex 3 is not finite"):
+        SurfaceScene(v, f, source="mesh.ply")
+    with pytest.raises(InputError, match="index out of range"):
+        SurfaceScene(analytic.plane(10.0).vertices, f + 10)
+    with pytest.raises(InputError, match="non-empty"):
+        SurfaceScene(np.zeros((0, 3)), np.zeros((0, 3), int))
+    bad = tmp_path / "broken.ply"
+    bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\nend_header\n\x00\x01")
+    with pytest.raises(InputError, match="broken.ply"):
+        SurfaceScene.from_file(bad)
