@@ -13,6 +13,7 @@ before the conversion, and rays are shifted the same way.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,8 +35,9 @@ class RayHits:
         Hit distance in units of each ray's direction length; ``inf`` where none.
     triangle_ids : ndarray of int64
         Index of the hit triangle; -1 where none.
-    barycentric : ndarray of float64, shape (..., 2)
-        (b1, b2) with hit = (1 - b1 - b2) * v0 + b1 * v1 + b2 * v2.
+    barycentric : ndarray of float32, shape (..., 2)
+        (b1, b2) with hit = (1 - b1 - b2) * v0 + b1 * v1 + b2 * v2, as Embree
+        computes them (float32).
     """
 
     t: np.ndarray
@@ -57,24 +59,34 @@ class ViewRender:
         z-depth in mm in the camera frame; NaN where the ray misses the surface.
     triangle_ids : (H, W) ndarray of int64
         Hit triangle per pixel; -1 where none.
-    barycentric : (H, W, 2) ndarray of float64
+    barycentric : (H, W, 2) ndarray of float32
         Barycentric coordinates of the hit within its triangle.
-    normals : (H, W, 3) ndarray of float64
-        Unit face normal of the hit triangle in the camera frame (mesh
-        orientation, right-hand rule); NaN where none.
     directions : (H, W, 3) ndarray of float64
         Camera-frame ray direction of each pixel, with z = 1.
+    cam_from_ct : (4, 4) ndarray
+        The camera pose the view was rendered from.
+    face_normals : (M, 3) ndarray
+        The scene's unit face normals in CT coordinates (shared, not copied).
     """
 
     depth: np.ndarray
     triangle_ids: np.ndarray
     barycentric: np.ndarray
-    normals: np.ndarray
     directions: np.ndarray
+    cam_from_ct: np.ndarray
+    face_normals: np.ndarray
 
     @property
     def hit(self) -> np.ndarray:
         return self.triangle_ids >= 0
+
+    @functools.cached_property
+    def normals(self) -> np.ndarray:
+        """Unit face normal of the hit triangle per pixel, camera frame (mesh
+        orientation, right-hand rule); NaN where none."""
+        normals = frames.rotate(self.cam_from_ct, self.face_normals[np.maximum(self.triangle_ids, 0)])
+        normals[~self.hit] = np.nan
+        return normals
 
     def points(self) -> np.ndarray:
         """Hit points in the camera frame (H, W, 3), mm; NaN where none."""
@@ -147,6 +159,8 @@ class SurfaceScene:
         norms = np.linalg.norm(normals, axis=1, keepdims=True)
         with np.errstate(invalid="ignore", divide="ignore"):
             self.face_normals = np.where(norms > 0, normals / norms, 0.0)
+        # n . x of each triangle's plane, for exact float64 hit distances.
+        self.plane_offsets = np.einsum("ij,ij->i", self.face_normals, v0)
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
             o3c.Tensor(np.ascontiguousarray(vertices - self.origin, dtype=np.float32)),
@@ -170,9 +184,10 @@ class SurfaceScene:
         return len(self.triangles)
 
     def _rays(self, origins, directions) -> o3c.Tensor:
-        origins = np.broadcast_to(np.asarray(origins, dtype=np.float64) - self.origin, np.shape(directions))
-        rays = np.concatenate([origins, np.asarray(directions, dtype=np.float64)], axis=-1)
-        return o3c.Tensor(np.ascontiguousarray(rays, dtype=np.float32))
+        rays = np.empty(np.shape(directions)[:-1] + (6,), dtype=np.float32)
+        rays[..., :3] = np.asarray(origins, dtype=np.float64) - self.origin
+        rays[..., 3:] = directions
+        return o3c.Tensor(rays)
 
     def cast(self, origins, directions) -> RayHits:
         """First hits of rays given in CT coordinates.
@@ -197,15 +212,15 @@ class SurfaceScene:
         # Embree finds the triangle in float32; the distance to its plane is then
         # recomputed in float64 so that depth does not inherit float32 rounding of
         # large triangles or of coordinates far from the scene origin.
-        t = np.full(ids.shape, np.inf)
         tri = ids[hit]
         normal = self.face_normals[tri]
-        o = np.broadcast_to(origins, directions.shape)[hit]
-        d = directions[hit]
-        t[hit] = np.einsum("ij,ij->i", normal, self.vertices[self.triangles[tri, 0]] - o) / np.einsum(
-            "ij,ij->i", normal, d
-        )
-        return RayHits(t, ids, result["primitive_uvs"].numpy().astype(np.float64))
+        if origins.ndim == 1:
+            num = self.plane_offsets[tri] - normal @ origins
+        else:
+            num = self.plane_offsets[tri] - np.einsum("ij,ij->i", normal, np.broadcast_to(origins, directions.shape)[hit])
+        t = np.full(ids.shape, np.inf)
+        t[hit] = num / np.einsum("ij,ij->i", normal, directions[hit])
+        return RayHits(t, ids, result["primitive_uvs"].numpy())
 
     def segment_blocked(self, origins, targets, tolerance_mm: float) -> np.ndarray:
         """Whether the segment from each origin to each target hits the surface
@@ -271,9 +286,8 @@ class SurfaceScene:
         if directions is None:
             directions = pinhole_directions(K, image_size)
         ct_from_cam = frames.invert(cam_from_ct)
+        directions = np.asarray(directions, dtype=np.float64)
         hits = self.cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions))
-        depth = np.where(hits.hit, hits.t * directions[..., 2], np.nan)
-        ids = np.where(hits.hit, hits.triangle_ids, 0)
-        normals = frames.rotate(cam_from_ct, self.face_normals[ids])
-        normals[~hits.hit] = np.nan
-        return ViewRender(depth, hits.triangle_ids, hits.barycentric, normals, np.asarray(directions, dtype=np.float64))
+        depth = hits.t * directions[..., 2]
+        depth[~hits.hit] = np.nan
+        return ViewRender(depth, hits.triangle_ids, hits.barycentric, directions, cam_from_ct, self.face_normals)

@@ -1,0 +1,154 @@
+"""Benchmark: reference rendering of one 720x576 frame on a ~1 M-triangle mesh.
+
+Ours: servct_reg.reference.render_reference (Open3D RaycastingScene; left and right
+depth, disparity, both occlusion maps with the exact visibility test).
+Alternative, measured in the same run: the same computation with trimesh's Embree
+ray interface (embreex): first hits for both views, then, for every reference
+point, a first-hit cast from the other camera compared with the point's distance.
+The two must agree (checked and printed) for the ratio to mean anything.
+
+Prints medians over repeated runs and the ratio; machines are noisy, so read the
+ratio rather than the absolute figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from servct_reg import frames
+from servct_reg.reference import Occlusion, render_reference
+from servct_reg.render import SurfaceScene, pinhole_directions
+from servct_reg.stereo import RectifiedStereo
+
+
+def terrain_mesh(n: int = 708):
+    """A deterministic 160x160 mm tissue-like height field (~2 n^2 triangles) with ridges
+    that occlude, at 85-125 mm from the camera."""
+    x = np.linspace(-80, 80, n)
+    X, Y = np.meshgrid(x, x)
+    Z = 105 + 8 * np.sin(X / 7) * np.cos(Y / 9) + 4 * np.sin(X / 2.3 + Y / 3.1)
+    Z -= 14 * np.exp(-((X - 6) ** 2) / 8) * (np.abs(Y) < 40)  # a fold that occludes
+    V = np.stack([X, Y, Z], -1).reshape(-1, 3)
+    i = np.arange(n - 1)
+    I, J = np.meshgrid(i, i)
+    a = (I * n + J).ravel()
+    b, c = a + 1, a + n
+    d = c + 1
+    F = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)])
+    return V, F
+
+
+def rig() -> RectifiedStereo:
+    f, cx, cy, b = 1000.0, 359.5, 287.5, 5.5
+    P1 = np.array([[f, 0, cx, 0], [0, f, cy, 0], [0, 0, 1, 0]])
+    P2 = np.array([[f, 0, cx, -b * f], [0, f, cy, 0], [0, 0, 1, 0]])
+    return RectifiedStereo.from_matrices(P1, P2, (720, 576))
+
+
+def reference_trimesh(intersector, cam_from_ct, stereo):
+    """Depth L/R, disparity and occlusion codes with trimesh + embreex."""
+    w, h = stereo.image_size
+    out = {}
+    views = {"left": (cam_from_ct, stereo.K1), "right": (stereo.right_from_left @ cam_from_ct, stereo.K2)}
+    for side, (cam, K) in views.items():
+        ct_from_cam = frames.invert(cam)
+        dirs = frames.rotate(ct_from_cam, pinhole_directions(K, (w, h))).reshape(-1, 3)
+        origins = np.broadcast_to(ct_from_cam[:3, 3], dirs.shape)
+        tri, ray, loc = intersector.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
+        depth = np.full(w * h, np.nan)
+        depth[ray] = frames.apply(cam, loc)[:, 2]
+        pts = np.full((w * h, 3), np.nan)
+        pts[ray] = loc
+        out[side] = (depth.reshape(h, w), pts, ct_from_cam[:3, 3])
+    disparity = stereo.depth_to_disparity(out["left"][0])
+    codes = {}
+    for side, other, sign in (("left", "right", -1), ("right", "left", 1)):
+        depth, pts, _ = out[side]
+        centre = out[other][2]
+        d = stereo.depth_to_disparity(depth)
+        cols = np.arange(w)[None, :] + sign * d
+        outside = (cols < -0.5) | (cols >= w - 0.5)
+        cand = (np.isfinite(depth) & ~outside).ravel()
+        target = pts[cand]
+        dirs = target - centre
+        dist = np.linalg.norm(dirs, axis=1)
+        tri, ray, loc = intersector.intersects_id(
+            np.broadcast_to(centre, dirs.shape), dirs / dist[:, None], multiple_hits=False, return_locations=True
+        )
+        first = np.full(len(target), np.inf)
+        first[ray] = np.linalg.norm(loc - centre, axis=1)
+        hidden = np.zeros(w * h, bool)
+        hidden[np.flatnonzero(cand)] = first < dist - 0.01
+        c = np.full((h, w), Occlusion.VALID, np.uint8)
+        c[hidden.reshape(h, w)] = Occlusion.OCCLUDED
+        c[outside] = Occlusion.OUTSIDE
+        c[~np.isfinite(depth)] = Occlusion.NO_REFERENCE
+        codes[side] = c
+    return out["left"][0], out["right"][0], disparity, codes["left"], codes["right"]
+
+
+def median_ms(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times), times
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--grid", type=int, default=708, help="height-field side; 708 gives ~1.0 M triangles")
+    args = parser.parse_args(argv)
+
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    V, F = terrain_mesh(args.grid)
+    # Place the camera far from the CT origin, as in a real scan.
+    ct_from_cam = frames.rigid(np.eye(3), [-140.0, 85.0, 230.0])
+    Vct = frames.apply(ct_from_cam, V)
+    stereo = rig()
+    cam_from_ct = frames.invert(ct_from_cam)
+
+    t0 = time.perf_counter()
+    scene = SurfaceScene(Vct, F)
+    build_ours = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    intersector = RayMeshIntersector(trimesh.Trimesh(Vct, F, process=False))
+    intersector.intersects_first(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))  # builds the BVH
+    build_alt = time.perf_counter() - t0
+
+    ref = render_reference(scene, cam_from_ct, stereo)  # warm-up, and the outputs to compare
+    alt = reference_trimesh(intersector, cam_from_ct, stereo)
+    both = np.isfinite(ref.depth_left) & np.isfinite(alt[0])
+    depth_diff = np.abs(ref.depth_left[both] - alt[0][both]).max()
+    agree_l = np.mean(ref.occlusion_left == alt[3]) * 100
+    agree_r = np.mean(ref.occlusion_right == alt[4]) * 100
+
+    ours, _ = median_ms(lambda: render_reference(scene, cam_from_ct, stereo), args.repeats)
+    theirs, _ = median_ms(lambda: reference_trimesh(intersector, cam_from_ct, stereo), max(3, args.repeats // 2))
+    cast_only, _ = median_ms(lambda: scene.render_view(cam_from_ct, stereo.K1, stereo.image_size), args.repeats)
+
+    occluded = np.mean(ref.occlusion_left == Occlusion.OCCLUDED) * 100
+    print(f"# Reference rendering, 720x576, {len(F):,} triangles ({occluded:.1f} % of left pixels occluded)")
+    print(f"scene build: ours {build_ours * 1e3:.0f} ms, trimesh+embreex {build_alt * 1e3:.0f} ms (once per mesh)")
+    print(f"agreement: depth max |diff| {depth_diff:.2e} mm; occlusion codes equal on {agree_l:.3f} % (L), {agree_r:.3f} % (R)")
+    print("| implementation | median ms per frame |")
+    print("|---|---|")
+    print(f"| servct_reg (Open3D RaycastingScene) | {ours:.0f} |")
+    print(f"| trimesh + embreex | {theirs:.0f} |")
+    print(f"| (one Open3D view cast alone) | {cast_only:.0f} |")
+    print(f"ratio: {theirs / ours:.1f}x faster than trimesh + embreex")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
