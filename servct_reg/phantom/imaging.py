@@ -1,0 +1,299 @@
+"""Image formation of the phantom's endoscope: light, shading, lens and sensor.
+
+Paper sections 2.1-2.2 and 5: the da Vinci endoscope lights the scene from its
+tip, so brightness falls with the square of the distance (a dark periphery on
+deep anatomy); wet tissue shows specular highlights that differ between the
+eyes; the lenses vignette and blur a little; the two cameras have a visibly
+different colour response; the sensor adds shot and read noise; frames are
+gamma-encoded 8-bit.
+
+Every raw pixel is rendered by casting its ray *through the lens distortion*
+(:meth:`RawStereoRig.raw_directions`), so geometry in the image is exactly
+what OpenCV's camera model predicts. Pixels on geometric edges (silhouettes,
+material boundaries, depth jumps) are supersampled with an n x n grid of
+sub-pixel rays and box-filtered, the way a sensor pixel integrates light.
+
+The model, per sample::
+
+    E      = (d_ref / r)^2                                  inverse-square light
+    L      = E * (albedo * max(n.l, 0) + ks * norm * max(n.h, 0)^p * [n.l > 0])
+             + ambient * albedo
+    pixel  = gamma(gain_eye * noise(blur(exposure * vignette * L)))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .. import frames
+from ..errors import InputError
+from .optics import RawStereoRig, _side_index
+
+
+@dataclass(frozen=True)
+class ImagingOptions:
+    """Light, optics and sensor of the phantom's endoscope.
+
+    Attributes
+    ----------
+    light : {'tip', 'each_eye'}
+        'tip': one light at ``light_offset_mm`` in the raw left camera frame
+        (default: midway between the eyes, where the da Vinci's light guides
+        surround the two lenses), so both eyes see the same illumination and
+        highlights still differ with the viewing direction; 'each_eye': a light
+        at each camera centre (highlights move with the eye).
+    light_offset_mm : (3,) tuple or None
+        Light position for 'tip'; None = midpoint of the camera centres.
+    falloff_reference_mm : float
+        Distance at which the irradiance is 1 (inverse-square law).
+    ambient : float
+        Uniform inter-reflection term, as a fraction of that irradiance.
+    exposure : float or None
+        Linear gain from radiance to sensor signal; None = auto exposure: the
+        mean signal of the left image's lit pixels becomes ``auto_exposure_target``
+        (the same exposure is used for both eyes, as by one camera control unit).
+    auto_exposure_target : float
+        Linear mean signal aimed at by auto exposure.
+    vignetting : float
+        Fraction of brightness lost in the image corners (cos^4-like falloff).
+    blur_sigma_px : float
+        Gaussian optical blur in pixels (0 = none).
+    full_well : float
+        Electrons at signal 1.0; shot noise has sigma sqrt(signal / full_well).
+    read_noise : float
+        Read noise sigma in signal units.
+    eye_gains_rgb : tuple of two (r, g, b) tuples
+        Colour response of the left and right cameras (paper section 5: the
+        two da Vinci cameras differ in colour).
+    gamma : float
+        Display gamma of the 8-bit encoding.
+    edge_supersampling : int
+        n for the n x n sub-pixel rays of edge pixels (1 = none).
+    background_rgb : (3,) tuple
+        Linear radiance where a ray hits nothing.
+    membrane_opacity : float
+        Fraction of light a translucent membrane scatters back; the rest shows
+        the tissue behind it.
+    """
+
+    light: str = "tip"
+    light_offset_mm: tuple | None = None
+    falloff_reference_mm: float = 50.0
+    ambient: float = 0.04
+    exposure: float | None = None
+    auto_exposure_target: float = 0.2
+    vignetting: float = 0.45
+    blur_sigma_px: float = 0.7
+    full_well: float = 2500.0
+    read_noise: float = 0.004
+    eye_gains_rgb: tuple = ((1.0, 1.0, 1.0), (1.05, 0.96, 0.92))
+    gamma: float = 2.2
+    edge_supersampling: int = 3
+    background_rgb: tuple = (0.002, 0.0015, 0.0015)
+    membrane_opacity: float = 0.6
+
+    def __post_init__(self):
+        src = "imaging options"
+        if self.light not in ("tip", "each_eye"):
+            raise InputError(src, f"light must be 'tip' or 'each_eye', got {self.light!r}")
+        if self.light_offset_mm is not None and np.shape(self.light_offset_mm) != (3,):
+            raise InputError(src, "light_offset_mm must be 3 numbers")
+        positive = ("falloff_reference_mm", "auto_exposure_target", "full_well", "gamma")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise InputError(src, f"{name} must be positive")
+        if self.exposure is not None and not self.exposure > 0:
+            raise InputError(src, "exposure must be positive (or None for auto exposure)")
+        for name in ("ambient", "blur_sigma_px", "read_noise"):
+            if not getattr(self, name) >= 0:
+                raise InputError(src, f"{name} must be non-negative")
+        if not 0 <= self.vignetting < 1:
+            raise InputError(src, "vignetting must be in [0, 1)")
+        if not 0 <= self.membrane_opacity <= 1:
+            raise InputError(src, "membrane_opacity must be in [0, 1]")
+        if np.shape(self.eye_gains_rgb) != (2, 3) or not np.all(np.asarray(self.eye_gains_rgb) > 0):
+            raise InputError(src, "eye_gains_rgb must be two positive (r, g, b) triples")
+        if int(self.edge_supersampling) != self.edge_supersampling or self.edge_supersampling < 1:
+            raise InputError(src, "edge_supersampling must be a positive integer")
+
+
+# -- light -------------------------------------------------------------------
+def light_position(rig: RawStereoRig, side: str, options: ImagingOptions) -> np.ndarray:
+    """The light's position (3,) in the ``side`` raw camera frame, mm."""
+    if options.light == "each_eye":
+        return np.zeros(3)
+    if options.light_offset_mm is None:
+        in_left = 0.5 * frames.camera_centre(rig.right_from_left)
+    else:
+        in_left = np.asarray(options.light_offset_mm, dtype=np.float64)
+    if _side_index(side) == 0:
+        return in_left
+    return frames.apply(rig.right_from_left, in_left)
+
+
+def shade(points, normals, albedo, specular, shininess, light, options: ImagingOptions) -> np.ndarray:
+    """Blinn-Phong radiance of surface samples lit by a point light at the camera.
+
+    Parameters
+    ----------
+    points : (N, 3) ndarray
+        Sample positions in the viewing camera's frame (mm); the eye is at 0.
+    normals : (N, 3) ndarray
+        Unit shading normals in that frame; flipped here to face the viewer.
+    albedo : (N, 3) ndarray
+        Linear RGB diffuse reflectance in [0, 1].
+    specular, shininess : (N,) ndarray
+        Specular strength and Blinn-Phong exponent (white highlight).
+    light : (3,) ndarray
+        Light position in the same frame.
+
+    Returns
+    -------
+    (N, 3) ndarray of float64
+        Linear radiance (1 = a white Lambertian surface facing the light at the
+        reference distance).
+    """
+    def dot(a, b):
+        return np.einsum("ij,ij->i", a, b)
+
+    view = -points / np.sqrt(dot(points, points))[:, None]
+    normals = np.where((dot(normals, view) < 0)[:, None], -normals, normals)
+    to_light = light - points
+    r2 = dot(to_light, to_light)
+    ldir = to_light / np.sqrt(r2)[:, None]
+    irradiance = (options.falloff_reference_mm**2 / r2)[:, None]
+    n_dot_l = dot(normals, ldir)
+    half = ldir + view
+    half /= np.sqrt(dot(half, half))[:, None]
+    n_dot_h = np.clip(dot(normals, half), 0.0, 1.0)
+    # Energy-normalised Blinn-Phong lobe, so sharper highlights are brighter.
+    lit = np.clip(n_dot_l, 0.0, None)
+    spec = (specular * (shininess + 8) / 8 * n_dot_h**shininess * lit)[:, None]
+    return irradiance * (albedo * lit[:, None] + spec) + options.ambient * albedo
+
+
+# -- adaptive supersampling -----------------------------------------------------
+def edge_pixels(labels, depth, rel_jump: float = 0.03) -> np.ndarray:
+    """Pixels whose label differs from an 8-neighbour's or whose depth jumps.
+
+    Parameters
+    ----------
+    labels : (H, W) ndarray of int
+        What each pixel centre sees (material, square colour, 0 = nothing).
+    depth : (H, W) ndarray
+        z-depth (NaN where nothing is hit).
+    rel_jump : float
+        Relative depth change to a 4-neighbour that marks an occluding edge.
+    """
+    labels = np.asarray(labels)
+    padded = np.pad(labels, 1, mode="edge")
+    h, w = labels.shape
+    edge = np.zeros((h, w), dtype=bool)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv or du:
+                edge |= padded[1 + dv : 1 + dv + h, 1 + du : 1 + du + w] != labels
+    z = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0)
+    zp = np.pad(z, 1, mode="edge")
+    for dv, du in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+        nb = zp[1 + dv : 1 + dv + h, 1 + du : 1 + du + w]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            edge |= np.abs(nb - z) > rel_jump * np.maximum(z, nb)
+    return edge
+
+
+def subpixel_offsets(n: int) -> np.ndarray:
+    """(n*n, 2) offsets (du, dv) of an n x n grid centred on a pixel centre."""
+    o = (np.arange(n) + 0.5) / n - 0.5
+    du, dv = np.meshgrid(o, o)
+    return np.stack([du.ravel(), dv.ravel()], axis=1)
+
+
+def render_radiance(rig: RawStereoRig, side: str, sample, supersampling: int):
+    """Linear radiance image of one raw camera, supersampled on edges.
+
+    Parameters
+    ----------
+    rig, side
+        The camera.
+    sample : callable
+        ``sample(directions (N, 3)) -> (radiance (N, 3), labels (N,), depth (N,))``
+        for camera-frame rays with z = 1.
+    supersampling : int
+        n for the n x n sub-pixel grid of edge pixels.
+
+    Returns
+    -------
+    radiance : (H, W, 3) ndarray
+    labels, depth : (H, W) ndarrays of the pixel-centre rays
+    edges : (H, W) bool ndarray, the supersampled pixels
+    """
+    h, w = rig.height, rig.width
+    dirs = rig.raw_directions(side).reshape(-1, 3)
+    radiance, labels, depth = sample(dirs)
+    radiance = radiance.reshape(h, w, 3)
+    labels = labels.reshape(h, w)
+    depth = depth.reshape(h, w)
+    edges = edge_pixels(labels, depth) if supersampling > 1 else np.zeros((h, w), dtype=bool)
+    if edges.any():
+        v, u = np.nonzero(edges)
+        offsets = subpixel_offsets(supersampling)
+        uv = np.stack([u, v], axis=1).astype(np.float64)[:, None, :] + offsets[None, :, :]
+        sub_dirs = rig.subpixel_directions(side, uv.reshape(-1, 2))
+        sub_radiance, _, _ = sample(sub_dirs)
+        radiance = radiance.copy()
+        radiance[v, u] = sub_radiance.reshape(len(v), len(offsets), 3).mean(axis=1)
+    return radiance, labels, depth, edges
+
+
+# -- lens and sensor ------------------------------------------------------------
+def vignette(rig: RawStereoRig, side: str, strength: float) -> np.ndarray:
+    """(H, W) relative illumination, 1 at the principal point, 1 - strength at the
+    farthest image corner, with the cos^4-like shape 1 / (1 + a r^2)^2."""
+    K, _ = rig.camera(side)
+    v, u = np.mgrid[0 : rig.height, 0 : rig.width].astype(np.float64)
+    r2 = (u - K[0, 2]) ** 2 + (v - K[1, 2]) ** 2
+    if strength == 0:
+        return np.ones_like(r2)
+    corners = [(0, 0), (rig.width - 1, 0), (0, rig.height - 1), (rig.width - 1, rig.height - 1)]
+    r2_max = max((cu - K[0, 2]) ** 2 + (cv - K[1, 2]) ** 2 for cu, cv in corners)
+    a = ((1 - strength) ** -0.5 - 1) / r2_max
+    return 1.0 / (1.0 + a * r2) ** 2
+
+
+def auto_exposure(radiance, lit, vignetting, options: ImagingOptions) -> float:
+    """Exposure that maps the mean luminance of the lit pixels to the target."""
+    if options.exposure is not None:
+        return float(options.exposure)
+    lum = (radiance * vignetting[..., None]) @ np.array([0.2126, 0.7152, 0.0722])
+    values = lum[lit] if np.any(lit) else lum.ravel()
+    mean = float(values.mean())
+    return options.auto_exposure_target / mean if mean > 0 else 1.0
+
+
+def sensor_image(radiance, rig: RawStereoRig, side: str, exposure: float, options: ImagingOptions,
+                 rng: np.random.Generator) -> np.ndarray:
+    """Turn a linear radiance image into the camera's 8-bit BGR frame.
+
+    Order: exposure and vignetting (lens), Gaussian blur (lens), shot and read
+    noise (sensor), the eye's colour gains (camera control unit), gamma,
+    rounding to 8 bits.
+    """
+    signal = radiance * (exposure * vignette(rig, side, options.vignetting))[..., None]
+    if options.blur_sigma_px > 0:
+        signal = cv2.GaussianBlur(signal, (0, 0), options.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+    signal = np.clip(signal, 0.0, None)
+    noise = rng.standard_normal(signal.shape)
+    signal = signal + noise * np.sqrt(signal / options.full_well + options.read_noise**2)
+    signal = signal * np.asarray(options.eye_gains_rgb[_side_index(side)], dtype=np.float64)
+    encoded = np.clip(signal, 0.0, 1.0) ** (1.0 / options.gamma)
+    rgb = np.rint(encoded * 255.0).astype(np.uint8)
+    return np.ascontiguousarray(rgb[..., ::-1])
+
+
+def eye_rng(seed: int, side: str, stream: int = 0) -> np.random.Generator:
+    """The noise generator of one eye of one rendering (independent streams)."""
+    return np.random.default_rng([int(seed), _side_index(side), int(stream)])
