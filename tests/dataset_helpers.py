@@ -76,7 +76,7 @@ def analytic_plane_depth_right(stereo, tilt_deg=20.0, z0=50.0):
     return (z0 + t * stereo.baseline) / (1 - t * (u - stereo.cx2) / stereo.f)
 
 
-def render_textured_pair(stereo, scene, seed=0, half_size=40.0, texels=512, blur=1.5):
+def render_textured_pair(stereo, scene, seed=0, half_size=40.0, texels=256, blur=1.2):
     """Left and right BGR images of the scene shaded by a band-limited random
     texture fixed to the surface (a function of the hit point's x, y)."""
     rng = np.random.default_rng(seed)
