@@ -91,15 +91,28 @@ class QuasiDenseOptions:
         Minimum ZNCC of a match (OpenCV default 0.5).
     correlation_window : int, optional
         Half size of the ZNCC window (OpenCV default 5, an 11x11 window).
+    lk_template_size, lk_pyramid_levels : int
+        Window and pyramid depth of the Lucas-Kanade tracker that finds the
+        seed matches. OpenCV's 3 pyramid levels cannot follow the 60-150 px
+        disparities of endoscope images: on 16 textured 720x576 planes with
+        disparities of 60-118 px, 3 levels left frames with under 25% coverage
+        and Bad3 above 10%, 4 levels failed on 3 of 5 frames checked, while 5
+        levels gave 88-94% coverage and Bad3 < 0.1% on all 16, and ran about
+        three times faster. A larger window (15) did not help and failed on a
+        small 160x128 test pair, so the window stays at OpenCV's 3.
     """
 
     max_row_offset: int = 1
     correlation_threshold: float | None = None
     correlation_window: int | None = None
+    lk_template_size: int = 3
+    lk_pyramid_levels: int = 5
 
     def __post_init__(self):
         if self.max_row_offset < 0:
             raise InputError("max_row_offset", f"must be >= 0, got {self.max_row_offset}")
+        if self.lk_template_size < 3 or self.lk_pyramid_levels < 0:
+            raise InputError("lk_template_size", "must be >= 3, with lk_pyramid_levels >= 0")
 
 
 def _check_pair(left_bgr, right_bgr, stereo: RectifiedStereo | None):
@@ -178,6 +191,8 @@ def quasidense_disparity(left_bgr, right_bgr, options: QuasiDenseOptions | None 
         params.correlationThreshold = float(options.correlation_threshold)
     if options.correlation_window is not None:
         params.corrWinSizeX = params.corrWinSizeY = int(options.correlation_window)
+    params.lkTemplateSize = int(options.lk_template_size)
+    params.lkPyrLvl = int(options.lk_pyramid_levels)
     matcher.Param = params
     matcher.process(left, right)
     matches = matcher.getDenseMatches()

@@ -125,8 +125,7 @@ def error_metrics(diff, domain: str = DISPARITY) -> dict:
         out["Std" + label] = float(np.std(v))
         out["Max" + label] = float(np.max(v))
         out["Min" + label] = float(np.min(v))
-        out["Q1" + label] = float(np.percentile(v, 25))
-        out["Q3" + label] = float(np.percentile(v, 75))
+        out["Q1" + label], out["Q3" + label] = (float(q) for q in np.percentile(v, [25, 75]))
     if domain == DISPARITY:
         a = np.abs(diff)
         out["EPE"] = float(np.mean(a))
@@ -165,27 +164,36 @@ def evaluate_sample(estimate, reference: ReferenceMaps, stereo: RectifiedStereo,
     """
     _check_domain(domain)
     values = reference.disparity if domain == DISPARITY else reference.depth_left
-    return _score(estimate, values, reference.depth_left, reference.occlusion_left, stereo,
-                  include_occlusions, domain)
-
-
-def _score(estimate, ref, ref_depth, occlusion, stereo, include_occlusions, domain) -> dict:
     estimate = np.asarray(estimate, dtype=np.float64)
-    if estimate.shape != ref.shape:
-        raise InputError("estimate", f"estimate has shape {estimate.shape}, reference {ref.shape}")
+    if estimate.shape != values.shape:
+        raise InputError("estimate", f"estimate has shape {estimate.shape}, reference {values.shape}")
+    points = estimate_points(estimate, stereo, domain)
+    return _score(estimate, values, error_3d(points, reference.depth_left, stereo),
+                  reference.occlusion_left, include_occlusions, domain)
+
+
+def estimate_points(estimate, stereo: RectifiedStereo, domain: str = DISPARITY) -> np.ndarray:
+    """3D points of an estimate map (mm, left camera frame): disparities through
+    Q, depths along the pixel rays; NaN where there is no estimate or no point."""
+    estimate = np.where(ignored_estimates(estimate, domain), np.nan, np.asarray(estimate, dtype=np.float64))
+    if domain == DISPARITY:
+        return stereo.disparity_to_points(estimate)
+    return reference_points(estimate, stereo)
+
+
+def error_3d(points, ref_depth, stereo: RectifiedStereo) -> np.ndarray:
+    """Distance (mm) from each estimated point to the reference point of its pixel."""
+    return np.linalg.norm(points - reference_points(ref_depth, stereo), axis=-1)
+
+
+def _score(estimate, ref, dist3d, occlusion, include_occlusions, domain) -> dict:
     common = valid_mask(occlusion, include_occlusions) & np.isfinite(ref)
     scored = common & ~ignored_estimates(estimate, domain)
     metrics = error_metrics(estimate[scored] - ref[scored], domain)
     n_common = int(np.count_nonzero(common))
     metrics["Coverage"] = float(np.count_nonzero(scored) / n_common) if n_common else math.nan
-
-    ref_pts = reference_points(ref_depth, stereo)
-    if domain == DISPARITY:
-        est_pts = stereo.disparity_to_points(np.where(scored, estimate, np.nan))
-    else:
-        est_pts = reference_points(np.where(scored, estimate, np.nan), stereo)
-    dist = np.linalg.norm(est_pts - ref_pts, axis=-1)
-    dist = dist[scored & np.isfinite(dist)]
+    dist = dist3d[scored]
+    dist = dist[np.isfinite(dist)]
     metrics["RMS 3D"] = float(np.sqrt(np.mean(dist ** 2))) if dist.size else math.nan
     return metrics
 
@@ -427,12 +435,14 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
         raw = pngio.read_gray(est_path)
         stereo.check_image_size(raw.shape, est_path)
         estimate = decode_estimate(raw)
+        points = estimate_points(estimate, stereo, domain)
         for modality in f.references:
             values = f.read_values(modality, ref_kind, stereo)
             depth = values if ref_kind == "DepthL" else f.read_values(modality, "DepthL", stereo)
             occ = f.read_occlusion(modality, "OcclusionL", stereo)
+            dist3d = error_3d(points, depth, stereo)
             for include in (True, False):
-                metrics = _score(estimate, values, depth, occ, stereo, include, domain)
+                metrics = _score(estimate, values, dist3d, occ, include, domain)
                 rows.append(SampleResult(f.experiment, modality, f.name, include, metrics))
     rows.sort(key=lambda s: (natural_key(s.experiment), s.modality, not s.include_occlusions, s.sample))
     return Evaluation(domain=domain, samples=rows)
@@ -441,6 +451,6 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
 __all__ = [
     "BAD_THRESHOLDS", "DEPTH", "DISPARITY", "Evaluation", "IGNORED_DISPARITIES", "SampleResult",
     "SummaryRow", "decode_estimate", "error_metrics", "evaluate_dataset", "evaluate_sample",
-    "find_estimates", "ignored_estimates", "metric_names", "reference_points",
+    "error_3d", "estimate_points", "find_estimates", "ignored_estimates", "metric_names", "reference_points",
     "valid_mask",
 ]
