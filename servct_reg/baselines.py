@@ -229,7 +229,8 @@ class BaselineReport:
     dropped: int  # disparities that did not fit the 16-bit range (written as 0)
 
 
-def write_baseline(dataset_root, out_dir, method: str, options=None, force: bool = False) -> BaselineReport:
+def write_baseline(dataset_root, out_dir, method: str, options=None, force: bool = False,
+                   flat: bool = False) -> BaselineReport:
     """Run a baseline on every frame and write its disparity PNGs.
 
     Parameters
@@ -243,6 +244,9 @@ def write_baseline(dataset_root, out_dir, method: str, options=None, force: bool
     options : SGBMOptions or QuasiDenseOptions, optional
     force : bool
         Replace an existing ``out_dir``.
+    flat : bool
+        Write ``<out>/<NNN>.png`` instead (frame ids are global), the single
+        folder that servcttk's scripts read.
 
     Returns
     -------
@@ -266,7 +270,7 @@ def write_baseline(dataset_root, out_dir, method: str, options=None, force: bool
                 disparity = compute_disparity(method, left, right, stereo, options)
                 encoded, counts = pngio.encode_subpixel(disparity)
                 dropped = dropped + counts
-                pngio.write_uint16(tmp / experiment / f"{f.name}.png", encoded)
+                pngio.write_uint16(tmp / f"{f.name}.png" if flat else tmp / experiment / f"{f.name}.png", encoded)
                 coverage[f"{experiment}/{f.name}"] = float(np.count_nonzero(encoded) / encoded.size)
                 log.info("%s %s/%s: %.1f%% of pixels have a disparity", method, experiment, f.name,
                          100 * coverage[f"{experiment}/{f.name}"])

@@ -113,10 +113,12 @@ def test_cli_baselines_then_evaluate(tmp_path, slanted, fronto, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "quasidense", "sgbm"]
 
 
-def test_write_baseline_encodes_like_the_reference(tmp_path, fronto):
+@pytest.mark.parametrize("flat", [False, True])
+def test_write_baseline_encodes_like_the_reference(tmp_path, fronto, flat):
     write_dataset(tmp_path / "ds", [Experiment("Experiment_1", [fronto])])
-    report = write_baseline(tmp_path / "ds", tmp_path / "est", "sgbm")
-    raw = pngio.read_uint16(tmp_path / "est/Experiment_1/002.png")
+    report = write_baseline(tmp_path / "ds", tmp_path / "est", "sgbm", flat=flat)
+    raw = pngio.read_uint16(tmp_path / ("est/002.png" if flat else "est/Experiment_1/002.png"))
+    assert [p.name for p in (tmp_path / "est").iterdir()] == ["002.png" if flat else "Experiment_1"]
     direct = sgbm_disparity(fronto.left_bgr, fronto.right_bgr, fronto.stereo)
     assert np.array_equal(raw, pngio.encode_subpixel(direct)[0])
     assert report.coverage["Experiment_1/002"] == pytest.approx(np.isfinite(direct).mean())

@@ -18,13 +18,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--num-disparities", type=int, default=SGBMOptions.num_disparities,
                         help="sgbm: search range in px above cx1 - cx2, a multiple of 16 "
                              "(default %(default)s, for 720x576 endoscope images)")
+    parser.add_argument("--flat", action="store_true",
+                        help="write <out>/<NNN>.png (one folder, as servcttk reads) instead of <Experiment>/<NNN>.png")
     parser.add_argument("--force", action="store_true", help="replace an existing --out folder")
 
 
 def run(args) -> int:
     refuse_existing(args.out, args.force)
     options = SGBMOptions(num_disparities=args.num_disparities) if args.method == "sgbm" else None
-    report = write_baseline(args.dataset, args.out, args.method, options=options, force=args.force)
+    report = write_baseline(args.dataset, args.out, args.method, options=options, force=args.force,
+                            flat=args.flat)
     n = len(report.coverage)
     mean = sum(report.coverage.values()) / n if n else 0.0
     print(f"{args.method}: {n} frame(s) written to {report.out_dir}, mean coverage {100 * mean:.1f}%")
