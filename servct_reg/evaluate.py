@@ -361,7 +361,7 @@ def _num(x) -> str:
 def _cell(mean, std) -> str:
     if not math.isfinite(mean):
         return "-"
-    return f"{mean:.2f} (± {std:.2f})" if math.isfinite(std) else f"{mean:.2f}"
+    return f"{mean:.2f} (±{std:.2f})" if math.isfinite(std) else f"{mean:.2f}"  # as the paper prints
 
 
 def decode_estimate(raw) -> np.ndarray:

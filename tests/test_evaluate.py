@@ -163,8 +163,8 @@ def test_dataset_offsets_and_summary(tmp_path, dataset, flat):
     assert row.mean["Bad3"] == 50.0
     label, cells = ev.table_rows()[0]
     assert label == "Experiment_1 - CT"
-    assert cells[0] == cells[1] == "50.00 (± 70.71)"  # Bad3, not included / included
-    assert cells[4] == cells[5] == "2.50 (± 2.12)"  # RMSE disparity
+    assert cells[0] == cells[1] == "50.00 (±70.71)"  # Bad3, not included / included
+    assert cells[4] == cells[5] == "2.50 (±2.12)"  # RMSE disparity
     # Experiment_2 has one sample: no std.
     assert ev.table_rows()[1][1][4] == "2.50"
 
@@ -212,7 +212,7 @@ def test_cli_evaluate_writes_outputs_and_refuses_existing(tmp_path, dataset, cap
     argv = ["evaluate", str(dataset), str(tmp_path / "est"), "--out", str(out)]
     assert cli.main(argv) == 0
     printed = capsys.readouterr().out
-    assert "Experiment_1 - CT" in printed and "50.00 (± 70.71)" in printed and "not included" in printed
+    assert "Experiment_1 - CT" in printed and "50.00 (±70.71)" in printed and "not included" in printed
     assert sorted(str(p.relative_to(out)) for p in out.rglob("*.csv")) == [
         "Experiment_1/CT/disparity_error_noc.csv", "Experiment_1/CT/disparity_error_occ.csv",
         "Experiment_2/CT/disparity_error_noc.csv", "Experiment_2/CT/disparity_error_occ.csv",
@@ -222,7 +222,7 @@ def test_cli_evaluate_writes_outputs_and_refuses_existing(tmp_path, dataset, cap
     assert [r["Sample"] for r in rows] == ["001", "002"] and float(rows[1]["RMS"]) == 4.0
     summary = list(csv.DictReader(io.StringIO((out / "disparity_error_summary.csv").read_text())))
     assert float(next(r for r in summary if r["Experiment"] == "Experiment_1" and r["occ"] == "True")["RMS"]) == 2.5
-    assert "| Experiment_1 - CT | 50.00 (± 70.71) |" in (out / "table.md").read_text()
+    assert "| Experiment_1 - CT | 50.00 (±70.71) |" in (out / "table.md").read_text()
 
     assert cli.main(argv) == 2
     assert capsys.readouterr().err == f"servct-reg: error: {out}: output already exists (use --force to replace it)\n"
@@ -234,4 +234,4 @@ def test_cli_evaluate_depth(tmp_path, dataset, capsys):
     _write_offset_estimates(tmp_path / "est", dataset, {1: 1.0, 2: 1.0, 3: 1.0}, domain="depth")
     assert cli.main(["evaluate", str(dataset), str(tmp_path / "est"), "--depth"]) == 0
     printed = capsys.readouterr().out
-    assert "RMSE depth (mm)" in printed and "1.00 (± 0.00)" in printed
+    assert "RMSE depth (mm)" in printed and "1.00 (±0.00)" in printed
