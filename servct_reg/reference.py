@@ -76,9 +76,11 @@ def occlusion_from_bgr(image, side: str, source="occlusion image") -> np.ndarray
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3:
         raise InputError(source, f"occlusion image must be 3-channel, got shape {image.shape}")
+    # One integer per colour, then a lookup: a single pass over the image.
+    packed = (image[..., 0].astype(np.uint32) << 16) | (image[..., 1].astype(np.uint32) << 8) | image[..., 2]
     codes = np.full(image.shape[:2], 255, dtype=np.uint8)
-    for code, colour in _COLOURS[_side(side)].items():
-        codes[np.all(image == np.array(colour, dtype=image.dtype), axis=-1)] = code
+    for code, (b, g, r) in _COLOURS[_side(side)].items():
+        codes[packed == ((b << 16) | (g << 8) | r)] = code
     if np.any(codes == 255):
         v, u = np.argwhere(codes == 255)[0]
         raise InputError(source, f"pixel ({u}, {v}) has colour {tuple(int(c) for c in image[v, u])}, "
