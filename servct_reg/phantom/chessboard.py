@@ -109,8 +109,9 @@ def chessboard_poses(rig: RawStereoRig, board=(9, 6), square_mm: float = 2.5, n_
                      max_inplane_deg: float = 20.0) -> list:
     """Varied board poses that keep the whole board in both raw views.
 
-    Depths are stratified over ``depth_range_mm`` (a depth where the board
-    cannot fit in the view is pushed farther until it does), tilts over
+    Depths are stratified over ``depth_range_mm``, starting no nearer than
+    the depth at which the board fills the view (a pose that does not fit is
+    pushed farther until it does), tilts over
     [4, ``max_tilt_deg``] degrees about random in-plane axes, positions spread
     over the image, in-plane rotations within +-``max_inplane_deg``.
 
@@ -124,19 +125,29 @@ def chessboard_poses(rig: RawStereoRig, board=(9, 6), square_mm: float = 2.5, n_
     margin_mm = square_mm if margin_mm is None else margin_mm
     outline = _sheet_outline(board, square_mm, margin_mm)
     centre = np.array([(cols - 1) * square_mm / 2, (rows - 1) * square_mm / 2, 0.0])
+    # The nearest depth at which the (untilted) board can fit in the view.
+    f = rig.K1[0, 0]
+    fit = 1.1 * f * max(((cols + 1) * square_mm + margin_mm) / (rig.width - 8),
+                        ((rows + 1) * square_mm + margin_mm) / (rig.height - 8))
     z_lo, z_hi = depth_range_mm
+    z_lo = min(max(z_lo, fit), z_hi)
     depths = z_lo + (z_hi - z_lo) * (rng.permutation(n_poses) + rng.uniform(size=n_poses)) / n_poses
     tilts = 4.0 + (max_tilt_deg - 4.0) * (rng.permutation(n_poses) + rng.uniform(size=n_poses)) / n_poses
+    half_extent = 0.5 * np.hypot((cols + 1) * square_mm + margin_mm, (rows + 1) * square_mm + margin_mm)
     poses = []
     for depth, tilt in zip(depths, tilts):
         for attempt in range(2000):
-            z = depth * 1.03 ** (attempt // 40)  # push farther if it keeps failing
+            z = depth * 1.02 ** (attempt // 10)  # push farther if it keeps failing
+            # Aim the board centre where a board of this size can fit.
+            reach = f * half_extent / z
+            lo = np.array([reach, reach]) * 0.8
+            hi = np.array([rig.width - 1, rig.height - 1]) - lo
+            uv = rng.uniform(np.minimum(lo, hi), np.maximum(lo, hi))
             phi = rng.uniform(0, 2 * np.pi)
             axis = np.array([np.cos(phi), np.sin(phi), 0.0])
             rot = Rotation.from_rotvec(np.radians(tilt) * axis) * Rotation.from_rotvec(
                 [0, 0, np.radians(rng.uniform(-max_inplane_deg, max_inplane_deg))]
             )
-            uv = rng.uniform([0, 0], [rig.width - 1, rig.height - 1])
             ray = rig.directions_at("left", uv)
             t = z * ray - rot.apply(centre)
             pose = frames.rigid(rot, t)
@@ -215,7 +226,7 @@ def render_chessboard_pair(rig: RawStereoRig, left_raw_from_board, board=(9, 6),
     for side in ("left", "right"):
         cam_from_board = rig.cam_from_ct(side, left_raw_from_board)
         sample = _board_sampler(cam_from_board, board, square_mm, margin_mm, light_position(rig, side, options), options)
-        rad, labels, _, _ = render_radiance(rig, side, sample, max(options.edge_supersampling, 4))
+        rad, labels, _, _ = render_radiance(rig, side, sample, options.edge_supersampling)
         radiance[side], lit[side] = rad, labels != _OFF_BOARD
     exposure = auto_exposure(radiance["left"], lit["left"], vignette(rig, "left", options.vignetting), options)
     images = {side: sensor_image(radiance[side], rig, side, exposure, options, eye_rng(seed, side)) for side in radiance}

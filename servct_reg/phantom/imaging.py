@@ -23,6 +23,7 @@ The model, per sample::
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import cv2
@@ -30,7 +31,10 @@ import numpy as np
 
 from .. import frames
 from ..errors import InputError
+from ..render import SurfaceScene
+from .materials import Material
 from .optics import RawStereoRig, _side_index
+from .texture import surface_albedo, surface_relief, surface_specularity
 
 
 @dataclass(frozen=True)
@@ -53,7 +57,8 @@ class ImagingOptions:
         Uniform inter-reflection term, as a fraction of that irradiance.
     exposure : float or None
         Linear gain from radiance to sensor signal; None = auto exposure: the
-        mean signal of the left image's lit pixels becomes ``auto_exposure_target``
+        mean (over R, G, B) signal of the left image's lit pixels becomes
+        ``auto_exposure_target``
         (the same exposure is used for both eyes, as by one camera control unit).
     auto_exposure_target : float
         Linear mean signal aimed at by auto exposure.
@@ -84,16 +89,16 @@ class ImagingOptions:
     falloff_reference_mm: float = 50.0
     ambient: float = 0.04
     exposure: float | None = None
-    auto_exposure_target: float = 0.2
+    auto_exposure_target: float = 0.16
     vignetting: float = 0.45
-    blur_sigma_px: float = 0.7
+    blur_sigma_px: float = 0.9
     full_well: float = 2500.0
     read_noise: float = 0.004
     eye_gains_rgb: tuple = ((1.0, 1.0, 1.0), (1.05, 0.96, 0.92))
     gamma: float = 2.2
     edge_supersampling: int = 3
     background_rgb: tuple = (0.002, 0.0015, 0.0015)
-    membrane_opacity: float = 0.6
+    membrane_opacity: float = 0.45
 
     def __post_init__(self):
         src = "imaging options"
@@ -252,24 +257,31 @@ def render_radiance(rig: RawStereoRig, side: str, sample, supersampling: int):
 # -- lens and sensor ------------------------------------------------------------
 def vignette(rig: RawStereoRig, side: str, strength: float) -> np.ndarray:
     """(H, W) relative illumination, 1 at the principal point, 1 - strength at the
-    farthest image corner, with the cos^4-like shape 1 / (1 + a r^2)^2."""
-    K, _ = rig.camera(side)
-    v, u = np.mgrid[0 : rig.height, 0 : rig.width].astype(np.float64)
-    r2 = (u - K[0, 2]) ** 2 + (v - K[1, 2]) ** 2
-    if strength == 0:
-        return np.ones_like(r2)
-    corners = [(0, 0), (rig.width - 1, 0), (0, rig.height - 1), (rig.width - 1, rig.height - 1)]
-    r2_max = max((cu - K[0, 2]) ** 2 + (cv - K[1, 2]) ** 2 for cu, cv in corners)
-    a = ((1 - strength) ** -0.5 - 1) / r2_max
-    return 1.0 / (1.0 + a * r2) ** 2
+    farthest image corner, with the cos^4-like shape 1 / (1 + a r^2)^2 (cached, read-only)."""
+    key = ("vignette", _side_index(side), float(strength))
+    if key not in rig._cache:
+        K, _ = rig.camera(side)
+        v, u = np.mgrid[0 : rig.height, 0 : rig.width].astype(np.float64)
+        r2 = (u - K[0, 2]) ** 2 + (v - K[1, 2]) ** 2
+        corners = [(0, 0), (rig.width - 1, 0), (0, rig.height - 1), (rig.width - 1, rig.height - 1)]
+        r2_max = max((cu - K[0, 2]) ** 2 + (cv - K[1, 2]) ** 2 for cu, cv in corners)
+        a = ((1 - strength) ** -0.5 - 1) / r2_max
+        out = 1.0 / (1.0 + a * r2) ** 2
+        out.setflags(write=False)
+        rig._cache[key] = out
+    return rig._cache[key]
 
 
 def auto_exposure(radiance, lit, vignetting, options: ImagingOptions) -> float:
-    """Exposure that maps the mean luminance of the lit pixels to the target."""
+    """Exposure that maps the mean signal of the lit pixels to the target.
+
+    The meter averages R, G and B (not luminance): red tissue metered on
+    luminance would saturate the red channel.
+    """
     if options.exposure is not None:
         return float(options.exposure)
-    lum = (radiance * vignetting[..., None]) @ np.array([0.2126, 0.7152, 0.0722])
-    values = lum[lit] if np.any(lit) else lum.ravel()
+    level = (radiance * vignetting[..., None]).mean(axis=-1)
+    values = level[lit] if np.any(lit) else level.ravel()
     mean = float(values.mean())
     return options.auto_exposure_target / mean if mean > 0 else 1.0
 
@@ -297,3 +309,175 @@ def sensor_image(radiance, rig: RawStereoRig, side: str, exposure: float, option
 def eye_rng(seed: int, side: str, stream: int = 0) -> np.random.Generator:
     """The noise generator of one eye of one rendering (independent streams)."""
     return np.random.default_rng([int(seed), _side_index(side), int(stream)])
+
+
+# -- the anatomy ------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class RawPair:
+    """A rendered raw stereo pair and what its pixel-centre rays hit.
+
+    Attributes
+    ----------
+    left_bgr, right_bgr : (H, W, 3) uint8
+        Raw (distorted, unrectified) 8-bit BGR frames.
+    left_depth, right_depth : (H, W) float64
+        z-depth (mm) of the first surface on each raw pixel-centre ray; NaN none.
+    left_hit, right_hit : (H, W) bool
+        Whether that ray hits the surface.
+    left_materials, right_materials : (H, W) int64
+        Material of the first hit (0 = none).
+    left_raw_from_ct, right_raw_from_ct : (4, 4) ndarray
+        The raw camera poses used.
+    exposure : float
+        Exposure used for both eyes.
+    """
+
+    left_bgr: np.ndarray
+    right_bgr: np.ndarray
+    left_depth: np.ndarray
+    right_depth: np.ndarray
+    left_hit: np.ndarray
+    right_hit: np.ndarray
+    left_materials: np.ndarray
+    right_materials: np.ndarray
+    left_raw_from_ct: np.ndarray
+    right_raw_from_ct: np.ndarray
+    exposure: float
+
+
+_VERTEX_NORMALS = weakref.WeakKeyDictionary()
+
+
+def vertex_normals(scene: SurfaceScene) -> np.ndarray:
+    """Area-weighted unit vertex normals of a scene's mesh (CT frame), cached."""
+    if scene not in _VERTEX_NORMALS:
+        v, tri = scene.vertices, scene.triangles
+        weighted = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])  # 2 x area x normal
+        acc = np.stack([np.bincount(tri.ravel(), np.repeat(weighted[:, k], 3), minlength=len(v)) for k in range(3)], 1)
+        norm = np.linalg.norm(acc, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            _VERTEX_NORMALS[scene] = np.where(norm > 0, acc / norm, 0.0)
+    return _VERTEX_NORMALS[scene]
+
+
+def _rotate(rotation, vectors):
+    # einsum, not matmul: BLAS threading makes (N, 3) @ (3, 3) very slow on a busy machine.
+    return np.einsum("ij,nj->ni", rotation, vectors)
+
+
+def _scene_sampler(scene, triangle_materials, cam_from_ct, light, texture_seed, options, max_layers=3):
+    ct_from_cam = frames.invert(cam_from_ct)
+    centre = ct_from_cam[:3, 3]
+    rot_ct = ct_from_cam[:3, :3]
+    rot_cam = cam_from_ct[:3, :3]
+    normals_v = vertex_normals(scene)
+    background = np.asarray(options.background_rgb, dtype=np.float64)
+
+    def trace(dirs_cam, start=None, layer=0):
+        n = len(dirs_cam)
+        dirs_ct = _rotate(rot_ct, dirs_cam)
+        if start is None:
+            hits = scene.cast(centre, dirs_ct)
+            t = hits.t
+        else:
+            # Continue behind a translucent membrane, just past its surface.
+            t0 = start + 1e-3
+            hits = scene.cast(centre + t0[:, None] * dirs_ct, dirs_ct)
+            t = hits.t + t0
+        hit = hits.hit
+        ids = hits.triangle_ids[hit]
+        mats = np.zeros(n, dtype=np.int64)
+        mats[hit] = triangle_materials[ids]
+        radiance = np.broadcast_to(background, (n, 3)).copy()
+        depth = np.full(n, np.nan)
+        depth[hit] = t[hit]  # directions have z = 1, so t is z-depth
+        if ids.size:
+            pts_cam = t[hit, None] * dirs_cam[hit]
+            pts_ct = centre + t[hit, None] * dirs_ct[hit]
+            face_n = _rotate(rot_cam, scene.face_normals[ids])
+            facing = np.einsum("ij,ij->i", face_n, pts_cam) < 0
+            face_n[~facing] *= -1
+            bary = hits.barycentric[hit].astype(np.float64)
+            tri = scene.triangles[ids]
+            smooth = ((1 - bary[:, 0] - bary[:, 1])[:, None] * normals_v[tri[:, 0]]
+                      + bary[:, 0:1] * normals_v[tri[:, 1]] + bary[:, 1:2] * normals_v[tri[:, 2]])
+            smooth = _rotate(rot_cam, smooth)
+            # Orient the smooth normal with the viewer-facing face normal; fall
+            # back to the face normal where vertex normals are degenerate.
+            agree = np.einsum("ij,ij->i", smooth, face_n)
+            smooth *= np.where(agree < 0, -1.0, 1.0)[:, None]
+            length = np.linalg.norm(smooth, axis=1)
+            good = length > 1e-6
+            smooth[good] /= length[good, None]
+            smooth[~good] = face_n[~good]
+            hit_mats = mats[hit]
+            # Micro-relief: tilt the normal by the tangential part of a 3D field.
+            relief = _rotate(rot_cam, surface_relief(pts_ct, hit_mats, texture_seed).astype(np.float64))
+            relief -= np.einsum("ij,ij->i", relief, smooth)[:, None] * smooth
+            smooth += relief
+            smooth /= np.linalg.norm(smooth, axis=1, keepdims=True)
+            albedo = surface_albedo(pts_ct, hit_mats, texture_seed).astype(np.float64)
+            ks, shininess = surface_specularity(hit_mats)
+            radiance[hit] = shade(pts_cam, smooth, albedo, ks.astype(np.float64), shininess.astype(np.float64),
+                                  light, options)
+            membrane = np.flatnonzero(mats == int(Material.MEMBRANE))
+            if membrane.size and layer + 1 < max_layers and options.membrane_opacity < 1:
+                behind, _, _ = trace(dirs_cam[membrane], t[membrane], layer + 1)
+                a = options.membrane_opacity
+                radiance[membrane] = a * radiance[membrane] + (1 - a) * behind
+        return radiance, mats, depth
+
+    return trace
+
+
+def render_raw_pair(scene: SurfaceScene, triangle_materials, rig: RawStereoRig, left_raw_from_ct, seed: int,
+                    options: ImagingOptions = ImagingOptions(), texture_seed: int = 0) -> RawPair:
+    """Render the raw stereo pair the endoscope records of the anatomy.
+
+    Paper sections 2.1-2.2: the images are those of the raw (distorted,
+    unrectified) da Vinci cameras. Each raw pixel-centre ray, through the lens
+    distortion, is cast against the mesh; edge pixels are supersampled; hits
+    take the solid texture of their material and are shaded by the
+    endoscope's light (see the module notes); then lens and sensor effects.
+
+    Parameters
+    ----------
+    scene : SurfaceScene
+        The anatomy mesh in CT mm.
+    triangle_materials : (M,) array_like of int
+        :class:`~servct_reg.phantom.materials.Material` of each triangle.
+    rig : RawStereoRig
+    left_raw_from_ct : (4, 4) array_like
+        Pose of the raw left camera; the right one is ``rigid(R, T) @`` it.
+    seed : int
+        Seed of the sensor noise (differs per frame).
+    options : ImagingOptions
+    texture_seed : int
+        Seed of the tissue texture: keep it fixed for all frames of one anatomy,
+        so the tissue looks the same from every endoscope pose.
+
+    Returns
+    -------
+    RawPair
+    """
+    triangle_materials = np.asarray(triangle_materials)
+    if triangle_materials.shape != (scene.n_triangles,):
+        raise InputError("triangle materials", f"need one per triangle ({scene.n_triangles}), "
+                         f"got shape {triangle_materials.shape}")
+    valid = [int(m) for m in Material]
+    if not np.isin(triangle_materials, valid).all():
+        raise InputError("triangle materials", f"unknown material {triangle_materials[~np.isin(triangle_materials, valid)][0]!r}")
+    triangle_materials = triangle_materials.astype(np.int64)
+    left_raw_from_ct = frames.validate_rigid(left_raw_from_ct, "left_raw_from_ct")
+    poses = {side: rig.cam_from_ct(side, left_raw_from_ct) for side in ("left", "right")}
+    radiance, labels, depth = {}, {}, {}
+    for side, cam_from_ct in poses.items():
+        sample = _scene_sampler(scene, triangle_materials, cam_from_ct, light_position(rig, side, options),
+                                texture_seed, options)
+        radiance[side], labels[side], depth[side], _ = render_radiance(rig, side, sample, options.edge_supersampling)
+    exposure = auto_exposure(radiance["left"], labels["left"] > 0, vignette(rig, "left", options.vignetting), options)
+    images = {side: sensor_image(radiance[side], rig, side, exposure, options, eye_rng(seed, side)) for side in poses}
+    return RawPair(
+        images["left"], images["right"], depth["left"], depth["right"], labels["left"] > 0, labels["right"] > 0,
+        labels["left"], labels["right"], poses["left"], poses["right"], exposure,
+    )

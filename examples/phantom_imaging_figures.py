@@ -1,0 +1,93 @@
+"""Figures for docs/phantom-imaging.md: a demo scene seen by the phantom's endoscope.
+
+The scene is built here from trimesh primitives (a bumpy cavity wall, a kidney,
+a liver lobe, bowel loops, fat lobules, a membrane), not from the phantom's
+anatomy, so the figure shows the optics and imaging alone.
+
+    python examples/phantom_imaging_figures.py docs/figures
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+
+from servct_reg.phantom.chessboard import render_chessboard_pairs
+from servct_reg.phantom.imaging import ImagingOptions, render_raw_pair
+from servct_reg.phantom.materials import Material
+from servct_reg.phantom.optics import da_vinci_rig
+from servct_reg.render import SurfaceScene
+
+
+def _ellipsoid(centre, radii, subdivisions=5):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions)
+    return trimesh.Trimesh(m.vertices * radii + centre, m.faces, process=False)
+
+
+def demo_scene(seed: int = 0):
+    """Meshes in camera-like coordinates (z forward from an endoscope at the origin)."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    # Cavity wall: a bumpy bowl behind everything, facing the camera.
+    n = 220
+    x, y = np.meshgrid(np.linspace(-120, 120, n), np.linspace(-100, 100, n))
+    z = 120 - 0.004 * (x**2 + y**2) + 3 * np.sin(x / 9) * np.cos(y / 11) + rng.normal(0, 0.05, x.shape)
+    v = np.stack([x.ravel(), y.ravel(), z.ravel()], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
+    parts.append((trimesh.Trimesh(v, faces, process=False), Material.CAVITY_WALL))
+    parts.append((_ellipsoid([-18, 8, 75], [16, 24, 11]), Material.KIDNEY))
+    parts.append((_ellipsoid([30, -28, 70], [34, 18, 8]), Material.LIVER))
+    for cx, cy, cz, r in ((10, 30, 62, 9), (35, 25, 66, 8)):
+        tube = trimesh.creation.capsule(height=40, radius=r, count=[48, 48])
+        tube.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2.3, [0, 1, 0.3]))
+        tube.apply_translation([cx, cy, cz])
+        parts.append((tube, Material.BOWEL))
+    for cx, cy, cz in ((-42, -20, 88), (-40, 32, 84), (0, -5, 84)):
+        parts.append((_ellipsoid([cx, cy, cz], [9, 7, 6], 4), Material.FAT))
+    sheet = trimesh.creation.box(extents=[18, 14, 0.2])
+    sheet.apply_translation([22, 28, 52])
+    parts.append((sheet, Material.MEMBRANE))
+    vertices, faces, materials, offset = [], [], [], 0
+    for mesh, material in parts:
+        vertices.append(mesh.vertices)
+        faces.append(mesh.faces + offset)
+        materials.append(np.full(len(mesh.faces), int(material)))
+        offset += len(mesh.vertices)
+    return np.concatenate(vertices), np.concatenate(faces), np.concatenate(materials)
+
+
+def main(out_dir):
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rig = da_vinci_rig(1, 0)
+    vertices, faces, materials = demo_scene()
+    # Put the demo in CT coordinates far from the origin, as a real scan would be.
+    ct_from_cam = np.eye(4)
+    ct_from_cam[:3, 3] = [-142.0, 87.5, 230.0]
+    ct_from_cam[2, 3] -= 35.0  # camera 35 mm farther back
+    scene = SurfaceScene(vertices + [-142.0, 87.5, 230.0], faces)
+    left_raw_from_ct = np.linalg.inv(ct_from_cam)
+    t = time.time()
+    pair = render_raw_pair(scene, materials, rig, left_raw_from_ct, seed=1, texture_seed=7)
+    print(f"raw pair ({scene.n_triangles} triangles): {time.time() - t:.2f} s")
+    rect = rig.rectify()
+    left_rect, right_rect = rect.rectify_pair(pair.left_bgr, pair.right_bgr)
+    cv2.imwrite(str(out / "phantom_raw_pair.png"), np.concatenate([pair.left_bgr, pair.right_bgr], 1))
+    cv2.imwrite(str(out / "phantom_rectified_pair.png"), np.concatenate([left_rect, right_rect], 1))
+    t = time.time()
+    boards = render_chessboard_pairs(rig, n_poses=4, seed=0, options=ImagingOptions())
+    print(f"4 chessboard pairs: {time.time() - t:.2f} s")
+    grid = np.concatenate([np.concatenate([b.left_bgr for b in boards[:2]], 1),
+                           np.concatenate([b.left_bgr for b in boards[2:]], 1)], 0)
+    cv2.imwrite(str(out / "phantom_chessboards.png"), cv2.resize(grid, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "docs/figures")
