@@ -1,0 +1,70 @@
+"""``servct-reg calibrate``: stereo calibration from chessboard image pairs (paper 2.2)."""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+import cv2
+
+from ..calibration import CalibrationOptions, calibrate_stereo_folder
+from ..errors import InputError
+from ..outputs import refuse_existing
+
+NAME = "calibrate"
+HELP = "calibrate and rectify a stereo rig from chessboard image pairs (left*/right* files or left/ right/ folders)"
+
+_DEFAULTS = CalibrationOptions(board=(9, 6), square_mm=1.0)
+
+
+def parse_board(text: str):
+    """``"9x6"`` -> (9, 6): inner corners (columns, rows)."""
+    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not match:
+        raise argparse.ArgumentTypeError(f"expected COLSxROWS inner corners, e.g. 9x6, got {text!r}")
+    return int(match.group(1)), int(match.group(2))
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("images", metavar="IMAGES_DIR",
+                        help="folder of chessboard pairs: left*/right* files with matching suffixes "
+                             "(left_01.png, right_01.png) or left/ and right/ folders with the same file names")
+    parser.add_argument("--board", required=True, type=parse_board, metavar="COLSxROWS",
+                        help="inner corners of the chessboard, columns x rows (e.g. 9x6)")
+    parser.add_argument("--square", required=True, type=float, metavar="MM", help="square size in mm")
+    parser.add_argument("--out", required=True, help="calibration file to write (OpenCV FileStorage JSON)")
+    parser.add_argument("--alpha", type=float, default=_DEFAULTS.alpha,
+                        help="rectification free scaling: 0 only valid pixels (default), 1 all raw pixels, "
+                             "-1 OpenCV's default")
+    parser.add_argument("--no-zero-disparity", action="store_true",
+                        help="do not force cx1 == cx2 in the rectified rig (CALIB_ZERO_DISPARITY is the default)")
+    parser.add_argument("--min-views", type=int, default=_DEFAULTS.min_views,
+                        help="fewest usable views per camera and pairs for the stereo fit (default %(default)s)")
+    parser.add_argument("--outlier-factor", type=float, default=_DEFAULTS.outlier_factor,
+                        help="reject a view whose RMS exceeds this times the median ... (default %(default)s)")
+    parser.add_argument("--outlier-floor", type=float, default=_DEFAULTS.outlier_floor_px, metavar="PX",
+                        help="... and this many pixels (default %(default)s)")
+    parser.add_argument("--fix-intrinsic", action="store_true",
+                        help="keep the per-camera intrinsics in the stereo fit (default: refine them jointly)")
+    parser.add_argument("--k3", choices=("auto", "free", "fixed"), default=_DEFAULTS.k3,
+                        help="radial k3 term: auto (default) frees it only when the data need it (BIC)")
+    parser.add_argument("--rational", action="store_true",
+                        help="8-coefficient rational distortion model (wide-angle lenses)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
+
+
+def run(args) -> int:
+    refuse_existing(args.out, args.force)  # before the (long) detection, not after
+    flags = cv2.CALIB_RATIONAL_MODEL if args.rational else 0
+    if args.square is None or not args.square > 0:
+        raise InputError("--square", f"must be a positive size in mm, got {args.square}")
+    options = CalibrationOptions(
+        board=args.board, square_mm=args.square, flags=flags, k3=args.k3, refine_intrinsics=not args.fix_intrinsic,
+        alpha=args.alpha, zero_disparity=not args.no_zero_disparity, min_views=args.min_views,
+        outlier_factor=args.outlier_factor, outlier_floor_px=args.outlier_floor,
+    )
+    calibration = calibrate_stereo_folder(args.images, options)
+    calibration.write_json(args.out, force=args.force)
+    print(calibration.report())
+    print(f"\nwritten {args.out}")
+    return 0
