@@ -21,6 +21,7 @@ from servct_reg.phantom.chessboard import render_chessboard_pairs
 from servct_reg.phantom.imaging import ImagingOptions, render_raw_pair
 from servct_reg.phantom.materials import Material
 from servct_reg.phantom.optics import da_vinci_rig
+from servct_reg.phantom.texture import surface_albedo
 from servct_reg.render import SurfaceScene
 
 
@@ -51,8 +52,8 @@ def demo_scene(seed: int = 0):
         parts.append((tube, Material.BOWEL))
     for cx, cy, cz in ((-42, -20, 88), (-40, 32, 84), (0, -5, 84)):
         parts.append((_ellipsoid([cx, cy, cz], [9, 7, 6], 4), Material.FAT))
-    sheet = trimesh.creation.box(extents=[18, 14, 0.2])
-    sheet.apply_translation([22, 28, 52])
+    sheet = trimesh.creation.cylinder(radius=9.0, height=0.2, sections=64)  # a thin membrane disc
+    sheet.apply_translation([24, 26, 56])
     parts.append((sheet, Material.MEMBRANE))
     vertices, faces, materials, offset = [], [], [], 0
     for mesh, material in parts:
@@ -61,6 +62,19 @@ def demo_scene(seed: int = 0):
         materials.append(np.full(len(mesh.faces), int(material)))
         offset += len(mesh.vertices)
     return np.concatenate(vertices), np.concatenate(faces), np.concatenate(materials)
+
+
+def texture_swatches(size_mm=30.0, n=180):
+    """One 30 mm square of each material's albedo (display gamma), labelled."""
+    y, x = np.mgrid[0:n, 0:n] * (size_mm / n)
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1) + [-140.0, 90.0, 230.0]
+    tiles = []
+    for material in Material:
+        albedo = surface_albedo(points, np.full(len(points), int(material)), seed=7)
+        tile = np.ascontiguousarray((albedo ** (1 / 2.2) * 255).round().astype(np.uint8).reshape(n, n, 3)[..., ::-1])
+        cv2.putText(tile, material.name.lower(), (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        tiles.append(tile)
+    return np.concatenate(tiles, 1)
 
 
 def main(out_dir):
@@ -77,16 +91,16 @@ def main(out_dir):
     t = time.time()
     pair = render_raw_pair(scene, materials, rig, left_raw_from_ct, seed=1, texture_seed=7)
     print(f"raw pair ({scene.n_triangles} triangles): {time.time() - t:.2f} s")
-    rect = rig.rectify()
-    left_rect, right_rect = rect.rectify_pair(pair.left_bgr, pair.right_bgr)
-    cv2.imwrite(str(out / "phantom_raw_pair.png"), np.concatenate([pair.left_bgr, pair.right_bgr], 1))
-    cv2.imwrite(str(out / "phantom_rectified_pair.png"), np.concatenate([left_rect, right_rect], 1))
+    half = dict(fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(out / "phantom_raw_pair.png"), cv2.resize(np.concatenate([pair.left_bgr, pair.right_bgr], 1), None, **half))
+    cv2.imwrite(str(out / "phantom_textures.png"), texture_swatches())
     t = time.time()
     boards = render_chessboard_pairs(rig, n_poses=4, seed=0, options=ImagingOptions())
     print(f"4 chessboard pairs: {time.time() - t:.2f} s")
     grid = np.concatenate([np.concatenate([b.left_bgr for b in boards[:2]], 1),
                            np.concatenate([b.left_bgr for b in boards[2:]], 1)], 0)
-    cv2.imwrite(str(out / "phantom_chessboards.png"), cv2.resize(grid, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA))
+    grid = cv2.cvtColor(cv2.resize(grid, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2GRAY)
+    cv2.imwrite(str(out / "phantom_chessboards.png"), grid)  # grey keeps the figure small
 
 
 if __name__ == "__main__":
