@@ -1,0 +1,147 @@
+"""Tissue surface meshes in CT millimetres (paper 2.3). Ground truth: analytic spheres and plates
+in an anisotropic (0.5, 0.7, 0.9 mm), oblique, off-origin volume."""
+
+import numpy as np
+import pytest
+import trimesh
+
+import ct_synthetic as S
+from servct_reg.ct.segment import SegmentationOptions, segment
+from servct_reg.ct.surface import SurfaceOptions, extract_surface, surface_from_segmentation
+from servct_reg.errors import InputError
+from servct_reg.render import SurfaceScene
+
+SHAPE = (64, 84, 100)
+SIGMA = 0.5
+R = 13.0
+VOXEL = S.SPACING.min()
+
+
+@pytest.fixture(scope="module")
+def sphere_ct():
+    c = S.centre_of(SHAPE)
+    arr = S.volume(SHAPE, [(lambda p: S.sphere_sdf(p, c, R), S.TISSUE)], sigma=SIGMA, noise_hu=10, seed=5)
+    return S.ct_volume(arr), c
+
+
+def radial_errors(surface, centre, level=-700.0):
+    """Signed distance of points spread over the triangles from the analytic iso-surface sphere."""
+    r_iso = R + S.iso_offset(level, S.TISSUE, SIGMA)
+    pts = S.mesh_sample_points(surface.vertices, surface.triangles)
+    return np.linalg.norm(pts - centre, axis=1) - r_iso
+
+
+@pytest.mark.parametrize("step", [1, 2])
+def test_sphere_surface_lies_on_the_analytic_iso_surface(sphere_ct, step):
+    ct, c = sphere_ct
+    seg = segment(ct, SegmentationOptions(require_endoscope=False))
+    surface = surface_from_segmentation(ct, seg, SurfaceOptions(step_size=step, target_triangles=None))
+    assert surface.route == ("coarse" if step == 2 else "full")
+    err = radial_errors(surface, c)
+    assert np.abs(err).mean() < 0.1 * VOXEL
+    assert np.abs(err).max() < 0.5 * VOXEL
+    # Outward (into the air) orientation, checked against the analytic normal.
+    tri = surface.vertices[surface.triangles]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.mean(np.einsum("ij,ij->i", n, tri.mean(1) - c) > 0) > 0.999
+    assert surface.outward_fraction > 0.999
+    assert surface.distance_mean_mm < 0.05
+    # A closed sphere: watertight and of Euler characteristic 2.
+    mesh = trimesh.Trimesh(surface.vertices, surface.triangles, process=True)
+    assert mesh.is_watertight and mesh.euler_number == 2 and mesh.volume > 0
+
+
+def test_decimation_meets_the_target_and_keeps_the_accuracy(sphere_ct):
+    ct, c = sphere_ct
+    seg = segment(ct, SegmentationOptions(require_endoscope=False))
+    full = surface_from_segmentation(ct, seg, SurfaceOptions(target_triangles=None))
+    small = surface_from_segmentation(ct, seg, SurfaceOptions(target_triangles=1500))
+    assert full.n_triangles > 3000 and 1400 <= small.n_triangles <= 1500
+    err = radial_errors(small, c)
+    assert np.abs(err).mean() < 0.1 * VOXEL and np.abs(err).max() < VOXEL
+    assert small.outward_fraction > 0.999
+
+
+def test_left_handed_direction_keeps_outward_orientation():
+    # A direction matrix with determinant -1 (a mirrored axis) is legal in ITK; the triangle
+    # winding must follow so that normals still point into the air.
+    direction = S.DIRECTION @ np.diag([1.0, -1.0, 1.0])
+    c = S.centre_of(SHAPE, direction=direction)
+    arr = S.volume(SHAPE, [(lambda p: S.sphere_sdf(p, c, R), S.TISSUE)], sigma=SIGMA, direction=direction)
+    ct = S.ct_volume(arr, direction=direction)
+    surface = extract_surface(ct, None, -700.0, SurfaceOptions(target_triangles=None))
+    tri = surface.vertices[surface.triangles]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.mean(np.einsum("ij,ij->i", n, tri.mean(1) - c) > 0) > 0.999
+    assert np.abs(radial_errors(surface, c)).mean() < 0.1 * VOXEL
+
+
+def test_thin_plates_take_the_full_resolution_route(sphere_ct):
+    # Plates about one voxel thick, lying on grid planes k = 20 and k = 27: whatever the
+    # parity of the step-2 grid, one of them falls between its samples. The check must see
+    # it and mesh at full resolution, with both plates in the mesh.
+    ct0, _ = sphere_ct
+    n = S.DIRECTION[:, 2]
+    e1, e2 = S.DIRECTION[:, 0], S.DIRECTION[:, 1]
+    mid = (np.array(SHAPE[::-1]) - 1) / 2
+    centres = [S.ORIGIN + S.DIRECTION @ (S.SPACING * [mid[0], mid[1], k]) for k in (20, 27)]
+
+    def plate(centre):
+        def sdf(p):
+            rel = p - centre
+            return np.maximum.reduce([np.abs(rel @ n) - 0.25, np.abs(rel @ e1) - 12, np.abs(rel @ e2) - 12])
+
+        return sdf
+
+    arr = S.volume(SHAPE, [(plate(c), S.TISSUE) for c in centres], sigma=0.3)
+    ct = S.ct_volume(arr)
+    assert np.count_nonzero((arr > -700).any(axis=(1, 2))) == 2  # one voxel layer each
+    surface = extract_surface(ct, None, -700.0, SurfaceOptions(target_triangles=None, min_piece_diameter_mm=0))
+    assert surface.route == "full" and surface.coarse_missed > 20
+    for c in centres:
+        on_plate = np.abs((surface.vertices - c) @ n) < S.SPACING[2]
+        assert on_plate.sum() > 2000  # both faces of a 24 x 24 mm plate
+    # A sphere alone stays on the fast route (no false alarm).
+    assert extract_surface(ct0, None, -700.0, SurfaceOptions(target_triangles=None)).route == "coarse"
+
+
+def test_mask_overrules_the_threshold(sphere_ct):
+    # Voxels removed by the mask carry no surface even though the CT is above the level there;
+    # voxels added by it do, half-way between voxel centres.
+    ct, c = sphere_ct
+    p = S.voxel_centres(SHAPE)
+    u = S.DIRECTION @ np.array([1.0, 0, 0])
+    mask = (ct.array > -700) & ((p - c) @ u < 5.0)  # a planar cut through the sphere
+    add = np.zeros(SHAPE, bool)
+    add[2:6, 2:12, 2:12] = True
+    surface = extract_surface(ct, mask | add, -700.0, SurfaceOptions(target_triangles=None, min_piece_diameter_mm=0))
+    s = (surface.vertices - c) @ u
+    assert s.max() < 5.0 + VOXEL  # nothing beyond the cut
+    cut = np.abs(s - 5.0) < 0.2 * VOXEL
+    assert cut.sum() > 50  # the cut is a closed face of the mesh
+    box_z = surface.vertices @ S.DIRECTION[:, 2] - S.ORIGIN @ S.DIRECTION[:, 2]
+    assert np.any(np.abs(box_z - 5.5 * S.SPACING[2]) < 0.05)  # the added box's face, mid-way between voxels
+
+
+def test_written_mesh_reads_back_and_renders(sphere_ct, tmp_path):
+    ct, c = sphere_ct
+    surface = extract_surface(ct, None, -700.0, SurfaceOptions(target_triangles=2000))
+    for suffix in (".ply", ".stl", ".obj"):
+        path = surface.write(tmp_path / f"surface{suffix}")
+        mesh = trimesh.load(path, force="mesh", process=True)
+        assert abs(mesh.area - surface.to_trimesh().area) < 1e-3 * mesh.area
+    with pytest.raises(InputError, match="exists"):
+        surface.write(tmp_path / "surface.ply")
+    with pytest.raises(InputError, match="must end"):
+        surface.write(tmp_path / "surface.vtk")
+    scene = SurfaceScene.from_file(tmp_path / "surface.ply")
+    hits = scene.cast(c[None] + [[0, 0, 60.0]], np.array([[0, 0, -1.0]]))
+    assert hits.t[0] == pytest.approx(60.0 - R - S.iso_offset(-700, S.TISSUE, SIGMA), abs=0.1)
+
+
+def test_nothing_to_mesh_is_an_input_error():
+    ct = S.ct_volume(np.full((10, 12, 14), -1000, np.int16), source="air.nii.gz")
+    with pytest.raises(InputError, match="air.nii.gz: nothing above -700"):
+        extract_surface(ct, None, -700.0)
+    with pytest.raises(InputError, match="step_size"):
+        SurfaceOptions(step_size=3).validate()
