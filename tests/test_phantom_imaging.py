@@ -298,6 +298,28 @@ def test_membranes_are_translucent(rig):
     assert np.nanmax(with_membrane.left_depth[covered]) < 50.5
 
 
+def test_material_boundaries_do_not_follow_the_triangle_staircase(rig):
+    # A plane of coarse triangles (1.5 mm) split by the line y = 1.5 x: materials per
+    # triangle form a staircase; rendered boundaries follow the line more closely.
+    v, f = _plane(60.0, 30.0, n=41)
+    centroid = v[f].mean(axis=1)
+    materials = np.where(centroid[:, 1] > 1.5 * centroid[:, 0], int(Material.LIVER), int(Material.FAT))
+    scene, _, pose = _scene_in_ct([(v, f, Material.FAT)])
+    pair = render_raw_pair(scene, materials, rig, pose, seed=0, options=ImagingOptions(boundary_jitter=0.0))
+    hits = scene.cast(frames.invert(pose)[:3, 3], frames.rotate(frames.invert(pose), rig.raw_directions("left")))
+    staircase = materials[hits.triangle_ids]
+
+    def boundary_roughness(labels):
+        rows = np.arange(150, 430)
+        cols = np.array([np.argmax(labels[r, 200:520] == int(Material.FAT)) + 200 for r in rows], dtype=float)
+        fit = np.polyval(np.polyfit(rows, cols, 2), rows)
+        return np.sqrt(np.mean((cols - fit) ** 2))
+
+    rendered, triangles = boundary_roughness(pair.left_materials), boundary_roughness(staircase)
+    assert triangles > 3.0  # the staircase is real (cells are ~25 px)
+    assert rendered < 0.5 * triangles
+
+
 def test_render_rejects_bad_materials(rig, sphere_case):
     scene, materials, pose, _ = sphere_case
     with pytest.raises(InputError, match="one per triangle"):

@@ -23,6 +23,7 @@ The model, per sample::
 
 from __future__ import annotations
 
+import hashlib
 import weakref
 from dataclasses import dataclass
 
@@ -34,7 +35,7 @@ from ..errors import InputError
 from ..render import SurfaceScene
 from .materials import Material
 from .optics import RawStereoRig, _side_index
-from .texture import surface_albedo, surface_relief, surface_specularity
+from .texture import material_boundary_jitter, surface_albedo, surface_relief, surface_specularity
 
 
 @dataclass(frozen=True)
@@ -80,8 +81,13 @@ class ImagingOptions:
     background_rgb : (3,) tuple
         Linear radiance where a ray hits nothing.
     membrane_opacity : float
-        Fraction of light a translucent membrane scatters back; the rest shows
+        Fraction of light a translucent membrane scatters back when crossed
+        square on (more when oblique: 1 - (1 - a)^(1 / cos)); the rest shows
         the tissue behind it.
+    boundary_jitter : float
+        How much a solid noise wiggles the boundaries between materials, in
+        units of the interpolated vertex material fraction (0 = smooth curves
+        through the mesh's material staircase).
     """
 
     light: str = "tip"
@@ -98,7 +104,8 @@ class ImagingOptions:
     gamma: float = 2.2
     edge_supersampling: int = 3
     background_rgb: tuple = (0.002, 0.0015, 0.0015)
-    membrane_opacity: float = 0.45
+    membrane_opacity: float = 0.2
+    boundary_jitter: float = 0.15
 
     def __post_init__(self):
         src = "imaging options"
@@ -117,6 +124,8 @@ class ImagingOptions:
                 raise InputError(src, f"{name} must be non-negative")
         if not 0 <= self.vignetting < 1:
             raise InputError(src, "vignetting must be in [0, 1)")
+        if not 0 <= self.boundary_jitter <= 1:
+            raise InputError(src, "boundary_jitter must be in [0, 1]")
         if not 0 <= self.membrane_opacity <= 1:
             raise InputError(src, "membrane_opacity must be in [0, 1]")
         if np.shape(self.eye_gains_rgb) != (2, 3) or not np.all(np.asarray(self.eye_gains_rgb) > 0):
@@ -360,6 +369,59 @@ def vertex_normals(scene: SurfaceScene) -> np.ndarray:
     return _VERTEX_NORMALS[scene]
 
 
+_MATERIAL_FRACTIONS = weakref.WeakKeyDictionary()
+
+
+def vertex_material_fractions(scene: SurfaceScene, triangle_materials):
+    """Per-vertex fractions of the surrounding triangles of each material (cached).
+
+    Returns
+    -------
+    fractions : (V, K) ndarray of float32
+        K = largest material code + 1.
+    mixed : (M,) ndarray of bool
+        Triangles with a vertex on a material boundary.
+    """
+    triangle_materials = np.asarray(triangle_materials, dtype=np.int64)
+    key = hashlib.blake2b(np.ascontiguousarray(triangle_materials).tobytes(), digest_size=16).digest()
+    cached = _MATERIAL_FRACTIONS.get(scene)
+    if cached is None or cached[0] != key:
+        k = int(max(int(m) for m in Material)) + 1
+        tri = scene.triangles
+        counts = np.zeros((len(scene.vertices), k), dtype=np.float32)
+        for m in np.unique(triangle_materials):
+            sel = tri[triangle_materials == m].ravel()
+            counts[:, m] = np.bincount(sel, minlength=len(scene.vertices))
+        total = counts.sum(axis=1, keepdims=True)
+        fractions = np.divide(counts, total, out=np.zeros_like(counts), where=total > 0)
+        mixed = (fractions[tri].max(axis=2) < 1.0).any(axis=1)
+        cached = (key, fractions, mixed)
+        _MATERIAL_FRACTIONS[scene] = cached
+    return cached[1], cached[2]
+
+
+def _blend_materials(scene, triangle_materials, ids, bary, points_ct, texture_seed, jitter):
+    """Material of each hit with boundaries that follow the 0.5 iso-line of the
+    interpolated vertex fractions (smooth curves, not the triangles' staircase),
+    wiggled by a small solid noise so they look organic."""
+    fractions, mixed = vertex_material_fractions(scene, triangle_materials)
+    mats = triangle_materials[ids].copy()
+    sel = np.flatnonzero(mixed[ids])
+    if sel.size:
+        tri = scene.triangles[ids[sel]]
+        b = bary[sel].astype(np.float32)
+        w = ((1 - b[:, 0] - b[:, 1])[:, None] * fractions[tri[:, 0]] + b[:, 0:1] * fractions[tri[:, 1]]
+             + b[:, 1:2] * fractions[tri[:, 2]])
+        order = np.argsort(-w, axis=1, kind="stable")[:, :2]
+        lo, hi = np.sort(order, axis=1).T
+        rows = np.arange(len(sel))
+        score = w[rows, lo] - w[rows, hi]
+        if jitter > 0:
+            score += jitter * material_boundary_jitter(points_ct[sel], texture_seed)
+        mats[sel] = np.where(score > 0, lo, hi)
+    return mats
+
+
 def _rotate(rotation, vectors):
     # einsum, not matmul: BLAS threading makes (N, 3) @ (3, 3) very slow on a busy machine.
     return np.einsum("ij,nj->ni", rotation, vectors)
@@ -387,7 +449,6 @@ def _scene_sampler(scene, triangle_materials, cam_from_ct, light, texture_seed, 
         hit = hits.hit
         ids = hits.triangle_ids[hit]
         mats = np.zeros(n, dtype=np.int64)
-        mats[hit] = triangle_materials[ids]
         radiance = np.broadcast_to(background, (n, 3)).copy()
         depth = np.full(n, np.nan)
         depth[hit] = t[hit]  # directions have z = 1, so t is z-depth
@@ -410,7 +471,9 @@ def _scene_sampler(scene, triangle_materials, cam_from_ct, light, texture_seed, 
             good = length > 1e-6
             smooth[good] /= length[good, None]
             smooth[~good] = face_n[~good]
-            hit_mats = mats[hit]
+            hit_mats = _blend_materials(scene, triangle_materials, ids, bary, pts_ct, texture_seed,
+                                        options.boundary_jitter)
+            mats[hit] = hit_mats
             # Micro-relief: tilt the normal by the tangential part of a 3D field.
             relief = _rotate(rot_cam, surface_relief(pts_ct, hit_mats, texture_seed).astype(np.float64))
             relief -= np.einsum("ij,ij->i", relief, smooth)[:, None] * smooth
@@ -423,7 +486,11 @@ def _scene_sampler(scene, triangle_materials, cam_from_ct, light, texture_seed, 
             membrane = np.flatnonzero(mats == int(Material.MEMBRANE))
             if membrane.size and layer + 1 < max_layers and options.membrane_opacity < 1:
                 behind, _, _ = trace(dirs_cam[membrane], t[membrane], layer + 1)
-                a = options.membrane_opacity
+                # A thin film scatters more the more obliquely it is crossed.
+                in_hit = np.flatnonzero(mats[hit] == int(Material.MEMBRANE))
+                view = pts_cam[in_hit] / np.linalg.norm(pts_cam[in_hit], axis=1, keepdims=True)
+                cos = np.clip(np.abs(np.einsum("ij,ij->i", smooth[in_hit], view)), 0.05, 1.0)
+                a = (1.0 - (1.0 - options.membrane_opacity) ** (1.0 / cos))[:, None]
                 radiance[membrane] = a * radiance[membrane] + (1 - a) * behind
         return radiance, mats, depth
 

@@ -190,8 +190,8 @@ def _liver(lat, p):
     # Lobules about 1-1.5 mm across: cells bounded by ridges of gradient noise.
     lob = gradient_noise(lat, _coords(lat, p, 21, 0.7))
     cell = np.clip(np.abs(lob) / 0.3, 0, 1)
-    base = _mix(np.broadcast_to(_linear((118, 46, 38)), (len(p), 3)), _linear((92, 32, 28)), cell)
-    base = base * (1 + 0.12 * low[:, None])
+    base = _mix(np.broadcast_to(_linear((114, 44, 37)), (len(p), 3)), _linear((96, 34, 30)), cell)
+    base = base * (1 + 0.15 * low[:, None])
     base = _mix(base, _linear((70, 18, 20)), 0.5 * vessels(lat, p, 23, 0.1, 0.3, 0.35))
     return base
 
@@ -223,14 +223,14 @@ def _fat(lat, p):
     low = fbm(lat, p, 60, 0.07, 1)
     lob = gradient_noise(lat, _coords(lat, p, 61, 0.55))
     septa = np.clip(1.0 - np.abs(lob) / 0.08, 0, 1)
-    base = np.broadcast_to(_linear((232, 206, 150)), (len(p), 3)) * (1 + 0.06 * low[:, None])
+    base = np.broadcast_to(_linear((236, 206, 162)), (len(p), 3)) * (1 + 0.06 * low[:, None])
     base = _mix(base, _linear((205, 150, 120)), 0.6 * septa)
     return _mix(base, _linear((150, 45, 40)), 0.7 * vessels(lat, p, 63, 0.1, 0.25, 0.45))
 
 
 def _membrane(lat, p):
     low = fbm(lat, p, 70, 0.1, 1)
-    base = np.broadcast_to(_linear((225, 205, 195)), (len(p), 3)) * (1 + 0.05 * low[:, None])
+    base = np.broadcast_to(_linear((205, 168, 158)), (len(p), 3)) * (1 + 0.05 * low[:, None])
     return _mix(base, _linear((160, 60, 60)), 0.5 * vessels(lat, p, 71, 0.15, 0.15, 0.4))
 
 
@@ -302,7 +302,7 @@ _RELIEF = {
 }
 
 
-def surface_relief(points_ct, materials, seed: int, freq: float = 0.5) -> np.ndarray:
+def surface_relief(points_ct, materials, seed: int, freq: float = 1.0) -> np.ndarray:
     """Small normal perturbations of the tissue surface (micro-relief).
 
     A smooth random vector field of the 3D point (features about 1/``freq`` mm),
@@ -323,6 +323,13 @@ def surface_relief(points_ct, materials, seed: int, freq: float = 0.5) -> np.nda
         table[int(material)] = amp
     amp = table[materials]
     return np.stack([fbm(lattice, points, 90 + k, freq, 1) for k in range(3)], axis=1) * amp[:, None]
+
+
+def material_boundary_jitter(points_ct, seed: int) -> np.ndarray:
+    """A smooth solid noise (about [-1, 1], features ~1.5 mm) that wiggles the
+    boundaries between materials so they do not follow the mesh's triangles."""
+    points = np.asarray(points_ct, dtype=np.float32).reshape(-1, 3)
+    return np.clip(0.5 * fbm(_Lattice(seed), points, 80, 0.6, 2), -1.0, 1.0)
 
 
 def surface_specularity(materials):
