@@ -225,7 +225,8 @@ def _check_frame(experiment: str, frame: Frame, modalities_dir: dict) -> None:
             _check_map(maps.occlusion(kind), shape, "code", f"{experiment}/{folder}/{kind}/{frame.name}.png")
 
 
-def write_dataset(root, experiments, naming: str = "reference", force: bool = False) -> WriteReport:
+def write_dataset(root, experiments, naming: str = "reference", force: bool = False,
+                  extras=None) -> WriteReport:
     """Write experiments in the SERV-CT layout (paper section 2.10).
 
     Parameters
@@ -240,6 +241,10 @@ def write_dataset(root, experiments, naming: str = "reference", force: bool = Fa
         ``Ground_truth_<MOD>`` (servcttk).
     force : bool
         Replace an existing ``root`` (only once the new one is complete).
+    extras : callable, optional
+        Called with the temporary root once the frames are written, to add files
+        outside the experiment folders (reports, uncertainty maps) within the
+        same all-or-nothing write.
 
     Returns
     -------
@@ -281,6 +286,8 @@ def write_dataset(root, experiments, naming: str = "reference", force: bool = Fa
             for frame in exp.frames:
                 _write_frame(tmp / exp.name, frame, prefix, dropped)
                 n_frames += 1
+        if extras is not None:
+            extras(tmp)
     for kind, counts in dropped.items():
         if counts.total:
             log.warning("%s: %d %s value(s) do not fit the 16-bit range (%s) and were written as 0 "

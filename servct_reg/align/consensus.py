@@ -1,0 +1,240 @@
+"""From repeated alignments to one reference pose, with outliers, confidence and
+per-pixel uncertainty (paper section 2.7).
+
+The paper averaged six manual alignments per frame after removing those with
+more than 20 % Bad3 against BOTH of two independent stereo networks. Here the
+same rule applies to automatic (multi-start) or manual alignments, with any
+independent disparity estimates (for example SGBM and the quasi-dense
+"Stereo-UCL" matcher); alignments whose photo-consistency cost is far from the
+best are outliers too. The inliers are averaged about a CT point near the
+middle of the view (:func:`~servct_reg.pose.mean_pose`), and their spread gives
+the per-pixel uncertainty and the frame's confidence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import frames
+from ..errors import InputError
+from ..pose import mean_pose
+from ..render import SurfaceScene
+from ..stereo import RectifiedStereo
+
+
+@dataclass(frozen=True)
+class ConsensusOptions:
+    """Outlier rules and confidence thresholds.
+
+    Attributes
+    ----------
+    bad3_outlier_pct : float
+        An alignment whose Bad3 (% of pixels with |d - d_est| > 3 px) exceeds
+        this against EVERY independent estimate is an outlier (paper: 20 %).
+    cost_margin : float
+        An alignment whose cost exceeds the best by more than this is an
+        outlier (cost = 1 - mean ZNCC; ignored for alignments without a cost).
+    max_spread_px : float
+        The frame is low-confidence when an inlier's RMS disparity difference
+        from the mean pose exceeds this.
+    min_usable_fraction : float
+        The frame is low-confidence when the best alignment scored fewer of the
+        image's pixels than this (too little texture to decide).
+    min_inliers : int
+        The frame is low-confidence with fewer inliers than this.
+    """
+
+    bad3_outlier_pct: float = 20.0
+    cost_margin: float = 0.01
+    max_spread_px: float = 0.5
+    min_usable_fraction: float = 0.15
+    min_inliers: int = 2
+
+
+@dataclass(frozen=True, eq=False)
+class Consensus:
+    """The averaged pose of one frame and what was measured on the way.
+
+    Attributes
+    ----------
+    cam_from_ct : (4, 4) ndarray
+        Mean of the inlier alignments (Markley rotation, C_ct translation).
+    centre_ct : (3,) ndarray
+        The centre of rotation C_ct used for the mean translation.
+    inliers : (n,) ndarray of bool
+    outlier_reasons : list of str
+        Empty string for inliers.
+    spread_px : (n,) ndarray
+        RMS disparity difference of each alignment from the mean pose (px).
+    bad3_pct : dict of str -> (n,) ndarray
+        Bad3 of each alignment against each independent estimate.
+    disparity_std, depth_std : (H, W) ndarray
+        Per-pixel standard deviation across the inliers (px, mm); NaN where
+        fewer than two inliers have a reference.
+    confidence : str
+        "high" or "low".
+    low_confidence_reasons : list of str
+    """
+
+    cam_from_ct: np.ndarray
+    centre_ct: np.ndarray
+    inliers: np.ndarray
+    outlier_reasons: list
+    spread_px: np.ndarray
+    bad3_pct: dict
+    disparity_std: np.ndarray
+    depth_std: np.ndarray
+    confidence: str
+    low_confidence_reasons: list = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """Per-frame figures, JSON-ready."""
+        ins = self.inliers
+        return {
+            "n_alignments": int(len(ins)),
+            "n_inliers": int(ins.sum()),
+            "outlier_reasons": [r for r in self.outlier_reasons if r],
+            "inlier_spread_px_max": float(np.max(self.spread_px[ins])) if ins.any() else None,
+            "inlier_spread_px_rms": float(np.sqrt(np.mean(self.spread_px[ins] ** 2))) if ins.any() else None,
+            "disparity_std_px_median": _nanmedian(self.disparity_std),
+            "depth_std_mm_median": _nanmedian(self.depth_std),
+            "bad3_pct": {k: [float(x) for x in v] for k, v in self.bad3_pct.items()},
+            "confidence": self.confidence,
+            "low_confidence_reasons": list(self.low_confidence_reasons),
+            "centre_ct": [float(x) for x in self.centre_ct],
+        }
+
+
+def _nanmedian(a):
+    a = a[np.isfinite(a)]
+    return float(np.median(a)) if a.size else None
+
+
+def choose_centre(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo) -> np.ndarray:
+    """A CT surface point near the image centre at about the view's average depth
+    (paper 2.7's C_ct), chosen from a render of the given pose.
+
+    Among the pixels of the central half of the image with a reference, the one
+    minimising ``|Z - median Z| / median Z + distance to the centre / diagonal``.
+    """
+    view = scene.render_view(cam_from_ct, stereo.K1, stereo.image_size)
+    h, w = view.depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    central = (np.abs(u - (w - 1) / 2) <= w / 4) & (np.abs(v - (h - 1) / 2) <= h / 4) & view.hit
+    if not central.any():
+        central = view.hit
+    if not central.any():
+        raise InputError("alignment", "the CT surface is not in view: cannot choose a centre of rotation")
+    z = view.depth[central]
+    zm = np.median(z)
+    score = np.abs(z - zm) / zm + np.hypot(u[central] - (w - 1) / 2, v[central] - (h - 1) / 2) / np.hypot(w, h)
+    k = np.argmin(score)
+    p_cam = view.points()[central][k]
+    return frames.apply(frames.invert(cam_from_ct), p_cam)
+
+
+def disparity_map(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo):
+    """Left depth and disparity of a pose (NaN where no reference)."""
+    depth = scene.render_view(cam_from_ct, stereo.K1, stereo.image_size).depth
+    return depth, stereo.depth_to_disparity(depth)
+
+
+def bad3_pct(disparity, estimate) -> float:
+    """% of pixels with a reference and an estimate (> 0) whose error exceeds 3 px."""
+    est = np.asarray(estimate, dtype=np.float64)
+    ok = np.isfinite(disparity) & np.isfinite(est) & (est > 0)
+    if not ok.any():
+        return float("nan")
+    return float(100.0 * np.mean(np.abs(disparity[ok] - est[ok]) > 3.0))
+
+
+def _rms_diff(a, b) -> float:
+    ok = np.isfinite(a) & np.isfinite(b)
+    return float(np.sqrt(np.mean((a[ok] - b[ok]) ** 2))) if ok.any() else float("inf")
+
+
+def _pixel_std(maps) -> np.ndarray:
+    """Sample standard deviation per pixel over the maps that have a value there;
+    NaN where fewer than two do."""
+    stack = np.stack(maps)
+    ok = np.isfinite(stack)
+    count = ok.sum(0)
+    values = np.where(ok, stack, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = values.sum(0) / count
+        var = (np.where(ok, stack - mean, 0.0) ** 2).sum(0) / (count - 1)
+    return np.where(count >= 2, np.sqrt(var), np.nan)
+
+
+def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, usable_fraction=None,
+              estimates=None, centre_ct=None, options: ConsensusOptions = ConsensusOptions()) -> Consensus:
+    """Reject outliers, average the rest, and measure their spread (paper 2.7).
+
+    Parameters
+    ----------
+    scene : SurfaceScene
+    stereo : RectifiedStereo
+    poses : sequence of (4, 4) array_like
+        The alignments (rectified-left ``cam_from_ct``).
+    costs : sequence of float, optional
+        Photo-consistency cost of each alignment (automatic alignments).
+    usable_fraction : float, optional
+        Share of pixels the best alignment's score used (texture check).
+    estimates : dict of str -> (H, W) array, optional
+        Independent disparity estimates (0 or NaN = none), e.g. SGBM and quasi-dense.
+    centre_ct : (3,) array_like, optional
+        Override the automatic centre of rotation.
+    options : ConsensusOptions
+
+    Returns
+    -------
+    Consensus
+    """
+    poses = [frames.validate_rigid(p, "alignment") for p in poses]
+    n = len(poses)
+    if n == 0:
+        raise InputError("alignments", "no alignment to average")
+    estimates = estimates or {}
+    maps = [disparity_map(scene, p, stereo) for p in poses]
+    reasons = [""] * n
+
+    bad3 = {name: np.array([bad3_pct(d, est) for _, d in maps]) for name, est in estimates.items()}
+    if bad3:
+        table = np.vstack(list(bad3.values()))
+        for i in np.flatnonzero(np.all(table > options.bad3_outlier_pct, axis=0)):
+            reasons[i] = f"Bad3 above {options.bad3_outlier_pct:g} % against every estimate"
+    if costs is not None:
+        costs = np.asarray(costs, dtype=np.float64)
+        best = np.nanmin(costs)
+        for i in np.flatnonzero(costs > best + options.cost_margin):
+            reasons[i] = reasons[i] or f"cost {costs[i]:.4f} exceeds the best {best:.4f} by more than {options.cost_margin:g}"
+    inliers = np.array([r == "" for r in reasons])
+    if not inliers.any():
+        # Nothing passes: keep the best-cost (or the first) alignment rather than none,
+        # and say so through the confidence.
+        keep = int(np.nanargmin(costs)) if costs is not None else 0
+        inliers[keep] = True
+        reasons[keep] = ""
+
+    inlier_poses = [p for p, ok in zip(poses, inliers) if ok]
+    if centre_ct is None:
+        centre_ct = choose_centre(scene, inlier_poses[0], stereo)
+    centre_ct = np.asarray(centre_ct, dtype=np.float64)
+    mean = mean_pose(inlier_poses, centre_ct)
+    mean_depth, mean_disp = disparity_map(scene, mean, stereo)
+    spread = np.array([_rms_diff(d, mean_disp) for _, d in maps])
+
+    disparity_std = _pixel_std([d for (_, d), ok in zip(maps, inliers) if ok])
+    depth_std = _pixel_std([z for (z, _), ok in zip(maps, inliers) if ok])
+
+    low = []
+    if inliers.sum() < options.min_inliers:
+        low.append(f"only {int(inliers.sum())} inlier alignment(s)")
+    if inliers.any() and spread[inliers].max() > options.max_spread_px:
+        low.append(f"inlier alignments disagree by up to {spread[inliers].max():.2f} px RMS disparity")
+    if usable_fraction is not None and usable_fraction < options.min_usable_fraction:
+        low.append(f"only {100 * usable_fraction:.0f} % of the image has texture to align on")
+    return Consensus(mean, centre_ct, inliers, reasons, spread, bad3, disparity_std, depth_std,
+                     "low" if low else "high", low)

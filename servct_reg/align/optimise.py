@@ -1,0 +1,195 @@
+"""Constrained alignment by photo-consistency: coarse to fine, multi-start.
+
+Paper sections 2.6-2.7: a person rotates the CT surface about the left camera
+(and shifts it slightly along the shaft) until it matches the stereo view, and
+repeats the alignment several times. Here each alignment is a bounded
+Nelder-Mead search of the four constrained parameters (rotation vector in
+degrees, shift in mm) over an image pyramid; several starts perturbed from the
+initial pose play the part of the repeated manual alignments.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from ..errors import InputError
+from ..pose import ConstrainedPose
+from ..render import SurfaceScene
+from .photo import PhotoOptions, PhotoScore, PyramidLevel, build_pyramid, photo_score
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AlignOptions:
+    """Options of one alignment and of the multi-start set.
+
+    Attributes
+    ----------
+    levels : tuple of int
+        Pyramid levels, coarse to fine (0 = full resolution).
+    steps : tuple of float
+        Initial simplex step per level, in degrees (rotations) and mm (shift).
+    max_evals : tuple of int
+        Cost evaluations allowed per level.
+    n_starts : int
+        Number of alignments in the multi-start set (the first starts at the
+        initial pose itself).
+    start_spread_deg, start_spread_mm : float
+        Standard deviation of the perturbation of the other starts.
+    seed : int
+        Seed of the start perturbations.
+    photo : PhotoOptions
+    """
+
+    levels: tuple = (3, 2, 1, 0)
+    steps: tuple = (2.0, 0.8, 0.3, 0.12)
+    max_evals: tuple = (160, 120, 90, 60)
+    n_starts: int = 6
+    start_spread_deg: float = 2.0
+    start_spread_mm: float = 1.5
+    seed: int = 0
+    photo: PhotoOptions = field(default_factory=PhotoOptions)
+
+    def __post_init__(self):
+        if not (len(self.levels) == len(self.steps) == len(self.max_evals)) or not self.levels:
+            raise InputError("alignment options", "levels, steps and max_evals must have the same non-zero length")
+        if self.n_starts < 1:
+            raise InputError("alignment options", "n_starts must be at least 1")
+
+
+@dataclass(frozen=True, eq=False)
+class Alignment:
+    """One alignment and its quality figures.
+
+    Attributes
+    ----------
+    cam_from_ct : (4, 4) ndarray
+        The aligned rectified-left pose.
+    params : (4,) ndarray
+        (rx, ry, rz) in radians and the shift s in mm, relative to the initial pose.
+    start_params : (4,) ndarray
+        Where this alignment started (same units).
+    cost : float
+        Photo-consistency cost at the finest level (1 - mean ZNCC).
+    zncc : float
+        Mean ZNCC at the finest level.
+    usable_fraction : float
+        Share of the finest level's pixels that entered the score.
+    level_costs : dict of int -> float
+        Final cost at each pyramid level.
+    n_evals : int
+        Cost evaluations used.
+    seconds : float
+        Wall time, and ``render_seconds`` of it spent rendering.
+    """
+
+    cam_from_ct: np.ndarray
+    params: np.ndarray
+    start_params: np.ndarray
+    cost: float
+    zncc: float
+    usable_fraction: float
+    level_costs: dict
+    n_evals: int
+    seconds: float
+    render_seconds: float
+
+
+def _to_x(params):
+    return np.r_[np.rad2deg(params[:3]), params[3]]
+
+
+def _to_params(x):
+    return np.r_[np.deg2rad(x[:3]), x[3]]
+
+
+class _Counted:
+    """Wraps the score to count evaluations and the time spent rendering."""
+
+    def __init__(self, scene, pose, level, options):
+        self.scene, self.pose, self.level, self.options = scene, pose, level, options
+        self.n = 0
+        self.render_seconds = 0.0
+
+    def __call__(self, x) -> PhotoScore:
+        self.n += 1
+        score = photo_score(self.scene, self.pose.cam_from_ct(_to_params(x)), self.level, self.options)
+        self.render_seconds += score.render_seconds
+        return score
+
+
+def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_params,
+               options: AlignOptions = AlignOptions()) -> Alignment:
+    """One constrained alignment from ``start_params`` (paper 2.6, automated).
+
+    Parameters
+    ----------
+    scene : SurfaceScene
+        The CT surface.
+    pyramid : dict of int -> PyramidLevel
+        From :func:`~servct_reg.align.photo.build_pyramid` with ``options.levels``.
+    pose : ConstrainedPose
+        The initial pose, shaft direction and bounds.
+    start_params : (4,) array_like
+        Starting parameters (radians, mm).
+    options : AlignOptions
+
+    Returns
+    -------
+    Alignment
+    """
+    t0 = time.perf_counter()
+    lo, hi = pose.lower_upper()
+    bounds = list(zip(_to_x(lo), _to_x(hi)))
+    x = np.clip(_to_x(np.asarray(start_params, dtype=np.float64)), _to_x(lo), _to_x(hi))
+    level_costs, n_evals, render_s = {}, 0, 0.0
+    score = None
+    for level, step, max_evals in zip(options.levels, options.steps, options.max_evals):
+        fn = _Counted(scene, pose, pyramid[level], options.photo)
+        simplex = np.vstack([x, x + step * np.eye(4)])
+        res = minimize(lambda z: fn(z).cost, x, method="Nelder-Mead", bounds=bounds,
+                       options=dict(initial_simplex=simplex, maxfev=max_evals, xatol=step / 50, fatol=1e-6))
+        x = res.x
+        score = fn(x)
+        level_costs[level] = score.cost
+        n_evals += fn.n
+        render_s += fn.render_seconds
+        log.debug("level %d: cost %.4f after %d evaluations, params %s", level, score.cost, fn.n, np.round(x, 3))
+    params = _to_params(x)
+    return Alignment(pose.cam_from_ct(params), params, np.asarray(start_params, float), score.cost, score.zncc,
+                     score.usable_fraction, level_costs, n_evals, time.perf_counter() - t0, render_s)
+
+
+def start_points(options: AlignOptions) -> np.ndarray:
+    """The multi-start parameters: the initial pose, then seeded perturbations."""
+    rng = np.random.default_rng(options.seed)
+    starts = np.zeros((options.n_starts, 4))
+    if options.n_starts > 1:
+        starts[1:, :3] = np.deg2rad(rng.normal(0.0, options.start_spread_deg, (options.n_starts - 1, 3)))
+        starts[1:, 3] = rng.normal(0.0, options.start_spread_mm, options.n_starts - 1)
+    return starts
+
+
+def align_multistart(scene: SurfaceScene, left_bgr, right_bgr, stereo, pose: ConstrainedPose,
+                     options: AlignOptions = AlignOptions()) -> list:
+    """The multi-start set of alignments (the automatic repeated alignments, paper 2.7).
+
+    Returns
+    -------
+    list of Alignment
+        One per start, in start order.
+    """
+    pyramid = build_pyramid(left_bgr, right_bgr, stereo, options.levels, options.photo)
+    out = []
+    for i, start in enumerate(start_points(options)):
+        a = align_once(scene, pyramid, pose, start, options)
+        log.info("alignment %d/%d: cost %.4f, ZNCC %.3f, rotation %s deg, shift %.2f mm (%.1f s)",
+                 i + 1, options.n_starts, a.cost, a.zncc, np.round(np.rad2deg(a.params[:3]), 2), a.params[3], a.seconds)
+        out.append(a)
+    return out

@@ -1,0 +1,221 @@
+"""Stereo photo-consistency of a candidate pose (the automatic counterpart of the
+paper's interactive overlay, section 2.6).
+
+For a candidate ``cam_from_ct`` the CT surface is rendered into the rectified
+left camera; its depth gives the disparity ``d = f*b/Z + (cx1 - cx2)``; the
+right rectified image is resampled at ``(u - d, v)`` into the left view and
+compared with the left image by zero-mean normalised cross-correlation (ZNCC)
+in small windows. ZNCC is insensitive to the gain and offset differences
+between the two endoscope cameras (paper section 5). Pixels with no reference,
+pixels the right camera cannot see (occluded by the surface itself, found
+from the left disparity by the ordering constraint, or outside the right
+image), saturated or specular pixels, and textureless windows are left out.
+
+Work is done on an image pyramid (coarse to fine): at level L the images are
+``cv2.pyrDown``-ed L times, which keeps pixel centres: x_L = x / 2**L, so
+f_L = f / 2**L and cx_L = cx / 2**L.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..render import SurfaceScene, pinhole_directions
+from ..stereo import RectifiedStereo
+
+
+@dataclass(frozen=True)
+class PhotoOptions:
+    """Options of the photo-consistency score.
+
+    Attributes
+    ----------
+    window : int
+        Side of the square ZNCC window in pixels at every level (odd).
+    saturation : int
+        A pixel whose brightest channel reaches this value is a specular
+        highlight or saturated, and is left out (with a small dilation).
+    min_texture : float
+        Windows whose grey-level standard deviation (0-255 scale) is below this
+        carry no usable texture and are left out.
+    """
+
+    window: int = 9
+    saturation: int = 245
+    min_texture: float = 1.5
+
+    def __post_init__(self):
+        if self.window < 3 or self.window % 2 == 0:
+            raise InputError("window", f"must be an odd number >= 3, got {self.window}")
+
+
+@dataclass(frozen=True, eq=False)
+class PyramidLevel:
+    """One level of the rectified stereo pyramid."""
+
+    level: int
+    stereo: RectifiedStereo
+    left: np.ndarray  # float32 grey, 0-255
+    right: np.ndarray
+    left_ok: np.ndarray  # bool: not saturated / specular
+    right_ok: np.ndarray
+    directions: np.ndarray  # pinhole rays of this level (z = 1)
+
+
+def _grey(bgr) -> np.ndarray:
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+
+
+def _unsaturated(bgr, threshold) -> np.ndarray:
+    bright = bgr.max(axis=2) >= threshold
+    bright = cv2.dilate(bright.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    return ~bright
+
+
+def scaled_stereo(stereo: RectifiedStereo, level: int, size) -> RectifiedStereo:
+    """The rig seen at pyramid ``level`` (pixel coordinates divided by 2**level)."""
+    s = 0.5**level
+    scale = np.diag([s, s, 1.0])
+    return RectifiedStereo.from_matrices(scale @ stereo.P1, scale @ stereo.P2, size)
+
+
+def build_pyramid(left_bgr, right_bgr, stereo: RectifiedStereo, levels, options: PhotoOptions):
+    """Pyramid levels of a rectified pair, keyed by level number.
+
+    Parameters
+    ----------
+    left_bgr, right_bgr : (H, W, 3) uint8
+        Rectified images, BGR.
+    stereo : RectifiedStereo
+    levels : iterable of int
+        Levels wanted (0 = full resolution).
+
+    Returns
+    -------
+    dict of int -> PyramidLevel
+    """
+    stereo.check_image_size(left_bgr.shape, "left rectified image")
+    stereo.check_image_size(right_bgr.shape, "right rectified image")
+    out = {}
+    left, right = left_bgr, right_bgr
+    for level in range(max(levels) + 1):
+        if level:
+            left, right = cv2.pyrDown(left), cv2.pyrDown(right)
+        if level in levels:
+            h, w = left.shape[:2]
+            rig = scaled_stereo(stereo, level, (w, h))
+            out[level] = PyramidLevel(
+                level, rig, _grey(left), _grey(right),
+                _unsaturated(left, options.saturation), _unsaturated(right, options.saturation),
+                pinhole_directions(rig.K1, (w, h)),
+            )
+    return out
+
+
+def visible_in_right(disparity) -> np.ndarray:
+    """Left pixels whose surface point the right camera can see, from the left
+    disparity alone: inside the right image and not hidden by the ordering
+    constraint (a pixel further right on the row that lands further left in the
+    right image is in front of it)."""
+    h, w = disparity.shape
+    x_right = np.arange(w, dtype=np.float64)[None, :] - disparity
+    x = np.where(np.isfinite(x_right), x_right, np.inf)
+    # smallest right-image column reached by any pixel to the right of each pixel
+    suffix = np.minimum.accumulate(x[:, ::-1], axis=1)[:, ::-1]
+    beyond = np.concatenate([suffix[:, 1:], np.full((h, 1), np.inf)], axis=1)
+    return np.isfinite(x_right) & (x_right >= -0.5) & (x_right < w - 0.5) & (beyond > x_right - 0.25)
+
+
+@dataclass(frozen=True)
+class PhotoScore:
+    """Photo-consistency of one pose at one level.
+
+    Attributes
+    ----------
+    cost : float
+        1 - weighted mean ZNCC over the usable pixels (0 is perfect, 2 worst);
+        2.0 when no pixel is usable.
+    zncc : float
+        Weighted mean ZNCC.
+    usable_fraction : float
+        Share of the level's pixels that entered the score.
+    render_seconds, seconds : float
+        Time spent rendering the depth, and in all.
+    """
+
+    cost: float
+    zncc: float
+    usable_fraction: float
+    render_seconds: float = 0.0
+    seconds: float = 0.0
+
+
+def zncc_map(a, b, weight, window: int):
+    """Windowed ZNCC of two images with per-pixel weights (box windows).
+
+    Returns the ZNCC map, the per-window weight sum and the windowed standard
+    deviations of ``a`` and ``b``.
+    """
+    k = (window, window)
+
+    def box(x):
+        return cv2.boxFilter(x, cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    a = a.astype(np.float64)
+    b = b.astype(np.float64)
+    wsum = box(weight)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ma = box(weight * a) / wsum
+        mb = box(weight * b) / wsum
+        va = np.maximum(box(weight * a * a) / wsum - ma * ma, 0.0)
+        vb = np.maximum(box(weight * b * b) / wsum - mb * mb, 0.0)
+        cov = box(weight * a * b) / wsum - ma * mb
+        rho = cov / np.sqrt(va * vb)
+    return rho, wsum, np.sqrt(va), np.sqrt(vb)
+
+
+def photo_score(scene: SurfaceScene, cam_from_ct, level: PyramidLevel, options: PhotoOptions) -> PhotoScore:
+    """Score a candidate rectified-left pose by stereo photo-consistency.
+
+    Parameters
+    ----------
+    scene : SurfaceScene
+        The CT surface.
+    cam_from_ct : (4, 4) ndarray
+        Candidate pose of the rectified left camera.
+    level : PyramidLevel
+        The images and rig at one pyramid level.
+    options : PhotoOptions
+
+    Returns
+    -------
+    PhotoScore
+    """
+    t0 = time.perf_counter()
+    rig = level.stereo
+    view = scene.render_view(cam_from_ct, rig.K1, rig.image_size, directions=level.directions)
+    t_render = time.perf_counter() - t0
+    disparity = rig.depth_to_disparity(view.depth)
+    h, w = disparity.shape
+    map_x = (np.arange(w, dtype=np.float32)[None, :] - disparity.astype(np.float32))
+    map_y = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
+    warped = cv2.remap(level.right, np.nan_to_num(map_x, nan=-1e4), np.ascontiguousarray(map_y),
+                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    ok_r = cv2.remap(level.right_ok.astype(np.uint8), np.nan_to_num(map_x, nan=-1e4), np.ascontiguousarray(map_y),
+                     cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+    usable = visible_in_right(disparity) & level.left_ok & ok_r
+    weight = usable.astype(np.float64)
+    rho, wsum, sa, sb = zncc_map(level.left, warped, weight, options.window)
+    full = wsum >= 0.5 * options.window**2
+    good = usable & full & (sa >= options.min_texture) & (sb >= options.min_texture) & np.isfinite(rho)
+    n = int(np.count_nonzero(good))
+    seconds = time.perf_counter() - t0
+    if n == 0:
+        return PhotoScore(2.0, -1.0, 0.0, t_render, seconds)
+    zncc = float(rho[good].mean())
+    return PhotoScore(1.0 - zncc, zncc, n / (h * w), t_render, seconds)
