@@ -306,15 +306,16 @@ _NOMINAL = {
 }
 
 
-def da_vinci_rig(experiment: int, rng=None) -> RawStereoRig:
+def da_vinci_rig(experiment: int, rng) -> RawStereoRig:
     """A realistic first-generation da Vinci stereo endoscope (raw, 720x576).
 
     Parameters
     ----------
     experiment : {1, 2}
         Which experiment's endoscope (paper section 2.1: straight or 30 degree).
-    rng : numpy.random.Generator or int or None
-        Source of the small per-instrument variation; an int is a seed.
+    rng : numpy.random.Generator or int
+        Source of the small per-instrument variation; an int is a seed (the
+        same seed gives the same rig).
 
     Returns
     -------
