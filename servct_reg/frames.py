@@ -44,13 +44,15 @@ def invert(transform) -> np.ndarray:
 def apply(transform, points) -> np.ndarray:
     """Apply a 4x4 transform to points of shape (..., 3)."""
     transform = np.asarray(transform, dtype=np.float64)
-    points = np.asarray(points, dtype=np.float64)
-    return points @ transform[:3, :3].T + transform[:3, 3]
+    return rotate(transform, points) + transform[:3, 3]
 
 
 def rotate(transform, vectors) -> np.ndarray:
     """Apply only the rotation of a 4x4 transform to vectors of shape (..., 3)."""
-    return np.asarray(vectors, dtype=np.float64) @ np.asarray(transform, dtype=np.float64)[:3, :3].T
+    # einsum rather than matmul: BLAS threads make (N, 3) @ (3, 3) 10-20x slower
+    # when the machine is busy, and einsum gives the same result single-threaded.
+    rot = np.asarray(transform, dtype=np.float64)[:3, :3]
+    return np.einsum("...j,ij->...i", np.asarray(vectors, dtype=np.float64), rot)
 
 
 def camera_centre(cam_from_world) -> np.ndarray:
