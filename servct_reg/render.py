@@ -215,7 +215,7 @@ class SurfaceScene:
         tri = ids[hit]
         normal = self.face_normals[tri]
         if origins.ndim == 1:
-            num = self.plane_offsets[tri] - normal @ origins
+            num = self.plane_offsets[tri] - np.einsum("ij,j->i", normal, origins)
         else:
             num = self.plane_offsets[tri] - np.einsum("ij,ij->i", normal, np.broadcast_to(origins, directions.shape)[hit])
         t = np.full(ids.shape, np.inf)
