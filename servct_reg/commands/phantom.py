@@ -1,0 +1,32 @@
+"""``servct-reg phantom OUT``: a digital-twin case folder with its ground truth."""
+
+from __future__ import annotations
+
+from ..phantom.generate import PRESETS, PhantomOptions, generate_phantom
+
+NAME = "phantom"
+HELP = "generate a digital-twin phantom: a case folder (CT, images, marks, edits) and its truth"
+
+
+def add_arguments(p):
+    p.add_argument("out", help="output folder; gets case/ (the inputs, with case.toml) and truth/")
+    p.add_argument("--experiment", type=int, choices=(1, 2), default=1,
+                   help="1: first animal, 30 degree scope; 2: second animal, 0 degree scope (default 1)")
+    p.add_argument("--frames", type=int, help="number of frames (default: 8 for full, 1 for small)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0); same seed, same bytes")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="full",
+                   help="small: ~1 mm CT voxels, for tests; full: O-arm-like 0.42 x 0.42 x 0.78 mm (default)")
+    p.add_argument("--calibration-pairs", type=int, help="chessboard pairs (default 18 for Expt. 1, 14 for Expt. 2)")
+    p.add_argument("--axis-aligned", action="store_true", help="CT direction = identity (default: oblique)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+
+
+def run(args) -> int:
+    options = PhantomOptions(
+        experiment=args.experiment, frames=args.frames, seed=args.seed, preset=args.preset,
+        calibration_pairs=args.calibration_pairs, oblique=not args.axis_aligned,
+    )
+    result = generate_phantom(args.out, options, force=args.force)
+    print(f"case:  {result.case_path}")
+    print(f"truth: {result.truth_dir}")
+    return 0

@@ -1,0 +1,278 @@
+"""The phantom's CT: an O-arm-like scan of the anatomy with the endoscope in it.
+
+Paper sections 2.1 and 2.3. Each frame has its own scan (the endoscope moves
+between scans). A voxel's value is
+
+    HU = -1000 + occ_tissue * (HU_material + 1000 + texture)      (partial volume)
+    HU = (1 - occ_metal) * HU + occ_metal * HU_metal               (metal)
+         + streaks(metal) + noise,   clipped to [-1024, 3071]
+
+where the occupancies come from the signed distances through one Gaussian
+response of ``sigma`` (voxel box plus point spread, :meth:`.anatomy.Anatomy.occupancy`),
+so the CT and the true surface share one geometry. The tissue-air -700 HU
+level then sits about 0.55 sigma (a quarter voxel) outside the true surface,
+as partial volume places it on a real scanner.
+
+Metal streaks: in every axial plane (constant k) that cuts the shaft, bright and
+dark rays radiate from the metal, ``A cos(n theta + phase) exp(-r / decay)``,
+with ``r`` the in-plane distance to the metal; they reach about -550 HU in air
+next to the shaft (a -700 threshold picks up spurious fragments there) and fall
+to a few HU at 40 mm, so the tissue surface away from the scope is intact.
+
+Noise: Gaussian, slightly correlated (blurred white noise rescaled to its
+standard deviation).
+
+Volumes are written as NIfTI (``.nii.gz``) through SimpleITK: int16 HU, the
+grid's origin, spacing and direction (LPS physical coordinates; the NIfTI
+file stores them as RAS, and SimpleITK converts back on reading).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import SimpleITK as sitk
+from scipy.ndimage import distance_transform_edt, gaussian_filter
+from scipy.spatial.transform import Rotation
+from scipy.special import ndtr
+
+from ..outputs import atomic_file
+from .materials import Material
+from .surface import Grid
+
+HU_AIR = -1000.0
+HU_MIN, HU_MAX = -1024, 3071  # the scanner's range: metal saturates at HU_MAX
+
+# Typical HU of the phantom's tissues (soft tissue 30-60, fat about -100).
+TISSUE_HU = {
+    Material.CAVITY_WALL: 50.0,
+    Material.LIVER: 58.0,
+    Material.KIDNEY: 35.0,
+    Material.KIDNEY_FASCIA: 32.0,
+    Material.BOWEL: 40.0,
+    Material.FAT: -100.0,
+    Material.MEMBRANE: 40.0,
+}
+
+
+@dataclass(frozen=True)
+class CTModel:
+    """Scanner response of the phantom's CT.
+
+    Attributes
+    ----------
+    psf_sigma_voxels : float
+        Point-spread sigma beyond the voxel box, in voxels.
+    noise_hu : float
+        Standard deviation of the noise.
+    noise_correlation_voxels : float
+        Sigma of the blur that correlates the noise.
+    texture_hu : float
+        Amplitude of slow HU variations inside tissue.
+    metal_hu : float
+        Unsaturated metal value (the volume clips it to 3071).
+    streak_hu : float
+        Streak amplitude next to the metal.
+    streak_decay_mm : float
+        Decay length of the streaks.
+    streak_rays : int
+        Bright/dark ray pairs around the metal.
+    """
+
+    psf_sigma_voxels: float = 0.3
+    noise_hu: float = 18.0
+    noise_correlation_voxels: float = 0.6
+    texture_hu: float = 8.0
+    metal_hu: float = 9000.0
+    streak_hu: float = 450.0
+    streak_decay_mm: float = 9.0
+    streak_rays: int = 11
+
+    def sigma_mm(self, spacing) -> float:
+        """The combined voxel-box and point-spread sigma (mm) for a voxel spacing."""
+        h = float(np.prod(np.asarray(spacing, dtype=np.float64)) ** (1.0 / 3.0))
+        return float(np.sqrt(h * h / 12.0 + (self.psf_sigma_voxels * h) ** 2))
+
+
+@dataclass(frozen=True)
+class CTGeometry:
+    """Voxel grid of one preset (O-arm-like sizes), before placing it."""
+
+    size: tuple
+    spacing: tuple
+
+
+PRESET_GEOMETRY = {
+    # About 1 mm voxels, at most 200^3: fast enough for tests.
+    "small": CTGeometry(size=(196, 196, 143), spacing=(1.1, 1.1, 1.05)),
+    # The O-arm's 512 x 512 x 192 grid at 0.42 mm in-plane and 0.78 mm slices.
+    "full": CTGeometry(size=(512, 512, 192), spacing=(0.42, 0.42, 0.78)),
+}
+
+
+def ct_grid(anatomy, geometry: CTGeometry, seed: int, experiment: int, oblique: bool = True) -> Grid:
+    """Place a CT grid over the anatomy: centred on it, with a non-zero origin and,
+    optionally, an oblique direction (an angulated O-arm, paper section 2.1).
+
+    The grid is the same for every frame of an experiment (the scanner stays put
+    while the endoscope moves), so all frames share CT coordinates.
+    """
+    rng = np.random.default_rng([int(seed), int(experiment), 202])
+    if oblique:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        direction = Rotation.from_rotvec(np.radians(rng.uniform(5.0, 9.0)) * axis).as_matrix()
+    else:
+        direction = np.eye(3)
+    spacing = np.asarray(geometry.spacing, dtype=np.float64)
+    size = np.asarray(geometry.size)
+    centre = anatomy.ct_from_anatomy[:3, 3] + rng.uniform(-3.0, 3.0, 3)
+    origin = centre - direction @ (spacing * (size - 1) / 2.0)
+    # Round the origin as a scanner header would (and so that it survives float32).
+    origin = np.round(origin, 3)
+    return Grid(origin, direction, spacing, tuple(int(s) for s in size))
+
+
+@dataclass(frozen=True, eq=False)
+class CTVolume:
+    """A synthesised scan.
+
+    Attributes
+    ----------
+    hu : (K, J, I) ndarray of int16
+        HU values in SimpleITK's array order (slice k, row j, column i).
+    grid : Grid
+    metal_fraction : (K, J, I) ndarray of float32
+        Metal occupancy (the endoscope), for diagnostics and edits.
+    sigma_mm : float
+        The response sigma used.
+    """
+
+    hu: np.ndarray
+    grid: Grid
+    metal_fraction: np.ndarray = field(repr=False)
+    sigma_mm: float = 0.0
+
+    def image(self) -> sitk.Image:
+        return to_image(self.hu, self.grid)
+
+
+def to_image(array_kji, grid: Grid) -> sitk.Image:
+    """A SimpleITK image of an array in (k, j, i) order with the grid's geometry."""
+    image = sitk.GetImageFromArray(np.ascontiguousarray(array_kji))
+    image.SetOrigin(tuple(float(v) for v in grid.origin))
+    image.SetSpacing(tuple(float(v) for v in grid.spacing))
+    image.SetDirection(tuple(float(v) for v in np.asarray(grid.direction).ravel()))
+    return image
+
+
+def write_nifti(image: sitk.Image, path, force: bool = True) -> None:
+    """Write a ``.nii.gz`` atomically (compressed, deterministic bytes)."""
+    with atomic_file(path, force=force) as tmp:
+        sitk.WriteImage(image, str(tmp), useCompression=True)
+
+
+def _blocks(grid: Grid, block: int):
+    size = np.asarray(grid.size)
+    for k0 in range(0, size[2], block):
+        for j0 in range(0, size[1], block):
+            for i0 in range(0, size[0], block):
+                start = np.array([i0, j0, k0])
+                yield start, np.minimum(block, size - start)
+
+
+def _texture(points, rng_values) -> np.ndarray:
+    """Slow HU variation inside tissue: a sum of a few random plane waves."""
+    waves, phases, amps = rng_values
+    return np.sin(np.einsum("nk,wk->nw", points, waves) + phases) @ amps
+
+
+def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed: int, block: int = 32) -> CTVolume:
+    """Synthesise one frame's scan (paper sections 2.1, 2.3).
+
+    Parameters
+    ----------
+    anatomy : Anatomy
+    fascia : bool
+        Whether the kidney fascia is present.
+    pose : EndoscopePose or None
+        The endoscope in this scan (None: anatomy only).
+    grid : Grid
+    model : CTModel
+    seed : int
+        Seed of this scan's texture, streak phases and noise.
+    block : int
+        Voxels per block edge (blocks far from every surface are plain air).
+
+    Returns
+    -------
+    CTVolume
+    """
+    rng = np.random.default_rng([int(seed), 303])
+    sigma = model.sigma_mm(grid.spacing)
+    n_waves = 3
+    waves = rng.normal(size=(n_waves, 3))
+    waves *= (2 * np.pi / rng.uniform(20.0, 45.0, (n_waves, 1))) / np.linalg.norm(waves, axis=1, keepdims=True)
+    texture = (waves, rng.uniform(0, 2 * np.pi, n_waves), np.full(n_waves, model.texture_hu / np.sqrt(n_waves)))
+    hu_table = np.full(256, 40.0)
+    for material, value in TISSUE_HU.items():
+        hu_table[int(material)] = value
+
+    size = tuple(grid.size)
+    hu = np.full(size[::-1], HU_AIR, dtype=np.float32)
+    metal = np.zeros(size[::-1], dtype=np.float32)
+    half_diag = 0.5 * block * float(np.linalg.norm(grid.spacing))
+    reach = 1.5 * half_diag + 6.0 * sigma + 2.0
+    starts = list(_blocks(grid, block))
+    centres = grid.points(np.array([s + (n - 1) / 2.0 for s, n in starts]))
+    d_tissue = anatomy.distance(centres, fascia=fascia)[0]
+    d_metal = pose.distance(centres) if pose is not None else np.full(len(centres), np.inf)
+    for (start, shape), dt, dm in zip(starts, d_tissue, d_metal):
+        near_tissue, near_metal = dt < reach, dm < reach
+        if not (near_tissue or near_metal):
+            continue  # air
+        points = grid.block_points(start, shape)
+        sl = tuple(slice(s, s + n) for s, n in zip(start[::-1], shape[::-1]))
+        value = np.full(len(points), HU_AIR)
+        if near_tissue:
+            occ, material = anatomy.occupancy(points, sigma, fascia=fascia)
+            tissue = hu_table[material] + _texture(points, texture)
+            value = HU_AIR + occ * (tissue - HU_AIR)
+        if near_metal:
+            occ_m = ndtr(-pose.distance(points) / sigma)
+            value = (1.0 - occ_m) * value + occ_m * model.metal_hu
+            metal[sl] = occ_m.reshape(tuple(shape)).transpose(2, 1, 0)
+        hu[sl] = value.reshape(tuple(shape)).transpose(2, 1, 0)
+
+    if pose is not None:
+        hu += _streaks(metal, grid, model, rng)
+    noise = rng.standard_normal(hu.shape, dtype=np.float32)
+    if model.noise_correlation_voxels > 0:
+        noise = gaussian_filter(noise, model.noise_correlation_voxels)
+        noise /= max(float(noise.std()), 1e-12)
+    hu += model.noise_hu * noise
+    out = np.clip(np.rint(hu), HU_MIN, HU_MAX).astype(np.int16)
+    return CTVolume(out, grid, metal, sigma)
+
+
+def _streaks(metal, grid: Grid, model: CTModel, rng) -> np.ndarray:
+    """Radial bright/dark metal streaks in each axial plane (k = const)."""
+    out = np.zeros_like(metal)
+    spacing_ji = (float(grid.spacing[1]), float(grid.spacing[0]))
+    ref_area = np.pi * 36.0 / (spacing_ji[0] * spacing_ji[1])  # a 12 mm shaft cut square-on
+    phase0 = rng.uniform(0, 2 * np.pi)
+    twist = rng.uniform(0.01, 0.03)  # radians per slice: streaks turn slowly through the volume
+    jj, ii = np.mgrid[0 : metal.shape[1], 0 : metal.shape[2]].astype(np.float64)
+    for k in range(metal.shape[0]):
+        solid = metal[k] > 0.5
+        n = int(solid.sum())
+        if n == 0:
+            continue
+        r = distance_transform_edt(~solid, sampling=spacing_ji)
+        cj, ci = np.argwhere(solid).mean(axis=0)
+        theta = np.arctan2((jj - cj) * spacing_ji[0], (ii - ci) * spacing_ji[1])
+        amplitude = model.streak_hu * min(1.0, np.sqrt(n / ref_area))
+        pattern = np.cos(model.streak_rays * theta + phase0 + twist * k)
+        out[k] = (amplitude * pattern * np.exp(-r / model.streak_decay_mm) * (~solid)).astype(np.float32)
+    return out

@@ -1,0 +1,383 @@
+"""Generate a phantom case: the case folder a user would have, and its truth.
+
+Paper sections 2.1-2.5, simulated::
+
+    OUT/case/case.toml
+             calibration/left/NN.png, calibration/right/NN.png   chessboard pairs (raw)
+             frames/NNN/ct.nii.gz          the scan with the endoscope (int16 HU, LPS)
+                        left.png, right.png    the raw stereo pair (720x576 BGR)
+                        marks.mrk.json     left_camera, right_camera, target (3D Slicer, LPS)
+                        edits.nii.gz       hand edits (uint8: 1 add, 2 remove; CT geometry)
+                        alignments.json    repeated manual alignments (cam_from_ct)
+    OUT/truth/truth.json, surface_NNN.ply, reference/Experiment_N/...
+
+Everything is drawn from numpy generators seeded by (seed, experiment, frame,
+purpose), so the same arguments give the same bytes, and the number of frames
+does not change the anatomy, the rig or the earlier frames.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .. import frames as tf
+from .. import pngio
+from ..dataset import Experiment, Frame, ReferenceMaps, write_dataset
+from ..errors import InputError
+from ..markups import write_marks
+from ..outputs import atomic_dir, atomic_file, refuse_existing
+from ..reference import render_reference
+from .anatomy import make_anatomy
+from .case import case_toml, write_case_toml
+from .chessboard import render_chessboard_pairs
+from .ct import PRESET_GEOMETRY, TISSUE_HU, CTGeometry, CTModel, ct_grid, synthesize_ct, to_image, write_nifti
+from .edits import hand_edits
+from .endoscope import Endoscope
+from .imaging import ImagingOptions, render_raw_pair
+from .marks import clicked_marks, true_marks
+from .optics import da_vinci_rig
+from .surface import true_surface
+from .truth import FORMAT_VERSION, TRUTH_FILE, write_truth
+from .views import VIEWS, sample_view
+
+log = logging.getLogger(__name__)
+
+SCOPE_ANGLE_DEG = {1: 30.0, 2: 0.0}  # the brief: Expt. 1 the 30 degree scope, Expt. 2 the straight one
+CALIBRATION_PAIRS = {1: 18, 2: 14}  # paper section 2.2
+BOARD, SQUARE_MM = (9, 6), 2.5
+RECTIFY_ALPHA, RECTIFY_FLAGS = 0.0, cv2.CALIB_ZERO_DISPARITY
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Resolution of a phantom.
+
+    Attributes
+    ----------
+    name : str
+    ct : CTGeometry
+        CT voxel grid.
+    surface_spacing_mm : float
+        Marching-cubes step of the true surface.
+    default_frames : int
+    """
+
+    name: str
+    ct: CTGeometry
+    surface_spacing_mm: float
+    default_frames: int
+
+
+PRESETS = {
+    "small": Preset("small", PRESET_GEOMETRY["small"], 0.6, 1),
+    "full": Preset("full", PRESET_GEOMETRY["full"], 0.35, 8),
+}
+
+
+@dataclass(frozen=True)
+class PhantomOptions:
+    """What to generate.
+
+    Attributes
+    ----------
+    experiment : {1, 2}
+        Experiment 1: first animal, 30 degree scope; Experiment 2: second animal, 0 degree scope.
+    frames : int or None
+        Number of frames (None: the preset's default, 8 for "full").
+    seed : int
+    preset : {"small", "full"}
+    calibration_pairs : int or None
+        Chessboard pairs (None: 18 for Expt. 1, 14 for Expt. 2 as in the paper).
+    oblique : bool
+        Give the CT an oblique direction (an angulated O-arm).
+    n_alignments : int
+        Simulated repeated manual alignments per frame.
+    ct_model : CTModel
+    imaging : ImagingOptions
+    """
+
+    experiment: int = 1
+    frames: int | None = None
+    seed: int = 0
+    preset: str = "full"
+    calibration_pairs: int | None = None
+    oblique: bool = True
+    n_alignments: int = 5
+    ct_model: CTModel = field(default_factory=CTModel)
+    imaging: ImagingOptions = field(default_factory=ImagingOptions)
+
+    def __post_init__(self):
+        if self.experiment not in (1, 2):
+            raise InputError("--experiment", f"must be 1 or 2, got {self.experiment!r}")
+        if self.preset not in PRESETS:
+            raise InputError("--preset", f"must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        if self.frames is not None and not (isinstance(self.frames, int) and 1 <= self.frames <= 99):
+            raise InputError("--frames", f"must be an integer from 1 to 99, got {self.frames!r}")
+        if self.calibration_pairs is not None and not 1 <= int(self.calibration_pairs) <= 60:
+            raise InputError("--calibration-pairs", "must be from 1 to 60")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise InputError("--seed", f"must be a non-negative integer, got {self.seed!r}")
+
+    @property
+    def n_frames(self) -> int:
+        return self.frames if self.frames is not None else PRESETS[self.preset].default_frames
+
+    @property
+    def n_calibration_pairs(self) -> int:
+        return int(self.calibration_pairs or CALIBRATION_PAIRS[self.experiment])
+
+    def frame_ids(self) -> list:
+        """Global ids: Expt. 1 is 1..N, Expt. 2 continues at N + 1 (SERV-CT: 001-008, 009-016)."""
+        first = 1 + (self.experiment - 1) * self.n_frames
+        return list(range(first, first + self.n_frames))
+
+
+@dataclass(frozen=True)
+class PhantomResult:
+    """Where the phantom went and how long each stage took (seconds)."""
+
+    root: Path
+    case_path: Path
+    truth_dir: Path
+    frame_ids: list
+    timings: dict
+
+
+def _rng(*key) -> np.random.Generator:
+    return np.random.default_rng([int(k) for k in key])
+
+
+def _seed(*key) -> int:
+    """A 31-bit integer seed derived from a key (for APIs that take an int)."""
+    return int(np.random.SeedSequence([int(k) for k in key]).generate_state(1, dtype=np.uint32)[0] >> 1)
+
+
+def simulated_alignments(cam_from_ct, axis_ct, rng, n: int, bias_deg=0.3, spread_deg=0.4,
+                         bias_mm=0.3, spread_mm=0.3):
+    """Repeated manual alignments (paper section 2.6.1): the true rectified pose
+    turned about the left camera centre and shifted along the shaft, by a common
+    bias (the user's habit) plus a spread per repetition.
+
+    Returns
+    -------
+    alignments : list of (4, 4) ndarray
+    bias : dict
+        The common rotation vector (deg, camera frame) and shift (mm).
+    """
+    bias_rot = rng.normal(0.0, bias_deg, 3)
+    bias_shift = rng.normal(0.0, bias_mm)
+    out = []
+    ct_from_cam = tf.invert(cam_from_ct)
+    for _ in range(n):
+        rotvec = np.radians(bias_rot + rng.normal(0.0, spread_deg, 3))
+        shift = bias_shift + rng.normal(0.0, spread_mm)
+        turned = tf.rigid(Rotation.from_rotvec(rotvec), np.zeros(3)) @ cam_from_ct
+        centre = ct_from_cam[:3, 3] + shift * np.asarray(axis_ct)
+        rot = turned[:3, :3]
+        out.append(tf.rigid(rot, -rot @ centre))
+    return out, {"rotation_deg": bias_rot, "shift_mm": bias_shift, "spread_deg": spread_deg, "spread_mm": spread_mm}
+
+
+def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: bool = False) -> PhantomResult:
+    """Write a phantom case folder and its truth (see the module notes).
+
+    Parameters
+    ----------
+    out : str or Path
+        Output folder; it gets ``case/`` and ``truth/``.
+    options : PhantomOptions
+    force : bool
+        Replace an existing ``out`` (once the new one is complete).
+
+    Returns
+    -------
+    PhantomResult
+
+    Raises
+    ------
+    InputError
+        Bad options, or ``out`` exists and ``force`` is false.
+    """
+    out = Path(out)
+    refuse_existing(out, force)
+    exp, seed = options.experiment, options.seed
+    preset = PRESETS[options.preset]
+    timings = {}
+    clock = time.perf_counter()
+
+    def lap(name):
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + now - clock
+        clock = now
+
+    rig = da_vinci_rig(exp, _rng(seed, exp, 1))
+    rect = rig.rectify(alpha=RECTIFY_ALPHA, flags=RECTIFY_FLAGS)
+    anatomy = make_anatomy(exp, seed)
+    grid = ct_grid(anatomy, preset.ct, seed, exp, oblique=options.oblique)
+    offset = float(_rng(seed, exp, 2).uniform(2.0, 4.5))
+    scope = Endoscope(SCOPE_ANGLE_DEG[exp], diameter_mm=12.0, pinhole_offset_mm=offset)
+    model = options.ct_model
+    texture_seed = _seed(seed, exp, 5)
+    name = f"Experiment_{exp}"
+    lap("setup")
+    log.info("phantom %s (%s preset, seed %d): %d frames", name, preset.name, seed, options.n_frames)
+
+    with atomic_dir(out, force=force) as tmp:
+        case_dir, truth_dir = tmp / "case", tmp / "truth"
+        surfaces = {}  # fascia state -> (TrueSurface, SurfaceScene, file name)
+        case_frames, truth_frames, dataset_frames = [], [], []
+        for index, frame_id in enumerate(options.frame_ids()):
+            spec = VIEWS[exp][index % len(VIEWS[exp])]
+            fid = f"{frame_id:03d}"
+            if spec.fascia not in surfaces:
+                surface = true_surface(anatomy, grid, preset.surface_spacing_mm, spec.fascia)
+                surface_name = f"surface_{fid}.ply"
+                surface.write_ply(truth_dir / surface_name)
+                surfaces[spec.fascia] = (surface, surface.scene(), surface_name)
+                log.info("true surface (fascia %s): %d triangles", spec.fascia, surface.n_triangles)
+                lap("surface")
+            surface, scene, surface_name = surfaces[spec.fascia]
+
+            view = sample_view(anatomy, scene, rig, scope, spec, _rng(seed, exp, frame_id, 4))
+            pose = view.pose
+            lap("views")
+
+            frame_dir = case_dir / "frames" / fid
+            volume = synthesize_ct(anatomy, spec.fascia, pose, grid, model, _seed(seed, exp, frame_id, 6))
+            write_nifti(volume.image(), frame_dir / "ct.nii.gz")
+            edits = hand_edits(anatomy, spec.fascia, pose, grid, _rng(seed, exp, frame_id, 7))
+            write_nifti(to_image(edits.labels, grid), frame_dir / "edits.nii.gz")
+            lap("ct")
+
+            marks = true_marks(pose, scene)
+            clicked = clicked_marks(marks, pose, scene, _rng(seed, exp, frame_id, 8))
+            write_marks(frame_dir / "marks.mrk.json", clicked, force=True)
+
+            pair = render_raw_pair(scene, surface.materials, rig, pose.left_raw_from_ct,
+                                   _seed(seed, exp, frame_id, 9), options.imaging, texture_seed=texture_seed)
+            pngio.write_bgr8(frame_dir / "left.png", pair.left_bgr)
+            pngio.write_bgr8(frame_dir / "right.png", pair.right_bgr)
+            lap("images")
+
+            cam_from_ct = rect.rect_from_raw_left @ pose.left_raw_from_ct
+            reference = render_reference(scene, cam_from_ct, rect.stereo)
+            left_rect, right_rect = rect.rectify_pair(pair.left_bgr, pair.right_bgr)
+            dataset_frames.append(Frame(frame_id, left_rect, right_rect, rect.stereo,
+                                        {"CT": ReferenceMaps.from_reference(reference)}))
+            alignments, bias = simulated_alignments(cam_from_ct, pose.axis, _rng(seed, exp, frame_id, 10),
+                                                    options.n_alignments)
+            with atomic_file(frame_dir / "alignments.json") as path:
+                path.write_text(json.dumps({"alignments": [{"cam_from_ct": a.tolist()} for a in alignments]},
+                                           indent=1) + "\n", encoding="utf-8")
+            lap("reference")
+
+            valid = reference.disparity[np.isfinite(reference.disparity)]
+            case_frames.append({
+                "id": frame_id, "ct": f"frames/{fid}/ct.nii.gz", "left": f"frames/{fid}/left.png",
+                "right": f"frames/{fid}/right.png", "images": "raw", "marks": f"frames/{fid}/marks.mrk.json",
+                "segmentation_edits": f"frames/{fid}/edits.nii.gz",
+                "manual_alignments": f"frames/{fid}/alignments.json",
+            })
+            truth_frames.append({
+                "id": frame_id,
+                "view": {"name": spec.name, "landmark": spec.landmark, "aim_point": view.aim_point,
+                         "coverage": view.coverage, "depth_p2_p98_mm": view.depth_range_mm,
+                         "attempts": view.attempts},
+                "fascia": spec.fascia,
+                "surface": surface_name,
+                "left_raw_from_ct": pose.left_raw_from_ct,
+                "right_raw_from_ct": rig.cam_from_ct("right", pose.left_raw_from_ct),
+                "cam_from_ct": cam_from_ct,
+                "shaft_axis": {"point": pose.tip_centre, "direction": pose.axis},
+                "tip_face": {"centre": pose.tip_centre, "normal": pose.face_normal},
+                "pupils": pose.pupils,
+                "pinholes": pose.pinholes,
+                "pinhole_offset_mm": scope.pinhole_offset_mm,
+                "marks_true": marks_dict(marks),
+                "marks_clicked": marks_dict(clicked),
+                "edits": edits.regions,
+                "manual_alignments": {"bias": bias, "n": len(alignments)},
+                "reference": {
+                    "coverage": float(np.mean(np.isfinite(reference.depth_left))),
+                    "depth_left_mm": [float(np.nanmin(reference.depth_left)), float(np.nanmax(reference.depth_left))],
+                    "disparity_px": [float(valid.min()), float(valid.max())] if len(valid) else None,
+                },
+            })
+            log.info("frame %s: %s, %d pose attempts, depth %.0f-%.0f mm", fid, spec.name, view.attempts,
+                     *view.depth_range_mm)
+
+        pairs = render_chessboard_pairs(rig, BOARD, SQUARE_MM, options.n_calibration_pairs,
+                                        seed=_seed(seed, exp, 11), options=options.imaging)
+        board_poses = []
+        for k, pair in enumerate(pairs, start=1):
+            pngio.write_bgr8(case_dir / "calibration" / "left" / f"{k:02d}.png", pair.left_bgr)
+            pngio.write_bgr8(case_dir / "calibration" / "right" / f"{k:02d}.png", pair.right_bgr)
+            board_poses.append(pair.left_raw_from_board)
+        lap("calibration")
+
+        write_dataset(truth_dir / "reference", [Experiment(name, dataset_frames)])
+        calibration = {"chessboard_dir": "calibration", "board": f"{BOARD[0]}x{BOARD[1]}", "square_mm": SQUARE_MM}
+        write_case_toml(case_dir / "case.toml",
+                        case_toml(name, exp, scope.angle_deg, calibration, case_frames))
+        write_truth(truth_dir / TRUTH_FILE, {
+            "format_version": FORMAT_VERSION,
+            "generator": {"seed": seed, "experiment": exp, "preset": preset.name, "frames": options.n_frames},
+            "rig": {"K1": rig.K1, "D1": rig.D1, "K2": rig.K2, "D2": rig.D2, "R": rig.R, "T": rig.T,
+                    "image_size": rig.image_size, "convention": "x_right = R @ x_left + T (mm)"},
+            "rectification": {"R1": rect.R1, "R2": rect.R2, "P1": rect.P1, "P2": rect.P2, "Q": rect.Q,
+                              "alpha": RECTIFY_ALPHA, "flags": int(RECTIFY_FLAGS),
+                              "flags_names": ["CALIB_ZERO_DISPARITY"]},
+            "endoscope": {"angle_deg": scope.angle_deg, "diameter_mm": scope.diameter_mm,
+                          "pinhole_offset_mm": scope.pinhole_offset_mm,
+                          "pinhole_offset_meaning": "effective pinholes = pupils - offset * shaft direction"},
+            "ct": {"origin": grid.origin, "spacing": grid.spacing, "direction": grid.direction,
+                   "size": grid.size, "sigma_mm": model.sigma_mm(grid.spacing),
+                   "model": {k: getattr(model, k) for k in model.__dataclass_fields__},
+                   "tissue_hu": {m.name: v for m, v in TISSUE_HU.items()},
+                   "threshold_offset_mm": threshold_offset_mm(model, grid.spacing, -700.0),
+                   "edits_labels": {"1": "add to the tissue mask", "2": "remove from the tissue mask"}},
+            "surface": {
+                "meaning": ("the tissue-air boundary seen from the cavity: zero level of the anatomy's signed "
+                            "distance with enclosed air pockets filled, plus the thin membranes at their true "
+                            "thickness; the endoscope is not part of it"),
+                "spacing_mm": preset.surface_spacing_mm,
+                "files": {("fascia" if k else "no_fascia"): v[2] for k, v in surfaces.items()},
+            },
+            "anatomy": {
+                "ct_from_anatomy": anatomy.ct_from_anatomy,
+                "landmarks": {k: anatomy.landmark_ct(k) for k in sorted(anatomy.landmarks)},
+                "pockets": [{"name": p.name, "host": p.host, "roof_mm": p.roof_mm,
+                             "top": anatomy.landmark_ct(p.name)} for p in anatomy.pockets],
+                "membranes": [{"name": m.name, "thickness_mm": m.sheet.thickness,
+                               "centre": anatomy.landmark_ct(m.name)} for m in anatomy.membranes],
+            },
+            "calibration": {"board": f"{BOARD[0]}x{BOARD[1]}", "square_mm": SQUARE_MM, "n_pairs": len(pairs),
+                            "left_raw_from_board": board_poses},
+            "reference": {"root": "reference", "experiment": name, "modality": "CT"},
+            "frames": truth_frames,
+        })
+        lap("write")
+    log.info("phantom written to %s (%s)", out, ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
+    return PhantomResult(out, out / "case" / "case.toml", out / "truth", options.frame_ids(), timings)
+
+
+def marks_dict(marks) -> dict:
+    return {"left_camera": marks.left_camera, "right_camera": marks.right_camera, "target": marks.target}
+
+
+def threshold_offset_mm(model: CTModel, spacing, threshold_hu: float, tissue_hu: float = 45.0) -> float:
+    """How far outside the true surface a flat soft-tissue surface's ``threshold_hu``
+    level sits (mm), from the partial-volume model."""
+    from scipy.special import ndtri
+
+    fraction = (threshold_hu - (-1000.0)) / (tissue_hu + 1000.0)
+    return float(-ndtri(fraction) * model.sigma_mm(spacing))
