@@ -18,8 +18,9 @@ import numpy as np
 
 from .errors import InputError
 
-# undistortPoints runs only 5 fixed-point iterations by default, which leaves
-# ~0.1 px errors near the corners of strongly distorted endoscope images.
+# undistortPoints runs 5 fixed-point iterations by default: measured at the image
+# corners, 5e-6 px short of convergence for the phantom's lens and 2e-3 px for a
+# wide lens (k3 = 0.6); iterating to convergence costs nothing here.
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 
 
@@ -57,8 +58,8 @@ def rectification_maps(calibration) -> RectificationMaps:
     Returns
     -------
     RectificationMaps
-        Float32 maps of the calibration's image size (exact, not the 16-bit
-        fixed-point form, so no map quantisation is added).
+        Float32 maps of the calibration's image size (not the 16-bit
+        fixed-point form, which rounds positions to 1/32 px).
     """
     maps = []
     for side in ("left", "right"):

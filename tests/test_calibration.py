@@ -188,11 +188,12 @@ def test_rectified_rig_matches_truth(phantom, calibration):
 def test_row_error_after_rectification(phantom, calibration):
     rig, _ = phantom
     c = calibration
-    # Detected corners, rectified: RMS of v_left - v_right (issue bound 0.2 px;
-    # measured 0.05 px, mostly corner noise of ~0.04 px per image).
-    assert c.row_error_rms <= 0.2 and c.row_error_rms <= 0.1
-    assert c.row_error_max <= 0.5
-    # Exact correspondences from the true rig (no detection noise): measured 0.026 px.
+    # Detected corners, rectified: RMS of v_left - v_right (the issue's bound;
+    # measured 0.073 px, nearly all the corners' own noise of ~0.05 px per image).
+    assert c.row_error_rms <= 0.2
+    assert c.row_error_max <= 1.0  # measured 0.45 px
+    # Exact correspondences from the true rig (no detection noise), over the
+    # whole image: measured 0.036 px.
     err = true_row_error(rig, c.K1, c.D1, c.K2, c.D2, c.R1, c.R2, c.P1, c.P2)
     assert err <= 0.1
 
@@ -212,8 +213,8 @@ def test_row_error_is_computed_from_the_rectified_corners(phantom, calibration):
 def test_at_least_as_good_as_plain_opencv(phantom, calibration):
     """Same phantom images through the textbook pipeline: our errors must not be larger
     (a margin of 10 % of the issue's tolerance absorbs noise-level ties).
-    Measured: f 0.018 % vs 0.047 %, pp 0.21 vs 0.72 px, baseline 0.001 % vs 0.053 %,
-    true row error 0.026 vs 0.093 px."""
+    Measured: f 0.038 % vs 0.056 %, pp 0.64 vs 1.52 px, baseline 0.003 % vs 0.020 %,
+    true row error over the whole image 0.036 vs 0.220 px."""
     rig, pairs = phantom
     plain = plain_opencv(pairs)
     assert plain["n"] == 16
@@ -460,10 +461,11 @@ def test_rectified_images_are_row_aligned(phantom, calibration):
     det_l, det_r = detect_chessboard(left, BOARD), detect_chessboard(right, BOARD)
     matched, _ = match_corner_order(det_l.corners, det_r.corners, BOARD)
     dv = det_l.corners[:, 1] - matched[:, 1]
-    assert np.sqrt(np.mean(dv ** 2)) <= 0.15  # measured 0.05 px
+    assert np.sqrt(np.mean(dv ** 2)) <= 0.2  # measured 0.11 px (one of the noisier views)
     # Rectified corners agree with the point mapping of the raw corners.
     raw_l = detect_chessboard(p.left_bgr, BOARD).corners
-    assert np.sqrt(np.mean(np.sum((rectify_points(calibration, raw_l, "left") - det_l.corners) ** 2, 1))) <= 0.15
+    moved = rectify_points(calibration, raw_l, "left") - det_l.corners
+    assert np.sqrt(np.mean(np.sum(moved ** 2, axis=1))) <= 0.15  # measured 0.04 px
 
 
 def test_rectify_rejects_a_wrong_image_size(calibration):

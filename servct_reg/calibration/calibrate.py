@@ -64,7 +64,8 @@ class CalibrationOptions:
         ... and also exceeds this absolute RMS (pixels), so that a set of very
         good views does not lose views to noise.
     detector_flags : int
-        ``cv2.findChessboardCornersSB`` flags of the first attempt.
+        ``cv2.findChessboardCornersSB`` flags of the first attempt (default 0;
+        with ``CALIB_CB_ACCURACY`` SB's own sub-pixel corners are kept).
     fallback : bool
         When SB fails, try ``cv2.findChessboardCorners``, then an exhaustive SB search.
     subpixel : bool

@@ -12,9 +12,11 @@ import numpy as np
 from ..errors import InputError
 
 #: findChessboardCornersSB flags of the first attempt. Not CALIB_CB_NORMALIZE_IMAGE:
-#: its histogram equalisation made SB miss 14 of 32 phantom boards on a dark,
-#: vignetted background; not CALIB_CB_ACCURACY: 3x slower and, measured, less
-#: accurate than the cornerSubPix refinement that follows (docs/calibration.md).
+#: its histogram equalisation made SB miss 16 of 32 phantom boards on a dark,
+#: vignetted background. CALIB_CB_ACCURACY (SB's own sub-pixel model) is an
+#: option, not the default: measured on the phantom its calibration has a lower
+#: reprojection RMS but larger errors against the truth than cornerSubPix's,
+#: at 3.5 times the detection time (docs/calibration.md).
 SB_FLAGS = 0
 #: findChessboardCorners flags of the fallback detector.
 CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
@@ -93,8 +95,8 @@ def detect_chessboard(image, board, detector_flags: int = SB_FLAGS, fallback: bo
         When SB fails, try ``cv2.findChessboardCorners``, then SB with
         ``CALIB_CB_EXHAUSTIVE``.
     subpixel : bool
-        Refine with ``cv2.cornerSubPix`` (default; measured more accurate than
-        SB's own corners, see docs/calibration.md).
+        Refine with ``cv2.cornerSubPix`` (default). Corners found by SB with
+        ``CALIB_CB_ACCURACY`` in ``detector_flags`` are kept as SB gives them.
     source : str
         Name for error messages.
 
@@ -117,7 +119,8 @@ def detect_chessboard(image, board, detector_flags: int = SB_FLAGS, fallback: bo
         found, corners = attempt()
         if found and corners is not None and len(corners) == n:
             corners = corners.reshape(-1, 2).astype(np.float32)
-            if subpixel:
+            sb_accurate = method.startswith("sb") and int(detector_flags) & cv2.CALIB_CB_ACCURACY
+            if subpixel and not sb_accurate:
                 corners = refine_corners(gray, corners, board)
             return ChessboardDetection(corners, method)
     return ChessboardDetection(None, "")
