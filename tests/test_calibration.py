@@ -560,6 +560,13 @@ def test_cli_calibrate_and_rectify_end_to_end(tmp_path, phantom, capsys):
     capsys.readouterr()
     assert cli_main(["rectify", str(tmp_path / "a.json"), str(a), "--out", str(tmp_path / "rect-prefix")]) == 2
     assert "already exists" in capsys.readouterr().err
+    # Inputs are never replaced, even with --force.
+    before = sorted(p.read_bytes() for p in a.iterdir())
+    assert cli_main(["rectify", str(tmp_path / "a.json"), str(a), "--out", str(a), "--force"]) == 2
+    assert "would replace the input folder" in capsys.readouterr().err
+    assert cli_main(["calibrate", str(a), *args, "--out", str(a / "left_00.png"), "--force"]) == 2
+    assert "would overwrite one of the chessboard images" in capsys.readouterr().err
+    assert sorted(p.read_bytes() for p in a.iterdir()) == before
 
 
 def test_cli_rectify_rejects_a_wrong_size_and_writes_nothing(tmp_path, calibration, phantom, capsys):

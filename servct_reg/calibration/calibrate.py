@@ -96,7 +96,7 @@ class CalibrationOptions:
             raise InputError("board", f"must be (columns, rows) inner corners, each >= 3, got {self.board!r}")
         object.__setattr__(self, "board", (cols, rows))
         if not (isinstance(self.square_mm, (int, float)) and math.isfinite(self.square_mm) and self.square_mm > 0):
-            raise InputError("square", f"square size must be a positive number of mm, got {self.square_mm!r}")
+            raise InputError("square_mm", f"must be a positive number of mm, got {self.square_mm!r}")
         if self.k3 not in ("auto", "free", "fixed"):
             raise InputError("k3", f"must be 'auto', 'free' or 'fixed', got {self.k3!r}")
         if int(self.flags) & _FORBIDDEN_FLAGS:

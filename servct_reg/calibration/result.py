@@ -172,8 +172,8 @@ class StereoCalibration:
         if self.views:
             width = max(12, *(len(v.name) for v in self.views))
             lines.append("")
-            lines.append(f"  per view (px): RMS of the left and right calibrations and of the stereo fit, "
-                         f"row error after rectification")
+            lines.append("  per view (px): RMS of the left and right calibrations and of the stereo fit, "
+                         "row error after rectification")
             lines.append(
                 f"  {'view':<{width}}  {'left':>8}  {'right':>8}  {'stereo':>9}  "
                 f"{'row RMS':>10}  {'row max':>10}  detector"

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import re
+from pathlib import Path
 
 import cv2
 
-from ..calibration import CalibrationOptions, calibrate_stereo_folder
+from ..calibration import CalibrationOptions, calibrate_stereo, find_image_pairs, iter_views
 from ..errors import InputError
 from ..outputs import refuse_existing
 
@@ -56,14 +57,16 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     refuse_existing(args.out, args.force)  # before the (long) detection, not after
     flags = cv2.CALIB_RATIONAL_MODEL if args.rational else 0
-    if args.square is None or not args.square > 0:
-        raise InputError("--square", f"must be a positive size in mm, got {args.square}")
     options = CalibrationOptions(
         board=args.board, square_mm=args.square, flags=flags, k3=args.k3, refine_intrinsics=not args.fix_intrinsic,
         alpha=args.alpha, zero_disparity=not args.no_zero_disparity, min_views=args.min_views,
         outlier_factor=args.outlier_factor, outlier_floor_px=args.outlier_floor,
     )
-    calibration = calibrate_stereo_folder(args.images, options)
+    pairs = find_image_pairs(args.images)
+    inputs = {p.resolve() for pair in pairs for p in (pair.left, pair.right)}
+    if Path(args.out).resolve() in inputs:
+        raise InputError(args.out, "--out would overwrite one of the chessboard images")
+    calibration = calibrate_stereo(iter_views(pairs), options)
     calibration.write_json(args.out, force=args.force)
     print(calibration.report())
     print(f"\nwritten {args.out}")

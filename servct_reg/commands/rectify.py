@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import cv2
 
@@ -31,20 +32,23 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    out, images = Path(args.out).resolve(), Path(args.images).resolve()
+    if out == images or out in images.parents:
+        raise InputError(args.out, "--out would replace the input folder")
     calibration = StereoCalibration.read_json(args.calibration)
     pairs = find_image_pairs(args.images)
     flags = cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH  # keep grey/colour and 16-bit as they are
     with atomic_dir(args.out, force=args.force) as tmp:
-        for pair in pairs:
+        for k, pair in enumerate(pairs):
             left = read_image(pair.left, flags)
             right = read_image(pair.right, flags)
-            images = rectify_pair(calibration, left, right, sources=(str(pair.left), str(pair.right)))
-            for rel, image in zip((pair.relative_left, pair.relative_right), images):
+            rectified = rectify_pair(calibration, left, right, sources=(str(pair.left), str(pair.right)))
+            for rel, image in zip((pair.relative_left, pair.relative_right), rectified):
                 target = tmp / rel
                 target.parent.mkdir(parents=True, exist_ok=True)
                 if not cv2.imwrite(str(target), image):
-                    raise InputError(target, "cannot write image")
-            log.debug("rectified %s", pair.name)
+                    raise InputError(Path(args.out) / rel, "cannot write image")
+            log.info("rectified %s (%d of %d)", pair.name, k + 1, len(pairs))
         calibration.rectified.write_json(tmp / RECTIFIED_CALIBRATION)
     print(f"rectified {len(pairs)} pair(s) into {args.out}: f {calibration.rectified.f:.3f} px, "
           f"baseline {calibration.rectified.baseline:.4f} mm")
