@@ -62,6 +62,8 @@ class BuildOptions:
     consensus: ConsensusOptions = field(default_factory=ConsensusOptions)
     reference: ReferenceOptions = field(default_factory=ReferenceOptions)
     estimates: tuple = ("sgbm", "quasidense")  # independent disparities for the outlier rule
+    alignment: str = "auto"  # "auto" (multi-start), "manual" (the case's file), or "both" pooled
+    camera_centre: str = "tip"  # "tip": pinholes symmetric about the measured tip; "marks": the paper's clicked point
     naming: str = "reference"
     overlays: bool = True
 
@@ -170,7 +172,13 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         marks = propose_marks(endoscope, baseline_mm=stereo.baseline, source=f"{inputs.ct} (proposed marks)")
         log.warning("frame %03d: no marks; camera points proposed from the tip geometry", inputs.id)
     init = initial_pose(marks)
-    pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds)
+    if options.camera_centre == "tip":
+        pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds,
+                               tip_centre=endoscope.tip_face_centre, baseline_mm=stereo.baseline)
+    elif options.camera_centre == "marks":
+        pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds)
+    else:
+        raise InputError("camera_centre", f"must be 'tip' or 'marks', got {options.camera_centre!r}")
     lap("endoscope and marks")
 
     left, right = _read_pair(inputs, calibration)
@@ -181,20 +189,25 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         estimates[name] = fn()
     lap("independent estimates")
 
-    if inputs.manual_alignments is not None:
-        poses = read_manual_alignments(inputs.manual_alignments, pose)
+    if options.alignment not in ("auto", "manual", "both"):
+        raise InputError("alignment", f"must be auto, manual or both, got {options.alignment!r}")
+    poses, costs, usable, alignments = [], [], [], None
+    if options.alignment in ("manual", "both"):
+        if inputs.manual_alignments is None:
+            raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no manual_alignments")
+        manual = read_manual_alignments(inputs.manual_alignments, pose)
         pyramid = build_pyramid(left, right, stereo, (0,), options.align.photo)
-        scores = [photo_score(scene, p, pyramid[0], options.align.photo) for p in poses]
-        costs = [s.cost for s in scores]
-        usable = max(s.usable_fraction for s in scores)
-        alignments = None
-        report.figures["alignment_source"] = "manual"
-    else:
+        scores = [photo_score(scene, p, pyramid[0], options.align.photo) for p in manual]
+        poses += manual
+        costs += [s.cost for s in scores]
+        usable += [s.usable_fraction for s in scores]
+    if options.alignment in ("auto", "both"):
         alignments = align_multistart(scene, left, right, stereo, pose, options.align)
-        poses = [a.cam_from_ct for a in alignments]
-        costs = [a.cost for a in alignments]
-        usable = alignments[int(np.argmin(costs))].usable_fraction
-        report.figures["alignment_source"] = "automatic multi-start"
+        poses += [a.cam_from_ct for a in alignments]
+        costs += [a.cost for a in alignments]
+        usable += [a.usable_fraction for a in alignments]
+    report.figures["alignment_source"] = options.alignment
+    usable = usable[int(np.argmin(costs))]
     lap("alignment")
 
     cons = consensus(scene, stereo, poses, costs, usable, estimates, options=options.consensus)

@@ -22,7 +22,7 @@ from .errors import InputError
 class PoseBounds:
     """Search bounds of the constrained parameters (paper 2.6: small corrections)."""
 
-    rotation_deg: float = 10.0
+    rotation_deg: float = 20.0  # the roll from two clicked camera points can be >10 degrees off
     shift_mm: float = 10.0
 
     def __post_init__(self):
@@ -35,24 +35,42 @@ class ConstrainedPose:
     """``cam_from_ct`` as a function of (rotation vector, shift) about an initial pose.
 
     The parameters are a rotation vector ``r`` (radians, in the camera frame: about
-    x tilts the view up/down, about y left/right, about z rolls it) applied about
-    the left camera centre, and a shift ``s`` (mm) of the camera centre along the
-    shaft: positive ``s`` moves the pinhole back into the endoscope, against
-    ``shaft_direction``.
+    x tilts the view up/down, about y left/right, about z rolls it) and a shift
+    ``s`` (mm) of the camera centre along the shaft: positive ``s`` moves the
+    pinhole back into the endoscope, against ``shaft_direction``.
+
+    Where the camera centre sits (paper 2.4-2.6) is one of two rules:
+
+    * ``tip_centre`` is None (the paper's rule): the left camera centre is the
+      initial pose's (the clicked left-camera mark), fixed while the view
+      rotates about it, and moved only by the shift.
+    * ``tip_centre`` given (with ``baseline_mm``): the two pinholes sit
+      symmetrically about the endoscope's axis on the tip face, so the left
+      centre is ``tip_centre - (b/2) x - s a``, with ``x`` the rotated camera's
+      baseline axis and ``a`` the shaft direction. The camera position then comes
+      from the endoscope measured in the CT (good to a fraction of a voxel) and
+      the calibrated baseline instead of a click (about 1 mm off).
 
     Attributes
     ----------
     initial_cam_from_ct : (4, 4) ndarray
-        Starting pose (for example from the marks, paper 2.4).
+        Starting pose (for example from the marks, paper 2.4); only its rotation
+        is used when ``tip_centre`` is given.
     shaft_direction : (3,) ndarray
         Unit vector along the shaft in CT coordinates, pointing out of the tip
         (toward the anatomy).
     bounds : PoseBounds
+    tip_centre : (3,) ndarray, optional
+        Where the endoscope axis pierces the tip face (CT mm).
+    baseline_mm : float, optional
+        Stereo baseline b (required with ``tip_centre``).
     """
 
     initial_cam_from_ct: np.ndarray
     shaft_direction: np.ndarray
     bounds: PoseBounds = PoseBounds()
+    tip_centre: np.ndarray | None = None
+    baseline_mm: float | None = None
 
     def __post_init__(self):
         frames.validate_rigid(self.initial_cam_from_ct, "initial cam_from_ct")
@@ -62,33 +80,46 @@ class ConstrainedPose:
             raise InputError("shaft direction", "must be a non-zero 3-vector")
         object.__setattr__(self, "shaft_direction", a / n)
         object.__setattr__(self, "initial_cam_from_ct", np.asarray(self.initial_cam_from_ct, dtype=np.float64))
+        if self.tip_centre is not None:
+            tip = np.asarray(self.tip_centre, dtype=np.float64)
+            if tip.shape != (3,) or not np.all(np.isfinite(tip)):
+                raise InputError("tip centre", "must be a finite 3-vector")
+            if self.baseline_mm is None or not self.baseline_mm > 0:
+                raise InputError("baseline", "a positive baseline is needed to place the cameras on the tip")
+            object.__setattr__(self, "tip_centre", tip)
+
+    def _anchor(self, rot) -> np.ndarray:
+        """Camera centre at zero shift for camera orientation ``rot`` (rows = axes in CT)."""
+        if self.tip_centre is None:
+            return frames.camera_centre(self.initial_cam_from_ct)
+        return self.tip_centre - 0.5 * self.baseline_mm * rot[0]
 
     @property
     def initial_centre(self) -> np.ndarray:
-        return frames.camera_centre(self.initial_cam_from_ct)
+        return self._anchor(self.initial_cam_from_ct[:3, :3])
 
     def cam_from_ct(self, params) -> np.ndarray:
         """The pose for parameters ``(rx, ry, rz, s)`` (radians, radians, radians, mm)."""
         params = np.asarray(params, dtype=np.float64)
         rot = Rotation.from_rotvec(params[:3]).as_matrix() @ self.initial_cam_from_ct[:3, :3]
-        centre = self.initial_centre - params[3] * self.shaft_direction
+        centre = self._anchor(rot) - params[3] * self.shaft_direction
         return frames.rigid(rot, -rot @ centre)
 
     def params(self, cam_from_ct) -> np.ndarray:
         """Parameters of a pose, projecting its centre onto the shaft line.
 
         Returns ``(rx, ry, rz, s)``. A pose whose centre is off the shaft line
-        through the initial centre is not representable; its off-line distance is
+        through its anchor is not representable; its off-line distance is
         ignored here and reported by :meth:`off_axis_mm`.
         """
         cam_from_ct = frames.validate_rigid(cam_from_ct, "cam_from_ct")
         delta = Rotation.from_matrix(cam_from_ct[:3, :3] @ self.initial_cam_from_ct[:3, :3].T)
-        shift = -np.dot(frames.camera_centre(cam_from_ct) - self.initial_centre, self.shaft_direction)
-        return np.r_[delta.as_rotvec(), shift]
+        d = frames.camera_centre(cam_from_ct) - self._anchor(cam_from_ct[:3, :3])
+        return np.r_[delta.as_rotvec(), -np.dot(d, self.shaft_direction)]
 
     def off_axis_mm(self, cam_from_ct) -> float:
-        """Distance of a pose's camera centre from the shaft line through the initial centre."""
-        d = frames.camera_centre(cam_from_ct) - self.initial_centre
+        """Distance of a pose's camera centre from the shaft line through its anchor."""
+        d = frames.camera_centre(cam_from_ct) - self._anchor(np.asarray(cam_from_ct)[:3, :3])
         return float(np.linalg.norm(d - np.dot(d, self.shaft_direction) * self.shaft_direction))
 
     def lower_upper(self):

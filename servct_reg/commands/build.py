@@ -22,13 +22,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the multi-start perturbations")
     parser.add_argument("--naming", choices=("reference", "ground_truth"), default="reference",
                         help="reference folder naming: Reference_* (public release) or Ground_truth_* (servcttk)")
+    parser.add_argument("--alignment", choices=("auto", "manual", "both"), default="auto",
+                        help="automatic multi-start alignment (default), the case's manual alignments, or both pooled")
     parser.add_argument("--no-overlays", action="store_true", help="do not write overlay images")
     parser.add_argument("--visibility", choices=("exact", "depth"), default="exact",
                         help="occlusion test: exact ray casting (default) or the paper's depth comparison")
 
 
 def run(args) -> int:
-    options = BuildOptions(naming=args.naming, overlays=not args.no_overlays)
+    options = BuildOptions(naming=args.naming, overlays=not args.no_overlays, alignment=args.alignment)
     align = replace(options.align, seed=args.seed, **({"n_starts": args.starts} if args.starts else {}))
     options = replace(options, align=align, reference=replace(options.reference, visibility=args.visibility))
     report = build_dataset(args.cases, args.out, options, force=args.force)
