@@ -77,7 +77,7 @@ class Preset:
 
 
 PRESETS = {
-    "small": Preset("small", PRESET_GEOMETRY["small"], 0.6, 1),
+    "small": Preset("small", PRESET_GEOMETRY["small"], 0.7, 1),
     "full": Preset("full", PRESET_GEOMETRY["full"], 0.35, 8),
 }
 
@@ -100,6 +100,10 @@ class PhantomOptions:
         Give the CT an oblique direction (an angulated O-arm).
     n_alignments : int
         Simulated repeated manual alignments per frame.
+    ct_geometry : CTGeometry or None
+        Override the preset's CT grid (size and spacing).
+    surface_spacing_mm : float or None
+        Override the preset's true-surface step.
     ct_model : CTModel
     imaging : ImagingOptions
     """
@@ -111,6 +115,8 @@ class PhantomOptions:
     calibration_pairs: int | None = None
     oblique: bool = True
     n_alignments: int = 5
+    ct_geometry: CTGeometry | None = None
+    surface_spacing_mm: float | None = None
     ct_model: CTModel = field(default_factory=CTModel)
     imaging: ImagingOptions = field(default_factory=ImagingOptions)
 
@@ -210,6 +216,8 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
     refuse_existing(out, force)
     exp, seed = options.experiment, options.seed
     preset = PRESETS[options.preset]
+    ct_geometry = options.ct_geometry or preset.ct
+    surface_spacing = float(options.surface_spacing_mm or preset.surface_spacing_mm)
     timings = {}
     clock = time.perf_counter()
 
@@ -222,7 +230,7 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
     rig = da_vinci_rig(exp, _rng(seed, exp, 1))
     rect = rig.rectify(alpha=RECTIFY_ALPHA, flags=RECTIFY_FLAGS)
     anatomy = make_anatomy(exp, seed)
-    grid = ct_grid(anatomy, preset.ct, seed, exp, oblique=options.oblique)
+    grid = ct_grid(anatomy, ct_geometry, seed, exp, oblique=options.oblique)
     offset = float(_rng(seed, exp, 2).uniform(2.0, 4.5))
     scope = Endoscope(SCOPE_ANGLE_DEG[exp], diameter_mm=12.0, pinhole_offset_mm=offset)
     model = options.ct_model
@@ -239,7 +247,7 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
             spec = VIEWS[exp][index % len(VIEWS[exp])]
             fid = f"{frame_id:03d}"
             if spec.fascia not in surfaces:
-                surface = true_surface(anatomy, grid, preset.surface_spacing_mm, spec.fascia)
+                surface = true_surface(anatomy, grid, surface_spacing, spec.fascia)
                 surface_name = f"surface_{fid}.ply"
                 surface.write_ply(truth_dir / surface_name)
                 surfaces[spec.fascia] = (surface, surface.scene(), surface_name)
@@ -262,8 +270,9 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
             clicked = clicked_marks(marks, pose, scene, _rng(seed, exp, frame_id, 8))
             write_marks(frame_dir / "marks.mrk.json", clicked, force=True)
 
+            image_seed = _seed(seed, exp, frame_id, 9)
             pair = render_raw_pair(scene, surface.materials, rig, pose.left_raw_from_ct,
-                                   _seed(seed, exp, frame_id, 9), options.imaging, texture_seed=texture_seed)
+                                   image_seed, options.imaging, texture_seed=texture_seed)
             pngio.write_bgr8(frame_dir / "left.png", pair.left_bgr)
             pngio.write_bgr8(frame_dir / "right.png", pair.right_bgr)
             lap("images")
@@ -306,6 +315,8 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                 "marks_clicked": marks_dict(clicked),
                 "edits": edits.regions,
                 "manual_alignments": {"bias": bias, "n": len(alignments)},
+                "image_seed": image_seed,
+                "exposure": pair.exposure,
                 "reference": {
                     "coverage": float(np.mean(np.isfinite(reference.depth_left))),
                     "depth_left_mm": [float(np.nanmin(reference.depth_left)), float(np.nanmax(reference.depth_left))],
@@ -349,7 +360,7 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                 "meaning": ("the tissue-air boundary seen from the cavity: zero level of the anatomy's signed "
                             "distance with enclosed air pockets filled, plus the thin membranes at their true "
                             "thickness; the endoscope is not part of it"),
-                "spacing_mm": preset.surface_spacing_mm,
+                "spacing_mm": surface_spacing,
                 "files": {("fascia" if k else "no_fascia"): v[2] for k, v in surfaces.items()},
             },
             "anatomy": {
@@ -360,6 +371,8 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                 "membranes": [{"name": m.name, "thickness_mm": m.sheet.thickness,
                                "centre": anatomy.landmark_ct(m.name)} for m in anatomy.membranes],
             },
+            "imaging": {"texture_seed": texture_seed,
+                        "options": {k: getattr(options.imaging, k) for k in options.imaging.__dataclass_fields__}},
             "calibration": {"board": f"{BOARD[0]}x{BOARD[1]}", "square_mm": SQUARE_MM, "n_pairs": len(pairs),
                             "left_raw_from_board": board_poses},
             "reference": {"root": "reference", "experiment": name, "modality": "CT"},
