@@ -36,7 +36,9 @@ def test_sphere_surface_lies_on_the_analytic_iso_surface(sphere_ct, step):
     ct, c = sphere_ct
     seg = segment(ct, SegmentationOptions(require_endoscope=False))
     surface = surface_from_segmentation(ct, seg, SurfaceOptions(step_size=step, target_triangles=None))
-    assert surface.route == ("coarse" if step == 2 else "full")
+    # Step 2: coarse, with full-resolution patches at most at the poles (a one-voxel summit).
+    assert surface.route in (("coarse", "hybrid") if step == 2 else ("full",))
+    assert surface.fine_fraction < (0.05 if step == 2 else 1.1)
     err = radial_errors(surface, c)
     assert np.abs(err).mean() < 0.1 * VOXEL
     assert np.abs(err).max() < 0.5 * VOXEL
@@ -102,7 +104,39 @@ def test_thin_plates_take_the_full_resolution_route(sphere_ct):
         on_plate = np.abs((surface.vertices - c) @ n) < S.SPACING[2]
         assert on_plate.sum() > 2000  # both faces of a 24 x 24 mm plate
     # A sphere alone stays on the fast route (no false alarm).
-    assert extract_surface(ct0, None, -700.0, SurfaceOptions(target_triangles=None)).route == "coarse"
+    assert extract_surface(ct0, None, -700.0, SurfaceOptions(target_triangles=None)).route in ("coarse", "hybrid")
+
+
+def test_thin_fin_gets_a_watertight_full_resolution_patch(sphere_ct):
+    # A one-voxel oblique fin on the sphere: the step-2 grid would perforate it. The hybrid
+    # route meshes it at full resolution and welds the patch into the coarse mesh: closed,
+    # consistently oriented, with the topology and (within a voxel) the shape of the
+    # full-resolution mesh.
+    _, c = sphere_ct
+    n = S.DIRECTION @ np.array([0.35, 0.2, 1.0])
+    n /= np.linalg.norm(n)
+    e1 = np.cross(n, S.DIRECTION[:, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+
+    def fin(p):
+        rel = p - c
+        return np.maximum.reduce([np.abs(rel @ n) - 0.3, np.abs(rel @ e1) - 6.0, np.abs(rel @ e2 - R) - 6.0])
+
+    objects = [(lambda p: np.minimum(S.sphere_sdf(p, c, R), fin(p)), S.TISSUE)]
+    ct = S.ct_volume(S.volume(SHAPE, objects, sigma=0.35, noise_hu=10, seed=2))
+    opts = dict(target_triangles=None, min_piece_diameter_mm=0)
+    hybrid = extract_surface(ct, None, -700.0, SurfaceOptions(**opts))
+    full = extract_surface(ct, None, -700.0, SurfaceOptions(step_size=1, **opts))
+    assert hybrid.route == "hybrid" and hybrid.fine_fraction > 0
+    assert hybrid.marching_cubes_triangles < 0.7 * full.marching_cubes_triangles  # the saving
+    mh = trimesh.Trimesh(hybrid.vertices, hybrid.triangles, process=True)
+    mf = trimesh.Trimesh(full.vertices, full.triangles, process=True)
+    assert mh.is_watertight and mh.is_winding_consistent
+    assert mh.euler_number == mf.euler_number
+    assert hybrid.outward_fraction > 0.995
+    assert hybrid.distance_max_mm < S.SPACING.max() and hybrid.distance_mean_mm < 0.1 * VOXEL
+    assert mh.volume == pytest.approx(mf.volume, rel=0.01)
 
 
 def test_mask_overrules_the_threshold(sphere_ct):

@@ -13,11 +13,13 @@ collapse). The default route meshes on the grid of every second voxel
 (``step_size=2``, ~4x fewer triangles) and then moves every vertex, along the
 grid line it lies on, to the crossing of the *full-resolution* field on that
 line: exactly where full-resolution marching cubes would have put a vertex.
-Structures thinner than two voxels (membranes, narrow gaps) can fall between
-the coarse samples, so the coarse surface is checked against the
-full-resolution iso-surface, and when any part of the latter is missing the
-full-resolution mesh is used instead (logged). Either way the result carries
-its measured distance to the full-resolution iso-surface.
+Structures thinner than two voxels (a membrane, a sharp edge) can fall between
+the coarse samples, so the voxels the coarse grid would misplace are found
+first; around them (``"hybrid"`` route) the surface is meshed at full
+resolution, and the cracks along the patches' borders (every refined coarse
+vertex there is also a full-resolution vertex) are welded and filled. Where that
+cannot be done, all is meshed at full resolution (logged). Either way the
+result carries its measured distance to the full-resolution iso-surface.
 
 Triangles are wound so that their normals point out of the tissue, into the
 air (towards the camera).
@@ -51,18 +53,12 @@ class SurfaceOptions:
     ----------
     step_size : int
         1: full-resolution marching cubes. 2: coarse grid with vertices moved to
-        the full-resolution crossings (falls back to 1 when thin structures
-        would be lost).
+        the full-resolution crossings, full resolution around thin structures.
     target_triangles : int or None
         Quadric edge-collapse decimation down to this many triangles; None
         keeps every triangle.
     min_piece_diameter_mm : float
         Connected pieces whose bounding-box diagonal is smaller are removed.
-    coarse_max_missed : int
-        The coarse surface is used when at most this many voxels are on the
-        other side of the level than the coarse grid says, two voxels or more
-        away from any coarse surface (a membrane or gap the coarse grid missed);
-        otherwise the full-resolution route is taken.
     measure_accuracy : bool
         Measure the distance from the full-resolution iso-surface to the final
         mesh (full-resolution marching cubes plus distance queries: a few
@@ -72,7 +68,6 @@ class SurfaceOptions:
     step_size: int = 2
     target_triangles: int | None = 200_000
     min_piece_diameter_mm: float = 5.0
-    coarse_max_missed: int = 20
     measure_accuracy: bool = True
 
     def validate(self) -> "SurfaceOptions":
@@ -98,15 +93,17 @@ class Surface:
     level_hu : float
         Iso-value of the surface.
     route : str
-        ``"coarse"`` (step 2, vertices on the full-resolution crossings) or
-        ``"full"`` (full-resolution marching cubes).
+        ``"coarse"`` (step 2, vertices on the full-resolution crossings),
+        ``"hybrid"`` (coarse with full-resolution patches around thin
+        structures) or ``"full"`` (full-resolution marching cubes).
     marching_cubes_triangles : int
         Triangles before cleaning and decimation.
     fullres_vertices : int
         Vertices of the full-resolution iso-surface (the accuracy reference).
     coarse_missed : int
-        Voxels the coarse grid put on the wrong side, away from its surface
-        (-1: not checked).
+        Voxels the coarse grid would misplace (thin structures; -1: not checked).
+    fine_fraction : float
+        Fraction of the volume's cells meshed at full resolution.
     small_piece_triangles : int
         Triangles removed with the pieces smaller than ``min_piece_diameter_mm``.
     distance_mean_mm, distance_p99_mm, distance_max_mm : float
@@ -126,6 +123,7 @@ class Surface:
     marching_cubes_triangles: int
     fullres_vertices: int = 0
     coarse_missed: int = -1
+    fine_fraction: float = 1.0
     small_piece_triangles: int = 0
     distance_mean_mm: float = float("nan")
     distance_p99_mm: float = float("nan")
@@ -255,35 +253,311 @@ def _refine_on_grid_lines(verts, f, level, step):
     return out
 
 
-def _coarse_misses(f, level) -> int:
-    """Voxels on the other side of ``level`` than the step-2 grid says, away from its surface.
+def _coarse_misses(f, level, margin_hu: float = 0.0) -> np.ndarray:
+    """Voxels of ``f`` the step-2 grid puts on the wrong side of ``level``, where that matters.
 
-    A coarse cell (2x2x2 voxels between coarse samples) whose eight corners are
-    on one side holds no coarse surface; if it and its neighbours are all
-    like that, every voxel in it should be on that side too. The voxels that are
-    not belong to a structure (a membrane, a gap) thinner than the coarse grid,
-    two voxels or more from any coarse surface.
+    Returns their (z, y, x) positions, (N, 3). Two kinds are found (``f`` has
+    odd sizes, so the coarse samples are the even indices):
+
+    - far: a coarse cell (2x2x2 voxels) whose eight corners are on one side
+      holds no coarse surface; if it and its 26 neighbours are all like that,
+      every voxel in it should be on that side too. Voxels that are not belong
+      to a structure (membrane, gap, speck) two voxels or more from any coarse
+      surface.
+    - thin: a tissue voxel at most three voxels thin along some axis (air
+      within two voxels before and after it), above the level by more than
+      ``margin_hu``, whose smallest coarse element (edge, face or cell) has an
+      air corner: coarse marching cubes decides the topology there from the
+      corners alone, which is how a thin oblique membrane gets holes (and a
+      sharp edge gets truncated). Corners and rims of thick tissue (air on one
+      side only) and narrow air gaps (a crevice's rounded bottom) are not
+      found: the step-2 surface misses them by at most a voxel or two. The
+      margin (a few noise standard deviations) keeps out the one-voxel bumps
+      noise raises where the level runs along a voxel layer; voxels the mask
+      moved in carry a value well above it.
     """
     inside = f > level
     c = inside[::2, ::2, ::2]
-    corners = [c[i : c.shape[0] - 1 + i, j : c.shape[1] - 1 + j, k : c.shape[2] - 1 + k]
-               for i in (0, 1) for j in (0, 1) for k in (0, 1)]  # fmt: skip
+    nz, ny, nx = (n - 1 for n in c.shape)  # coarse cells per axis
+    corners = [c[i : nz + i, j : ny + j, k : nx + k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
     all_in = np.logical_and.reduce(corners)
     any_in = np.logical_or.reduce(corners)
     del corners
     settled = ~ndimage.binary_dilation(any_in & ~all_in, structure=np.ones((3, 3, 3), bool))
-    missed = 0
-    for z in range(2):  # the fine samples of each cell, by parity, without an upsampled copy
-        for y in range(2):
-            for x in range(2):
-                fine = inside[z : z + 2 * all_in.shape[0] : 2, y : y + 2 * all_in.shape[1] : 2,
-                              x : x + 2 * all_in.shape[2] : 2]  # fmt: skip
-                missed += int(np.count_nonzero(settled & (fine != all_in)))
-    return missed
+    found = []
+    for pz in range(2):  # the voxels of each cell, by parity, without an upsampled copy
+        for py in range(2):
+            for px in range(2):
+                fine = inside[pz : pz + 2 * nz : 2, py : py + 2 * ny : 2, px : px + 2 * nx : 2]
+                found.append(np.argwhere(settled & (fine != all_in)) * 2 + (pz, py, px))
+    del settled, all_in, any_in
+
+    strong = f > level + margin_hu
+    thin = np.zeros(inside.shape, bool)
+    air = ~inside
+    for axis in range(3):
+        # Air within two voxels before and within two after: at most three voxels thick.
+        n = inside.shape[axis]
+
+        def part(a, b):
+            sl = [slice(None)] * 3
+            sl[axis] = slice(a, n - 4 + a if b is None else b)
+            return tuple(sl)
+
+        before = air[part(0, None)] | air[part(1, None)]
+        after = air[part(3, None)] | air[part(4, None)]
+        thin[part(2, None)] |= strong[part(2, None)] & before & after
+    for pz in range(2):
+        for py in range(2):
+            for px in range(2):
+                if pz == py == px == 0:
+                    continue  # coarse samples themselves are never misplaced
+                # Voxels (2a+pz, 2b+py, 2c+px); their coarse element's corners are a+{0,pz}, ...
+                nb = (nz if pz else nz + 1, ny if py else ny + 1, nx if px else nx + 1)
+                all_corners = np.ones(nb, bool)
+                for dz in range(pz + 1):
+                    for dy in range(py + 1):
+                        for dx in range(px + 1):
+                            all_corners &= c[dz : dz + nb[0], dy : dy + nb[1], dx : dx + nb[2]]
+                fine = thin[pz : pz + 2 * nb[0] : 2, py : py + 2 * nb[1] : 2, px : px + 2 * nb[2] : 2]
+                found.append(np.argwhere(fine & ~all_corners) * 2 + (pz, py, px))
+    return np.concatenate(found)
+
+
+#: The hybrid route meshes at full resolution the coarse cells within this many
+#: cells of a flagged voxel, and gives up on it beyond this fraction of the cells.
+HYBRID_MARGIN_CELLS = 2
+HYBRID_MAX_FRACTION = 0.25
+
+
+def _marching_cubes(f, level, step, mask=None):
+    """skimage marching cubes ('descent'), (V, 3) float64 array coords and (F, 3) int64; empty if no surface."""
+    from skimage.measure import marching_cubes
+
+    try:
+        v, t, _, _ = marching_cubes(f, level, step_size=step, gradient_direction="descent", mask=mask)
+    except (RuntimeError, ValueError):  # no crossing of the level (in the mask)
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    return v.astype(np.float64), t.astype(np.int64)
+
+
+def _hybrid(f, level, flags):
+    """Step-2 mesh with full-resolution patches around ``flags``, its cracks closed.
+
+    Cubes of marching cubes are picked by mask (skimage processes the cube
+    whose upper corner is masked), so the coarse cells and the fine cubes of
+    the patches tile the volume. On a patch's border, every refined coarse
+    vertex is one of the fine vertices, so the crack between a coarse triangle
+    edge and the fine polyline along it is a small closed loop: weld, then fill
+    the loops. Returns ((vertices, triangles) or None, fraction of cells at full
+    resolution); None when the result is not closed away from the volume's border.
+    """
+    from scipy.spatial import cKDTree
+
+    cells = tuple((n - 1) // 2 for n in f.shape)
+    fine_cells = np.zeros(cells, bool)
+    idx = np.minimum(flags // 2, np.asarray(cells) - 1)
+    fine_cells[tuple(idx.T)] = True
+    fine_cells = ndimage.binary_dilation(fine_cells, np.ones((3, 3, 3), bool), iterations=HYBRID_MARGIN_CELLS)
+    fraction = float(fine_cells.mean())
+    if fraction > HYBRID_MAX_FRACTION:
+        return None, fraction
+    nz, ny, nx = cells
+    coarse_mask = np.zeros(f.shape, bool)
+    coarse_mask[2::2, 2::2, 2::2] = ~fine_cells
+    fine_mask = np.zeros(f.shape, bool)
+    for pz in (0, 1):
+        for py in (0, 1):
+            for px in (0, 1):
+                fine_mask[1 + pz : 1 + pz + 2 * nz : 2, 1 + py : 1 + py + 2 * ny : 2, 1 + px : 1 + px + 2 * nx : 2] = (
+                    fine_cells
+                )
+    cv, cf = _marching_cubes(f, level, 2, coarse_mask)
+    cv = _refine_on_grid_lines(cv, f, level, 2)
+    fv, ff = _marching_cubes(f, level, 1, fine_mask)
+    if len(ff) == 0 or len(cf) == 0:
+        return ((cv, cf) if len(ff) == 0 else (fv, ff)), fraction
+    # Weld: a coarse vertex on a patch border is a fine vertex (up to float32 rounding).
+    dist, nearest = cKDTree(fv).query(cv, distance_upper_bound=1e-4)
+    matched = np.isfinite(dist)
+    index = np.empty(len(cv), np.int64)
+    index[matched] = nearest[matched]
+    index[~matched] = len(fv) + np.arange(np.count_nonzero(~matched))
+    v = np.concatenate([fv, cv[~matched]])
+    cf = index[cf]
+    cf = cf[(cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 0] != cf[:, 2])]
+    # Only triangles with two or more patch vertices can border a crack.
+    near = np.flatnonzero(np.count_nonzero(cf < len(fv), axis=1) >= 2)
+    top = np.asarray(f.shape, dtype=np.float64) - 1
+    patch = np.arange(len(v)) < len(fv)
+    replaced, added = _fill_cracks(v, np.concatenate([cf[near], ff]), len(near), top)
+    keep = np.ones(len(cf), bool)
+    keep[near[replaced]] = False
+    cf = np.concatenate([cf[keep], added])
+    near = np.count_nonzero(cf < len(fv), axis=1) >= 2
+    loops = _fill_loops(v, np.concatenate([cf[near], ff]), patch, top)
+    if loops is None:
+        return None, fraction
+    return (v, np.concatenate([cf, ff, loops])), fraction
+
+
+def _open_edges(t, n_vertices):
+    """Directed edges of ``t`` whose reverse is not an edge of ``t``."""
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    n = np.int64(n_vertices)
+    return e[~np.isin(e[:, 0] * n + e[:, 1], e[:, 1] * n + e[:, 0])]
+
+
+def _fan(cycle, existing):
+    """Triangles filling a loop whose edges run cycle[k] -> cycle[k+1], reversed; None if no apex works.
+
+    The apex is chosen so that no diagonal is an edge already (that would make
+    an edge with three triangles).
+    """
+    m = len(cycle)
+    for apex in range(m):
+        others = [cycle[(apex + j) % m] for j in range(2, m - 1)]
+        if all(tuple(sorted((cycle[apex], o))) not in existing for o in others):
+            existing.update(tuple(sorted((cycle[apex], o))) for o in others)
+            return [(cycle[apex], cycle[(k + 1) % m], cycle[k]) for k in range(m) if apex not in (k, (k + 1) % m)]
+    return None
+
+
+def _on_border(v, top):
+    return np.any((v <= 1e-9) | (v >= top - 1e-9), axis=-1)
+
+
+def _fill_loops(v, t, patch, top):
+    """Fill the open loops left among patch vertices; None if one does not close or is ambiguous.
+
+    Edges touching a vertex outside the patches are closed by coarse triangles
+    not in ``t``; open edges along the volume's border are the surface leaving
+    the scan and stay open.
+    """
+    e = _open_edges(t, len(v))
+    e = e[patch[e[:, 0]] & patch[e[:, 1]]]
+    a, b = v[e[:, 0]], v[e[:, 1]]
+    e = e[~np.any(((a <= 1e-9) & (b <= 1e-9)) | ((a >= top - 1e-9) & (b >= top - 1e-9)), axis=1)]
+    if len(e) == 0:
+        return np.zeros((0, 3), np.int64)
+    starts, counts = np.unique(e[:, 0], return_counts=True)
+    if np.any(counts > 1):
+        return None
+    successor = dict(zip(e[:, 0].tolist(), e[:, 1].tolist()))
+    edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    existing = set(map(tuple, np.sort(edges, axis=1).tolist()))
+    new, seen = [], set()
+    for start in successor:
+        if start in seen:
+            continue
+        cycle, cur = [], start
+        while cur in successor and cur not in seen and len(cycle) < 64:
+            seen.add(cur)
+            cycle.append(cur)
+            cur = successor[cur]
+        if cur != start or len(cycle) < 3:
+            return None
+        fan = _fan(cycle, existing)
+        if fan is None:
+            return None
+        new.extend(fan)
+    return np.asarray(new, dtype=np.int64).reshape(-1, 3)
+
+
+def _fill_cracks(v, t, n_coarse, top):
+    """Close the cracks between coarse triangles and full-resolution patches.
+
+    Along a patch border the coarse triangles' open edges run A -> B -> C ...
+    and the patch's open edges run back through the same (welded) vertices,
+    ... C -> ... -> B -> p1 ... -> A, with extra full-resolution vertices p
+    between them, all in one grid plane, at most a fraction of a voxel off the
+    chord A-B. Each such p is moved onto the chord and the coarse triangle
+    (A, B, C) is split at them into (q[k], q[k+1], C): the mesh becomes
+    conforming, its orientation unchanged. Where the walk does not run
+    monotonically along the chord, the loop is filled with a fan instead.
+
+    ``v`` is modified in place. Returns (indices of the triangles of ``t``
+    replaced, new triangles).
+    """
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    owner = np.tile(np.arange(len(t)), 3)
+    third = np.concatenate([t[:, 2], t[:, 0], t[:, 1]])
+    coarse = owner < n_coarse
+    n = np.int64(len(v))
+    is_open = ~np.isin(e[:, 0] * n + e[:, 1], e[:, 1] * n + e[:, 0])
+    fine_open = e[is_open & ~coarse]
+    pick = is_open & coarse
+    coarse_open, coarse_owner, coarse_third = e[pick], owner[pick], third[pick]
+    empty = (np.zeros(0, np.int64), np.zeros((0, 3), np.int64))
+    if len(fine_open) == 0 or len(coarse_open) == 0:
+        return empty
+    # Unique successor along the patch's open edges (-1: none, -2: ambiguous).
+    nxt = np.full(len(v), -1, np.int64)
+    starts, counts = np.unique(fine_open[:, 0], return_counts=True)
+    nxt[fine_open[:, 0]] = fine_open[:, 1]
+    nxt[starts[counts > 1]] = -2
+    shared = np.zeros(len(v), bool)
+    shared[coarse_open.ravel()] = True
+    border = _on_border(v, top)
+    existing = set(map(tuple, np.sort(e, axis=1).tolist()))
+    replaced, new, moved = set(), [], set()
+    for (A, B), tri, C in zip(coarse_open.tolist(), coarse_owner.tolist(), coarse_third.tolist()):
+        path = [B]
+        while len(path) < 64:
+            w = int(nxt[path[-1]])
+            if w < 0:
+                break
+            path.append(w)
+            if shared[w]:
+                break
+        if path[-1] != A or len(path) < 3 or (border[A] and border[B]):
+            continue
+        inner = path[1:-1][::-1]  # from A's side to B's
+        chord = v[B] - v[A]
+        tk = (v[inner] - v[A]) @ chord / (chord @ chord)
+        if tri not in replaced and np.all(np.diff(np.r_[0.0, tk, 1.0]) > 1e-6) and not moved.intersection(inner):
+            v[inner] = v[A] + tk[:, None] * chord
+            moved.update(inner)
+            q = [A] + inner + [B]
+            new.extend((q[k], q[k + 1], C) for k in range(len(q) - 1))
+            replaced.add(tri)
+            continue
+        fan = _fan([A] + path[:-1], existing)
+        if fan is not None:
+            new.extend(fan)
+    return np.asarray(sorted(replaced), dtype=np.int64), np.asarray(new, dtype=np.int64).reshape(-1, 3)
+
+
+def _noise_sigma(f, level) -> float:
+    """Robust noise standard deviation of the air (values below the level), from a sparse sample."""
+    sample = f[::3, ::3, ::3]
+    air = sample[sample <= level]
+    if air.size < 100:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(air - np.median(air))))
 
 
 # ------------------------------------------------------------------------------------------
 # pymeshlab cleaning and decimation.
+
+
+def _quadric(vertices, triangles, target):
+    """pymeshlab quadric edge collapse of one mesh to ``target`` triangles."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=triangles.astype(np.int32)))
+    ms.meshing_decimation_quadric_edge_collapse(
+        targetfacenum=int(target),
+        qualitythr=0.3,
+        preserveboundary=True,  # the open border where the surface leaves the scan stays put
+        preservenormal=True,  # no flipped triangles: the orientation survives
+        preservetopology=True,
+        optimalplacement=True,
+        autoclean=True,
+    )
+    m = ms.current_mesh()
+    return m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
 
 
 def _clean_and_decimate(vertices, triangles, options, stage_times):
@@ -304,24 +578,21 @@ def _clean_and_decimate(vertices, triangles, options, stage_times):
         )
     removed = before - ms.current_mesh().face_number()
     ms.meshing_remove_unreferenced_vertices()
+    m = ms.current_mesh()
+    vertices, triangles = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
     stage_times["clean"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    if options.target_triangles is not None and ms.current_mesh().face_number() > options.target_triangles:
-        ms.meshing_decimation_quadric_edge_collapse(
-            targetfacenum=int(options.target_triangles),
-            qualitythr=0.3,
-            preserveboundary=True,  # the open border where the surface leaves the scan stays put
-            preservenormal=True,  # no flipped triangles: the orientation survives
-            preservetopology=True,
-            optimalplacement=True,
-            autoclean=True,
-        )
+    if options.target_triangles is not None and len(triangles) > options.target_triangles:
+        vertices, triangles = _quadric(vertices, triangles, options.target_triangles)
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=triangles.astype(np.int32)))
         ms.meshing_remove_null_faces()
         ms.meshing_repair_non_manifold_edges(method="Remove Faces")
         ms.meshing_remove_unreferenced_vertices()
+        m = ms.current_mesh()
+        vertices, triangles = m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
     stage_times["decimate"] = time.perf_counter() - t0
-    m = ms.current_mesh()
-    return m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64), removed
+    return vertices, triangles, removed
 
 
 def _distances(query, vertices, triangles):
@@ -414,8 +685,6 @@ def extract_surface(
     offset = np.array([lo for lo, _ in box], dtype=np.float64)
     times["field"] = time.perf_counter() - t_start
 
-    from skimage.measure import marching_cubes
-
     ct_from_zyx = ct.ct_from_zyx
     sign = np.sign(np.linalg.det(ct_from_zyx[:3, :3]))
     limit = np.asarray(ct.shape, dtype=np.float64) - 1 - offset
@@ -432,27 +701,32 @@ def extract_surface(
 
     def full_resolution():
         t0 = time.perf_counter()
-        out = marching_cubes(f, level, step_size=1, gradient_direction="descent")[:2]
+        out = _marching_cubes(f, level, 1)
         times["marching_cubes_full"] = time.perf_counter() - t0
         return out
 
-    route, coarse_missed, fine = "full", -1, None
+    route, coarse_missed, fine, fine_fraction = "full", -1, None, 1.0
     if options.step_size == 2:
         t0 = time.perf_counter()
-        coarse_missed = _coarse_misses(f, level)
+        flags = _coarse_misses(f, level, 4.0 * _noise_sigma(f, level))
+        coarse_missed = int(len(flags))
         times["coarse_check"] = time.perf_counter() - t0
-        if coarse_missed <= options.coarse_max_missed:
-            t0 = time.perf_counter()
-            v_zyx, tri = marching_cubes(f, level, step_size=2, gradient_direction="descent")[:2]
+        t0 = time.perf_counter()
+        if coarse_missed == 0:
+            v_zyx, tri = _marching_cubes(f, level, 2)
             v_zyx = _refine_on_grid_lines(v_zyx, f, level, 2)
-            times["marching_cubes_coarse"] = time.perf_counter() - t0
-            route = "coarse"
+            route, fine_fraction = "coarse", 0.0
         else:
-            log.warning(
-                "%s: %d voxels lie in structures thinner than the step-2 grid (membranes, narrow gaps); "
-                "meshing at full resolution (slower)",
-                ct.source, coarse_missed,
-            )  # fmt: skip
+            mesh, fine_fraction = _hybrid(f, level, flags)
+            if mesh is not None:
+                (v_zyx, tri), route = mesh, "hybrid"
+            else:
+                log.warning(
+                    "%s: thin structures (%d voxels) spread over %.0f %% of the volume, or the hybrid mesh "
+                    "did not close; meshing all at full resolution (slower)",
+                    ct.source, coarse_missed, 100 * fine_fraction,
+                )  # fmt: skip
+        times["marching_cubes"] = time.perf_counter() - t0
     if route == "full":
         fine = full_resolution()
         v_zyx, tri = fine
@@ -492,6 +766,7 @@ def extract_surface(
         route=route,
         marching_cubes_triangles=mc_triangles,
         coarse_missed=coarse_missed,
+        fine_fraction=fine_fraction,
         small_piece_triangles=removed,
         outward_fraction=outward,
         seconds={k: round(v, 3) for k, v in times.items()},
