@@ -265,16 +265,17 @@ def _coarse_misses(f, level, margin_hu: float = 0.0) -> np.ndarray:
       to a structure (membrane, gap, speck) two voxels or more from any coarse
       surface.
     - thin: a tissue voxel at most three voxels thin along some axis (air
-      within two voxels before and after it), above the level by more than
+      within two voxels before and after it), beyond the level by more than
       ``margin_hu``, whose smallest coarse element (edge, face or cell) has an
       air corner: coarse marching cubes decides the topology there from the
-      corners alone, which is how a thin oblique membrane gets holes (and a
-      sharp edge gets truncated). Corners and rims of thick tissue (air on one
-      side only) and narrow air gaps (a crevice's rounded bottom) are not
-      found: the step-2 surface misses them by at most a voxel or two. The
-      margin (a few noise standard deviations) keeps out the one-voxel bumps
-      noise raises where the level runs along a voxel layer; voxels the mask
-      moved in carry a value well above it.
+      corners alone, which is how a thin oblique membrane gets holes and a
+      sharp edge gets truncated. Likewise thin air (a narrow gap, the bottom of
+      a crevice between organs) that the coarse grid would bridge. Corners of
+      thick tissue or air (the other side on one side only) are not found:
+      there the step-2 surface is within a fraction of a voxel. The margin (a
+      few noise standard deviations) keeps out the one-voxel bumps noise raises
+      where the level runs along a voxel layer; voxels the mask moved carry
+      values well beyond it.
     """
     inside = f > level
     c = inside[::2, ::2, ::2]
@@ -292,35 +293,36 @@ def _coarse_misses(f, level, margin_hu: float = 0.0) -> np.ndarray:
                 found.append(np.argwhere(settled & (fine != all_in)) * 2 + (pz, py, px))
     del settled, all_in, any_in
 
-    strong = f > level + margin_hu
-    thin = np.zeros(inside.shape, bool)
-    air = ~inside
-    for axis in range(3):
-        # Air within two voxels before and within two after: at most three voxels thick.
-        n = inside.shape[axis]
+    for tissue_side in (True, False):
+        # Thin tissue (air within two voxels either side along an axis), then thin air.
+        solid = inside if tissue_side else ~inside
+        clear = f > level + margin_hu if tissue_side else f <= level - margin_hu
+        thin = np.zeros(inside.shape, bool)
+        for axis in range(3):
+            n = inside.shape[axis]
 
-        def part(a, b):
-            sl = [slice(None)] * 3
-            sl[axis] = slice(a, n - 4 + a if b is None else b)
-            return tuple(sl)
+            def part(a):
+                sl = [slice(None)] * 3
+                sl[axis] = slice(a, n - 4 + a)
+                return tuple(sl)
 
-        before = air[part(0, None)] | air[part(1, None)]
-        after = air[part(3, None)] | air[part(4, None)]
-        thin[part(2, None)] |= strong[part(2, None)] & before & after
-    for pz in range(2):
-        for py in range(2):
-            for px in range(2):
-                if pz == py == px == 0:
-                    continue  # coarse samples themselves are never misplaced
-                # Voxels (2a+pz, 2b+py, 2c+px); their coarse element's corners are a+{0,pz}, ...
-                nb = (nz if pz else nz + 1, ny if py else ny + 1, nx if px else nx + 1)
-                all_corners = np.ones(nb, bool)
-                for dz in range(pz + 1):
-                    for dy in range(py + 1):
-                        for dx in range(px + 1):
-                            all_corners &= c[dz : dz + nb[0], dy : dy + nb[1], dx : dx + nb[2]]
-                fine = thin[pz : pz + 2 * nb[0] : 2, py : py + 2 * nb[1] : 2, px : px + 2 * nb[2] : 2]
-                found.append(np.argwhere(fine & ~all_corners) * 2 + (pz, py, px))
+            before = ~solid[part(0)] | ~solid[part(1)]
+            after = ~solid[part(3)] | ~solid[part(4)]
+            thin[part(2)] |= clear[part(2)] & before & after
+        for pz in range(2):
+            for py in range(2):
+                for px in range(2):
+                    if pz == py == px == 0:
+                        continue  # coarse samples themselves are never misplaced
+                    # Voxels (2a+pz, 2b+py, 2c+px); their coarse element's corners are a+{0,pz}, ...
+                    nb = (nz if pz else nz + 1, ny if py else ny + 1, nx if px else nx + 1)
+                    all_corners = np.ones(nb, bool)
+                    for dz in range(pz + 1):
+                        for dy in range(py + 1):
+                            for dx in range(px + 1):
+                                all_corners &= c[dz : dz + nb[0], dy : dy + nb[1], dx : dx + nb[2]] == tissue_side
+                    fine = thin[pz : pz + 2 * nb[0] : 2, py : py + 2 * nb[1] : 2, px : px + 2 * nb[2] : 2]
+                    found.append(np.argwhere(fine & ~all_corners) * 2 + (pz, py, px))
     return np.concatenate(found)
 
 
