@@ -194,7 +194,8 @@ def test_ct_threshold_surface_lies_within_half_a_voxel_of_the_true_surface(phant
     assert np.median(unsigned) < 0.35 * h and np.percentile(unsigned, 95) < 0.5 * h
     # The offset is the partial-volume one the truth records (the level sits outside).
     signed = phantom.anatomy.distance(sample, fascia=phantom.frame.fascia)[0]
-    assert np.median(signed) == pytest.approx(phantom.truth.doc["ct"]["threshold_offset_mm"], abs=0.08)
+    offsets = phantom.truth.doc["ct"]["threshold_offset_mm"].values()
+    assert min(offsets) - 0.05 < np.median(signed) < max(offsets) + 0.05
 
 
 def test_a_threshold_gets_membranes_pockets_and_metal_wrong_and_the_edits_fix_them(phantom):
@@ -242,7 +243,10 @@ def test_ct_endoscope_agrees_with_the_true_pose(phantom):
     metal = voxel_points(img, np.argwhere(phantom.hu >= 2885))
     axis = np.linalg.svd(metal - metal.mean(axis=0), full_matrices=False)[2][0]
     axis *= np.sign(axis @ frame.shaft_direction)
-    shaft = metal[metal @ axis < (metal @ axis).max() - 15.0]  # the cylinder, without the bevelled tip
+    along = metal @ axis
+    # The cylinder alone: without the bevelled tip or the cut where it leaves the volume.
+    shaft = metal[(along < along.max() - 15.0) & (along > along.min() + 15.0)]
+    assert len(shaft) > 500
     centre = shaft.mean(axis=0)
     axis = np.linalg.svd(shaft - centre, full_matrices=False)[2][0]
     axis *= np.sign(axis @ frame.shaft_direction)

@@ -147,3 +147,23 @@ def test_endoscope_pinholes_sit_inside_the_shaft_behind_the_pupils():
     assert np.all(np.abs(pose.distance(pose.pupils)) < 0.05)
     flat = place_endoscope(Endoscope(0.0), right, ct_from_cam)
     assert np.allclose(flat.axis, view)
+
+
+def test_box_gauss_profile_is_the_voxel_integral_of_the_blurred_edge():
+    # Analytic: F(x) = mean over the box of Phi((x - u) / s), by quadrature.
+    from servct_reg.phantom.response import box_gauss_fraction, threshold_depth, voxel_response
+
+    box, psf = 0.78, 0.234
+    x = np.linspace(-1.5, 1.5, 61)
+    u = np.linspace(-box / 2, box / 2, 4001)
+    quadrature = ndtr((x[:, None] - u[None]) / psf).mean(axis=1)
+    assert np.abs(box_gauss_fraction(x, box, psf) - quadrature).max() < 1e-4
+    # Limits: no box -> Gaussian edge; tiny blur -> linear ramp over the voxel.
+    assert np.allclose(box_gauss_fraction(x, 0.0, psf), ndtr(x / psf))
+    ramp = np.clip(0.5 + x / 1.0, 0, 1)
+    assert np.abs(box_gauss_fraction(x, 1.0, 1e-4) - ramp).max() < 1e-3
+    # A voxel's extent along an axis normal is that axis' spacing.
+    response = voxel_response(np.eye(3), (0.42, 0.42, 0.78), 0.3)
+    assert np.allclose(response.box, [0.42, 0.42, 0.78]) and np.allclose(response.psf, [0.126, 0.126, 0.234])
+    d = threshold_depth(0.3, box, psf)
+    assert box_gauss_fraction(-d, box, psf) == pytest.approx(0.3, abs=1e-9) and d > 0

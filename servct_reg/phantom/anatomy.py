@@ -32,7 +32,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation
-from scipy.special import ndtr
 
 from .. import frames
 from .materials import Material
@@ -88,6 +87,9 @@ class Anatomy:
     membranes : tuple of Membrane
     landmarks : dict
         Named points in the anatomy frame that views aim at.
+    landmark_normals : dict
+        For some landmarks, the unit outward direction from which they are best
+        seen (anatomy frame); views tilt about it instead of straight down.
     """
 
     ct_from_anatomy: np.ndarray
@@ -97,6 +99,7 @@ class Anatomy:
     pockets: tuple
     membranes: tuple
     landmarks: dict
+    landmark_normals: dict
 
     # -- frames -------------------------------------------------------------
     @property
@@ -113,6 +116,11 @@ class Anatomy:
 
     def landmark_ct(self, name: str) -> np.ndarray:
         return self.to_ct(self.landmarks[name])[0]
+
+    def landmark_normal_ct(self, name: str):
+        """The outward direction a landmark is seen from, in CT coordinates (None: straight down)."""
+        n = self.landmark_normals.get(name)
+        return None if n is None else self.ct_from_anatomy[:3, :3] @ n
 
     def solids(self, fascia: bool) -> tuple:
         """The organs in union order (the wall first), with the fascia if present."""
@@ -132,15 +140,15 @@ class Anatomy:
             inside &= (p[:, k] >= lo[k]) & (p[:, k] <= hi[k])
         return np.flatnonzero(inside)
 
-    def _evaluate(self, p, fascia: bool, margin: float, sigma=None):
-        """Union distance, nearest solid and (with ``sigma``) the union occupancy
-        ``1 - prod(1 - Phi(-d_i / sigma))`` of anatomy-frame points."""
+    def _evaluate(self, p, fascia: bool, margin: float, keep: bool = False):
+        """Union distance and nearest solid of anatomy-frame points; with ``keep``,
+        also each solid's (selection, distance) for the union occupancy."""
         solids = self.solids(fascia)
         box = (p.min(axis=0), p.max(axis=0)) if len(p) else (np.zeros(3), np.zeros(3))
         d = solids[0].shape.distance(p)
         best = d.copy()
         nearest = np.zeros(len(p), dtype=np.intp)
-        free = None if sigma is None else 1.0 - ndtr(-d / sigma)
+        parts = [(slice(None), d.copy())] if keep else None
         for index, organ in enumerate(solids[1:], start=1):
             lo, hi = organ.shape.bounds()
             sel = self._select(p, lo, hi, margin, box)
@@ -154,9 +162,9 @@ class Anatomy:
             closer = di < best[sel]
             best[sel] = np.where(closer, di, best[sel])
             nearest[sel] = np.where(closer, index, nearest[sel])
-            if free is not None:
-                free[sel] *= 1.0 - ndtr(-di / sigma)
-        return d, nearest, free
+            if keep:
+                parts.append((sel, di))
+        return d, nearest, parts
 
     def distance(self, points_ct, fascia: bool = True, margin: float = 10.0):
         """Signed distance (mm) to the true tissue surface, and the nearest solid.
@@ -190,17 +198,26 @@ class Anatomy:
         table = np.array([int(o.material) for o in self.solids(fascia)], dtype=np.uint8)
         return table[nearest]
 
-    def occupancy(self, points_ct, sigma_mm: float, fascia: bool = True):
+    def occupancy(self, points_ct, response, fascia: bool = True):
         """Partial-volume tissue fraction seen by a CT voxel at each point.
 
-        Paper section 2.3. A voxel integrates the tissue indicator over its
-        footprint (box) blurred by the scanner's point spread; both are modelled
-        as one Gaussian of ``sigma_mm``, and for a locally flat surface at signed
-        distance ``d`` the fraction is ``Phi(-d / sigma)``. Thin structures use
-        the exact slab form so that they fade as they would: a sheet of thickness
-        ``t`` gives ``Phi((t/2 - s)/sigma) - Phi((-t/2 - s)/sigma)``, an air pocket
-        is subtracted from its host (``Phi(-d_host) - Phi(-d_pocket)``), and
-        narrow gaps between organs use the union ``1 - prod(1 - Phi(-d_i))``.
+        Paper section 2.3. For a locally flat surface at signed distance ``d`` the
+        fraction is ``F(-d)``, the voxel's edge profile (:mod:`.response`). Thin
+        structures use the exact slab forms so that they fade as they would: a
+        sheet of thickness ``t`` gives ``F(t/2 - s) - F(-t/2 - s)``, an air pocket
+        is subtracted from its host (``F(-d_host) - F(-d_pocket)``), and narrow
+        gaps between organs use the union ``1 - prod(1 - F(-d_i))``.
+
+        Parameters
+        ----------
+        points_ct : (N, 3) array_like
+        response : float, response object or callable
+            A Gaussian sigma (mm); an object with ``fraction(x, sel)`` and
+            ``reach``; or a callable that gets the union's signed distance of the
+            points (N,) and returns such an object (so that the caller can set
+            each point's profile from the surface normal); if it also has
+            ``for_normals(normals_ct)``, membranes use their own normals.
+        fascia : bool
 
         Returns
         -------
@@ -209,16 +226,30 @@ class Anatomy:
             :class:`Material` of the tissue at each point (for its HU); the
             wall's subcutaneous layer reads as FAT.
         """
+        from .response import GaussianResponse
+
         p = self.to_anatomy(points_ct)
         solids = self.solids(fascia)
-        margin = 6.0 * sigma_mm + max(o.blend_mm for o in solids) + 1.0
+        blend = max(o.blend_mm for o in solids)
+        if np.isscalar(response):
+            response = GaussianResponse(float(response))
+        # Culling margin: the widest profile (a bound, before the per-point one is known).
+        margin = (response.reach if hasattr(response, "reach") else 6.0) + blend + 1.0
         box = (p.min(axis=0), p.max(axis=0)) if len(p) else (np.zeros(3), np.zeros(3))
-        d, nearest, free = self._evaluate(p, fascia, margin, sigma=sigma_mm)
-        occ = np.maximum(ndtr(-d / sigma_mm), 1.0 - free)
+        d, nearest, parts = self._evaluate(p, fascia, margin, keep=True)
+        # A response that depends on the surface's direction gets it for the membranes' own normals.
+        along_normals = getattr(response, "for_normals", None)
+        if callable(response) and not hasattr(response, "fraction"):
+            response = response(d)
+        free = np.ones(len(p))
+        for sel, di in parts:
+            free[sel] *= 1.0 - response.fraction(-di, sel)
+        occ = np.maximum(response.fraction(-d), 1.0 - free)
         for pocket in self.pockets:
             sel = self._select(p, *pocket.shape.bounds(), margin, box)
-            sel = slice(None) if sel is None else sel
-            occ[sel] -= ndtr(-pocket.shape.distance(p[sel]) / sigma_mm)
+            sel = np.arange(len(p)) if sel is None else sel
+            if len(sel):
+                occ[sel] -= response.fraction(-pocket.shape.distance(p[sel]), sel)
         occ = np.clip(occ, 0.0, 1.0)
 
         material = self.materials_of(nearest, fascia)
@@ -232,7 +263,17 @@ class Anatomy:
             if len(sel) == 0:
                 continue
             s, t, edge = membrane.sheet.mid_distance(p[sel])
-            occ_m = (ndtr((0.5 * t - s) / sigma_mm) - ndtr((-0.5 * t - s) / sigma_mm)) * ndtr(edge / sigma_mm)
+            if along_normals is not None:
+                radial = p[sel] - membrane.sheet.centre
+                radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+                sheet_response = along_normals(radial @ self.ct_from_anatomy[:3, :3].T)
+
+                def fraction(x):
+                    return sheet_response.fraction(x)
+            else:
+                def fraction(x, sel=sel):
+                    return response.fraction(x, sel)
+            occ_m = (fraction(0.5 * t - s) - fraction(-0.5 * t - s)) * fraction(edge)
             more = occ_m > occ[sel]
             material[sel[more]] = int(Material.MEMBRANE)
             occ[sel] = np.maximum(occ[sel], occ_m)
@@ -414,24 +455,26 @@ def _place_pocket(union_distance, hosts, radii, roof_mm, name) -> Pocket:
     k = np.arange(200)
     zk = 1 - 2 * (k + 0.5) / len(k)
     sphere = np.stack([np.sqrt(1 - zk**2) * np.cos(golden * k), zk, np.sqrt(1 - zk**2) * np.sin(golden * k)], axis=1)
-    for host in hosts:
-        ell = host.shape
-        rot, r = np.asarray(ell.rotation), np.asarray(ell.radii)
-        size = np.minimum(radii, 0.45 * np.sort(r)[[2, 0, 1]])
-        for u in directions:
-            apex = _support_point(ell, u)
-            normal = rot @ ((rot.T @ (apex - ell.centre)) / (r * r))
-            normal /= np.linalg.norm(normal)
-            if union_distance(apex[None], skip=host.name)[0] < 1.0:
-                continue
-            column = apex + np.linspace(2.0, 30.0, 12)[:, None] * normal
-            if union_distance(column).min() < 1.0:
-                continue
-            pocket = Ellipsoid(apex - normal * (roof_mm + size[1]), size, _frame_with_y(normal))
-            surface = pocket.centre + (sphere * size) @ pocket.rotation.T
-            if ell.distance(surface).max() > -0.5 * roof_mm:
-                continue
-            return Pocket(name, host.name, pocket, roof_mm)
+    # Prefer a point the endoscope can see from far away; accept a shorter clear column if none is.
+    for column_mm in (60.0, 45.0, 30.0):
+        for host in hosts:
+            ell = host.shape
+            rot, r = np.asarray(ell.rotation), np.asarray(ell.radii)
+            size = np.minimum(radii, 0.45 * np.sort(r)[[2, 0, 1]])
+            for u in directions:
+                apex = _support_point(ell, u)
+                normal = rot @ ((rot.T @ (apex - ell.centre)) / (r * r))
+                normal /= np.linalg.norm(normal)
+                if union_distance(apex[None], skip=host.name)[0] < 1.0:
+                    continue
+                column = apex + np.arange(2.0, column_mm, 0.25)[:, None] * normal  # fine: membranes are thin
+                if union_distance(column).min() < 1.0:
+                    continue
+                pocket = Ellipsoid(apex - normal * (roof_mm + size[1]), size, _frame_with_y(normal))
+                surface = pocket.centre + (sphere * size) @ pocket.rotation.T
+                if ell.distance(surface).max() > -0.5 * roof_mm:
+                    continue
+                return Pocket(name, host.name, pocket, roof_mm)
     raise RuntimeError(f"no exposed host for {name}")  # a layout bug, not user input
 
 
@@ -477,7 +520,7 @@ def make_anatomy(experiment: int, seed: int) -> Anatomy:
         return float(wall_shape.floor_y(x, z)) - height_above + sink
 
     organs = []
-    landmarks = {}
+    landmarks, normals = {}, {}
 
     # Kidney: retroperitoneal, half sunk into the posterior wall.
     kx, kz = mirror * rng.uniform(-44.0, -38.0), rng.uniform(-8.0, 0.0)
@@ -580,8 +623,9 @@ def make_anatomy(experiment: int, seed: int) -> Anatomy:
     anchors = _loop_anchors(loop1, r1) + _loop_anchors(loop2, r2) + _loop_anchors(loop3, r3)
     first = _place_membrane(rng, union_distance, anchors, "membrane_1")
     membranes = [first, _place_membrane(rng, union_distance, anchors, "membrane_2", avoid=[first])]
-    landmarks["membrane_1"] = membranes[0].sheet.point(np.zeros(1), np.zeros(1))[0]
-    landmarks["membrane_2"] = membranes[1].sheet.point(np.zeros(1), np.zeros(1))[0]
+    for membrane in membranes:
+        landmarks[membrane.name] = membrane.sheet.point(np.zeros(1), np.zeros(1))[0]
+        normals[membrane.name] = -membrane.sheet.axis
 
     # Air pockets with 0.1 mm roofs, under an exposed point of a fat lobule and
     # of a liver lobe.
@@ -589,14 +633,25 @@ def make_anatomy(experiment: int, seed: int) -> Anatomy:
     fat_hosts = sorted((o for o in organs if o.material == Material.FAT),
                        key=lambda o: np.linalg.norm(o.shape.centre - landmarks["membrane_1"]))
     liver_hosts = [o for o in organs if o.material == Material.LIVER]
+    def clear_distance(points, skip=None):
+        """Distance to tissue including the membranes (which could hide a pocket)."""
+        d = union_distance(points, skip)
+        for membrane in membranes:
+            s, t, edge = membrane.sheet.mid_distance(points)
+            d = np.minimum(d, np.where(edge > 0, np.abs(s) - 0.5 * t, np.inf))
+        return d
+
     pockets = [
-        _place_pocket(union_distance, fat_hosts, np.array([4.5, 2.5, 5.0]), 0.1, "pocket_fat"),
-        _place_pocket(union_distance, liver_hosts, np.array([5.0, 2.5, 4.0]), 0.1, "pocket_liver"),
+        _place_pocket(clear_distance, fat_hosts, np.array([4.5, 2.5, 5.0]), 0.1, "pocket_fat"),
+        _place_pocket(clear_distance, liver_hosts, np.array([5.0, 2.5, 4.0]), 0.1, "pocket_liver"),
     ]
     for pocket in pockets:
         landmarks[pocket.name] = pocket.shape.centre + pocket.shape.rotation[:, 1] * pocket.shape.radii[1]
+        normals[pocket.name] = pocket.shape.rotation[:, 1].copy()
 
     landmarks["membrane_pocket"] = 0.5 * (landmarks["membrane_1"] + landmarks["pocket_fat"])
+    both = normals["membrane_1"] + normals["pocket_fat"]
+    normals["membrane_pocket"] = both / np.linalg.norm(both)
 
     # Where the animal lies in the scanner: a few degrees off the scanner axes.
     ct_from_anatomy = frames.rigid(
@@ -604,4 +659,5 @@ def make_anatomy(experiment: int, seed: int) -> Anatomy:
         _jitter(rng, [14.0, -22.0, -236.0], [4.0, 4.0, 4.0]),
     )
     return Anatomy(ct_from_anatomy, wall, tuple(organs), fascia, tuple(pockets), tuple(membranes),
-                   {k: np.asarray(v, dtype=np.float64) for k, v in landmarks.items()})
+                   {k: np.asarray(v, dtype=np.float64) for k, v in landmarks.items()},
+                   {k: np.asarray(v, dtype=np.float64) / np.linalg.norm(v) for k, v in normals.items()})

@@ -7,11 +7,14 @@ between scans). A voxel's value is
     HU = (1 - occ_metal) * HU + occ_metal * HU_metal               (metal)
          + streaks(metal) + noise,   clipped to [-1024, 3071]
 
-where the occupancies come from the signed distances through one Gaussian
-response of ``sigma`` (voxel box plus point spread, :meth:`.anatomy.Anatomy.occupancy`),
-so the CT and the true surface share one geometry. The tissue-air -700 HU
-level then sits about 0.55 sigma (a quarter voxel) outside the true surface,
-as partial volume places it on a real scanner.
+where the occupancies come from the signed distances through the voxel's
+box-Gaussian edge profile along the local surface normal (:mod:`.response`,
+:meth:`.anatomy.Anatomy.occupancy`; the normal is the gradient of the distance
+over each block of voxels), so the CT and the true surface share one geometry
+and thick slices blur surfaces facing along the slice axis more. The
+tissue-air -700 HU level then sits about a quarter voxel outside the true
+surface, as partial volume places it on a real scanner
+(:func:`threshold_offsets`).
 
 Metal streaks: in every axial plane (constant k) that cuts the shaft, bright and
 dark rays radiate from the metal, ``A cos(n theta + phase) exp(-r / decay)``,
@@ -35,10 +38,10 @@ import numpy as np
 import SimpleITK as sitk
 from scipy.ndimage import distance_transform_edt, gaussian_filter
 from scipy.spatial.transform import Rotation
-from scipy.special import ndtr
 
 from ..outputs import atomic_file
 from .materials import Material
+from .response import threshold_depth, voxel_response
 from .surface import Grid
 
 HU_AIR = -1000.0
@@ -90,9 +93,44 @@ class CTModel:
     streak_rays: int = 11
 
     def sigma_mm(self, spacing) -> float:
-        """The combined voxel-box and point-spread sigma (mm) for a voxel spacing."""
+        """The standard deviation (mm) of an isotropic Gaussian equivalent to the
+        response of a voxel of the geometric-mean spacing (box plus point spread)."""
         h = float(np.prod(np.asarray(spacing, dtype=np.float64)) ** (1.0 / 3.0))
         return float(np.sqrt(h * h / 12.0 + (self.psf_sigma_voxels * h) ** 2))
+
+
+def threshold_offsets(model: CTModel, spacing, threshold_hu: float = -700.0, tissue_hu: float = 45.0) -> dict:
+    """How far outside the true surface a flat soft-tissue surface's ``threshold_hu``
+    level sits (mm), for surfaces facing along each grid axis (i, j, k)."""
+    fraction = (threshold_hu - HU_AIR) / (tissue_hu - HU_AIR)
+    out = {}
+    for name, axis in (("i", 0), ("j", 1), ("k", 2)):
+        h = float(np.asarray(spacing, dtype=np.float64)[axis])
+        out[name] = threshold_depth(fraction, h, model.psf_sigma_voxels * h)
+    return out
+
+
+class _BlockResponse:
+    """The voxel response over one block, with each voxel's profile set by the
+    surface normal there (the gradient of the signed distance over the block)."""
+
+    def __init__(self, shape, grid: Grid, psf_voxels):
+        self.shape, self.spacing, self.psf = tuple(int(s) for s in shape), np.asarray(grid.spacing, float), psf_voxels
+        self.direction = np.asarray(grid.direction, dtype=np.float64)
+        self.reach = float(np.max(self.spacing)) * (1.0 + 6.0 * psf_voxels)
+
+    def for_normals(self, normals_ct):
+        """The response for surfaces with the given unit normals (CT frame)."""
+        return voxel_response(np.asarray(normals_ct) @ self.direction, self.spacing, self.psf)
+
+    def __call__(self, d):
+        field = np.asarray(d, dtype=np.float64).reshape(self.shape)
+        grad = [np.gradient(field, h, axis=a) if n > 1 else np.zeros_like(field)
+                for a, (n, h) in enumerate(zip(self.shape, self.spacing))]
+        normal = np.stack([g.ravel() for g in grad], axis=1)
+        norm = np.linalg.norm(normal, axis=1, keepdims=True)
+        normal = np.where(norm > 1e-6, normal / np.maximum(norm, 1e-12), 1.0 / np.sqrt(3.0))
+        return voxel_response(normal, self.spacing, self.psf)
 
 
 @dataclass(frozen=True)
@@ -145,14 +183,11 @@ class CTVolume:
     grid : Grid
     metal_fraction : (K, J, I) ndarray of float32
         Metal occupancy (the endoscope), for diagnostics and edits.
-    sigma_mm : float
-        The response sigma used.
     """
 
     hu: np.ndarray
     grid: Grid
     metal_fraction: np.ndarray = field(repr=False)
-    sigma_mm: float = 0.0
 
     def image(self) -> sitk.Image:
         return to_image(self.hu, self.grid)
@@ -210,7 +245,6 @@ def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed:
     CTVolume
     """
     rng = np.random.default_rng([int(seed), 303])
-    sigma = model.sigma_mm(grid.spacing)
     n_waves = 3
     waves = rng.normal(size=(n_waves, 3))
     waves *= (2 * np.pi / rng.uniform(20.0, 45.0, (n_waves, 1))) / np.linalg.norm(waves, axis=1, keepdims=True)
@@ -223,7 +257,7 @@ def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed:
     hu = np.full(size[::-1], HU_AIR, dtype=np.float32)
     metal = np.zeros(size[::-1], dtype=np.float32)
     half_diag = 0.5 * block * float(np.linalg.norm(grid.spacing))
-    reach = 1.5 * half_diag + 6.0 * sigma + 2.0
+    reach = 1.5 * half_diag + float(np.max(grid.spacing)) * (1.0 + 6.0 * model.psf_sigma_voxels) + 2.0
     starts = list(_blocks(grid, block))
     centres = grid.points(np.array([s + (n - 1) / 2.0 for s, n in starts]))
     d_tissue = anatomy.distance(centres, fascia=fascia)[0]
@@ -235,12 +269,14 @@ def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed:
         points = grid.block_points(start, shape)
         sl = tuple(slice(s, s + n) for s, n in zip(start[::-1], shape[::-1]))
         value = np.full(len(points), HU_AIR)
+        response = _BlockResponse(shape, grid, model.psf_sigma_voxels)
         if near_tissue:
-            occ, material = anatomy.occupancy(points, sigma, fascia=fascia)
+            occ, material = anatomy.occupancy(points, response, fascia=fascia)
             tissue = hu_table[material] + _texture(points, texture)
             value = HU_AIR + occ * (tissue - HU_AIR)
         if near_metal:
-            occ_m = ndtr(-pose.distance(points) / sigma)
+            d_metal = pose.distance(points)
+            occ_m = response(d_metal).fraction(-d_metal)
             value = (1.0 - occ_m) * value + occ_m * model.metal_hu
             metal[sl] = occ_m.reshape(tuple(shape)).transpose(2, 1, 0)
         hu[sl] = value.reshape(tuple(shape)).transpose(2, 1, 0)
@@ -253,7 +289,7 @@ def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed:
         noise /= max(float(noise.std()), 1e-12)
     hu += model.noise_hu * noise
     out = np.clip(np.rint(hu), HU_MIN, HU_MAX).astype(np.int16)
-    return CTVolume(out, grid, metal, sigma)
+    return CTVolume(out, grid, metal)
 
 
 def _streaks(metal, grid: Grid, model: CTModel, rng) -> np.ndarray:

@@ -38,7 +38,8 @@ from ..reference import render_reference
 from .anatomy import make_anatomy
 from .case import case_toml, write_case_toml
 from .chessboard import render_chessboard_pairs
-from .ct import PRESET_GEOMETRY, TISSUE_HU, CTGeometry, CTModel, ct_grid, synthesize_ct, to_image, write_nifti
+from .ct import (PRESET_GEOMETRY, TISSUE_HU, CTGeometry, CTModel, ct_grid, synthesize_ct, threshold_offsets,
+                 to_image, write_nifti)
 from .edits import hand_edits
 from .endoscope import Endoscope
 from .imaging import ImagingOptions, render_raw_pair
@@ -46,7 +47,7 @@ from .marks import clicked_marks, true_marks
 from .optics import da_vinci_rig
 from .surface import true_surface
 from .truth import FORMAT_VERSION, TRUTH_FILE, write_truth
-from .views import VIEWS, sample_view
+from .views import VIEWS, sample_view_or_fallback
 
 log = logging.getLogger(__name__)
 
@@ -255,7 +256,10 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                 lap("surface")
             surface, scene, surface_name = surfaces[spec.fascia]
 
-            view = sample_view(anatomy, scene, rig, scope, spec, _rng(seed, exp, frame_id, 4))
+            view = sample_view_or_fallback(anatomy, scene, rig, scope, spec, _rng(seed, exp, frame_id, 4))
+            if view.requested is not None:
+                log.warning("frame %s: no pose for %r in this layout; using %r instead", fid, spec.name,
+                            f"{view.spec.name} ({view.spec.landmark}, must see {list(view.spec.must_see)})")
             pose = view.pose
             lap("views")
 
@@ -298,9 +302,11 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
             })
             truth_frames.append({
                 "id": frame_id,
-                "view": {"name": spec.name, "landmark": spec.landmark, "aim_point": view.aim_point,
+                "view": {"name": view.spec.name, "landmark": view.spec.landmark,
+                         "must_see": list(view.spec.must_see), "aim_point": view.aim_point,
                          "coverage": view.coverage, "depth_p2_p98_mm": view.depth_range_mm,
-                         "attempts": view.attempts},
+                         "attempts": view.attempts,
+                         "requested": None if view.requested is None else view.requested.name},
                 "fascia": spec.fascia,
                 "surface": surface_name,
                 "left_raw_from_ct": pose.left_raw_from_ct,
@@ -323,7 +329,7 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                     "disparity_px": [float(valid.min()), float(valid.max())] if len(valid) else None,
                 },
             })
-            log.info("frame %s: %s, %d pose attempts, depth %.0f-%.0f mm", fid, spec.name, view.attempts,
+            log.info("frame %s: %s, %d pose attempts, depth %.0f-%.0f mm", fid, view.spec.name, view.attempts,
                      *view.depth_range_mm)
 
         pairs = render_chessboard_pairs(rig, BOARD, SQUARE_MM, options.n_calibration_pairs,
@@ -351,10 +357,12 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                           "pinhole_offset_mm": scope.pinhole_offset_mm,
                           "pinhole_offset_meaning": "effective pinholes = pupils - offset * shaft direction"},
             "ct": {"origin": grid.origin, "spacing": grid.spacing, "direction": grid.direction,
-                   "size": grid.size, "sigma_mm": model.sigma_mm(grid.spacing),
+                   "size": grid.size,
                    "model": {k: getattr(model, k) for k in model.__dataclass_fields__},
                    "tissue_hu": {m.name: v for m, v in TISSUE_HU.items()},
-                   "threshold_offset_mm": threshold_offset_mm(model, grid.spacing, -700.0),
+                   "threshold_offset_mm": threshold_offsets(model, grid.spacing, -700.0),
+                   "threshold_offset_meaning": ("how far outside the true surface the -700 HU level of a flat "
+                                                "45 HU surface sits, for surfaces facing along grid axis i, j or k"),
                    "edits_labels": {"1": "add to the tissue mask", "2": "remove from the tissue mask"}},
             "surface": {
                 "meaning": ("the tissue-air boundary seen from the cavity: zero level of the anatomy's signed "
@@ -385,12 +393,3 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
 
 def marks_dict(marks) -> dict:
     return {"left_camera": marks.left_camera, "right_camera": marks.right_camera, "target": marks.target}
-
-
-def threshold_offset_mm(model: CTModel, spacing, threshold_hu: float, tissue_hu: float = 45.0) -> float:
-    """How far outside the true surface a flat soft-tissue surface's ``threshold_hu``
-    level sits (mm), from the partial-volume model."""
-    from scipy.special import ndtri
-
-    fraction = (threshold_hu - (-1000.0)) / (tissue_hu + 1000.0)
-    return float(-ndtri(fraction) * model.sigma_mm(spacing))

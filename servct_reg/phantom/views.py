@@ -12,12 +12,15 @@ full, well-spread depth range:
   from around the shaft, backwards, hit nothing) and leaves the body through
   the opened cavity;
 * at least 97 % of the left raw image sees tissue, nothing closer than
-  ``min_depth_mm`` and at most 2 % beyond ``max_depth_mm``.
+  ``min_depth_mm`` and at most 2 % beyond ``max_depth_mm``;
+* the landmarks the view must show are in the image and not hidden.
+
+If poses keep failing, the tilt and distance ranges widen in four stages.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -42,7 +45,8 @@ class ViewSpec:
     distance_mm : (float, float)
         Range of the distance from the left pinhole to the aimed surface point.
     tilt_deg : (float, float)
-        Range of the angle between the optical axis and straight down (posterior).
+        Range of the angle between the optical axis and straight down
+        (posterior), or the landmark's inward normal when it has one.
     must_see : tuple of str
         Landmarks that must be in the left image (40 px inside) and not hidden.
     """
@@ -100,6 +104,8 @@ class SampledView:
         2nd and 98th percentile of the left raw depth.
     attempts : int
         Poses drawn before this one was accepted.
+    requested : ViewSpec or None
+        The specification asked for, when ``spec`` is a fallback from it.
     """
 
     spec: ViewSpec
@@ -108,6 +114,7 @@ class SampledView:
     coverage: float
     depth_range_mm: tuple
     attempts: int
+    requested: ViewSpec | None = None
 
 
 def _camera_rotation(v, x_hint, roll_rad) -> np.ndarray:
@@ -178,16 +185,22 @@ def sample_view(anatomy, scene: SurfaceScene, rig, scope: Endoscope, spec: ViewS
         When no pose passes within ``max_attempts`` (a layout bug, not bad input).
     """
     rot_anat = anatomy.ct_from_anatomy[:3, :3]
-    down, lateral = rot_anat[:, 1], rot_anat[:, 0]
+    lateral = rot_anat[:, 0]
+    normal = anatomy.landmark_normal_ct(spec.landmark)
+    # Look along the landmark's inward normal when it has one, else straight down.
+    down = rot_anat[:, 1] if normal is None else -normal
     aim = anatomy.landmark_ct(spec.landmark)
     right_centre = frames.camera_centre(rig.right_from_left)
     directions = rig.raw_directions("left")[::stride, ::stride]
+    stages = 4  # widen the tilt and distance ranges stage by stage if poses keep failing
     for attempt in range(1, max_attempts + 1):
-        tilt = np.radians(rng.uniform(*spec.tilt_deg))
+        stage = min((attempt - 1) * stages // max_attempts, stages - 1)
+        tilt = np.radians(rng.uniform(spec.tilt_deg[0], spec.tilt_deg[1] + 8.0 * stage))
         azimuth = rng.uniform(0, 2 * np.pi)
         roll = np.radians(rng.uniform(-35.0, 35.0))
-        distance = rng.uniform(*spec.distance_mm)
-        side = Rotation.from_rotvec(azimuth * down).apply(lateral)
+        distance = rng.uniform(spec.distance_mm[0] - 4.0 * stage, spec.distance_mm[1] + 8.0 * stage)
+        side = np.cross(down, lateral if abs(down @ lateral) < 0.9 else rot_anat[:, 2])
+        side = Rotation.from_rotvec(azimuth * down).apply(side / np.linalg.norm(side))
         v = Rotation.from_rotvec(tilt * side).apply(down)
         hit = scene.cast((aim - 250.0 * v)[None], v[None])
         if not hit.hit[0]:
@@ -218,3 +231,27 @@ def sample_view(anatomy, scene: SurfaceScene, rig, scope: Endoscope, spec: ViewS
             continue
         return SampledView(spec, pose, surface_point, coverage, (float(lo), float(hi)), attempt)
     raise RuntimeError(f"no endoscope pose for view {spec.name!r} in {max_attempts} attempts")
+
+
+def sample_view_or_fallback(anatomy, scene: SurfaceScene, rig, scope: Endoscope, spec: ViewSpec, rng,
+                            **kwargs) -> SampledView:
+    """:func:`sample_view`, relaxing ``spec`` when an animal's layout does not allow it.
+
+    In order: the spec; aimed at its first required landmark only; without
+    required landmarks; an overview of the bowel. The returned view's
+    ``requested`` holds the original spec when a fallback was used.
+    """
+    fallbacks = [spec]
+    if len(spec.must_see) > 1:
+        fallbacks.append(replace(spec, landmark=spec.must_see[0], must_see=spec.must_see[:1]))
+    if spec.must_see:
+        fallbacks.append(replace(spec, must_see=()))
+    fallbacks.append(replace(spec, name=f"overview (instead of {spec.name})", landmark="bowel",
+                             distance_mm=(85.0, 110.0), tilt_deg=(5.0, 30.0), must_see=()))
+    for candidate in fallbacks:
+        try:
+            view = sample_view(anatomy, scene, rig, scope, candidate, rng, **kwargs)
+        except RuntimeError:
+            continue
+        return view if candidate is spec else replace(view, requested=spec)
+    raise RuntimeError(f"no endoscope pose for view {spec.name!r} or its fallbacks")
