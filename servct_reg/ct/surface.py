@@ -430,7 +430,7 @@ def _on_border(v, top):
 
 
 def _fill_loops(v, t, patch, top):
-    """Fill the open loops left among patch vertices; None if one does not close or is ambiguous.
+    """Fill the open loops left among patch vertices; None if one does not close.
 
     Edges touching a vertex outside the patches are closed by coarse triangles
     not in ``t``; open edges along the volume's border are the surface leaving
@@ -442,27 +442,31 @@ def _fill_loops(v, t, patch, top):
     e = e[~np.any(((a <= 1e-9) & (b <= 1e-9)) | ((a >= top - 1e-9) & (b >= top - 1e-9)), axis=1)]
     if len(e) == 0:
         return np.zeros((0, 3), np.int64)
-    starts, counts = np.unique(e[:, 0], return_counts=True)
-    if np.any(counts > 1):
-        return None
-    successor = dict(zip(e[:, 0].tolist(), e[:, 1].tolist()))
+    outgoing = {}
+    for a, b in e.tolist():
+        outgoing.setdefault(a, []).append(b)
     edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
     existing = set(map(tuple, np.sort(edges, axis=1).tolist()))
-    new, seen = [], set()
-    for start in successor:
-        if start in seen:
-            continue
-        cycle, cur = [], start
-        while cur in successor and cur not in seen and len(cycle) < 64:
-            seen.add(cur)
-            cycle.append(cur)
-            cur = successor[cur]
-        if cur != start or len(cycle) < 3:
-            return None
-        fan = _fan(cycle, existing)
-        if fan is None:
-            return None
-        new.extend(fan)
+    new = []
+    for a in sorted(outgoing, key=lambda k: len(outgoing[k])):  # start where loops do not touch
+        while outgoing.get(a):
+            # Trace one loop. Where two loops touch at a vertex (a patch corner on a grid
+            # line), leave it by the edge nearest to where it was entered: the same square.
+            prev, cur = a, outgoing[a].pop()
+            cycle = [a]
+            while cur != a and len(cycle) < 64:
+                cycle.append(cur)
+                options = outgoing.get(cur)
+                if not options:
+                    return None
+                k = int(np.argmin([np.linalg.norm(v[w] - v[prev]) for w in options])) if len(options) > 1 else 0
+                prev, cur = cur, options.pop(k)
+            if cur != a or len(cycle) < 3:
+                return None
+            fan = _fan(cycle, existing)
+            if fan is None:
+                return None
+            new.extend(fan)
     return np.asarray(new, dtype=np.int64).reshape(-1, 3)
 
 
