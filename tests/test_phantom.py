@@ -1,7 +1,7 @@
 """The phantom's case folder and truth (servct-reg phantom, small preset).
 
-One small one-frame phantom is generated per module and read back only through
-public formats (NIfTI via SimpleITK, PNG via OpenCV, Slicer markups, JSON,
+The session's small one-frame Experiment 1 phantom (tests/conftest.py) is read
+back only through public formats (NIfTI via SimpleITK, PNG via OpenCV, Slicer markups, JSON,
 TOML). Ground truth is the phantom's own truth folder, except where a test says
 "analytic" or uses an independent route (OpenCV projection, SimpleITK
 geometry, the CT's voxels) to check the truth itself.
@@ -41,12 +41,9 @@ SEED = 0
 
 
 @pytest.fixture(scope="module")
-def phantom(tmp_path_factory):
-    out = tmp_path_factory.mktemp("phantom") / "small"
-    result = generate_phantom(out, PhantomOptions(experiment=1, frames=1, seed=SEED, preset="small",
-                                                  calibration_pairs=4))
-    truth = load_truth(result.truth_dir)
-    case = read_case(result.case_path)
+def phantom(phantom_expt1):
+    # The session's Experiment 1 phantom (tests/conftest.py): small preset, one frame, seed 0.
+    result, truth, case = phantom_expt1.result, phantom_expt1.truth, phantom_expt1.case
     inputs = case.frames[0]
     image = sitk.ReadImage(str(inputs.ct))
     edits_image = sitk.ReadImage(str(inputs.segmentation_edits))
@@ -94,7 +91,7 @@ def test_case_folder_holds_every_input_in_public_formats(phantom):
     assert not phantom.result.truth_dir.resolve().is_relative_to(case.folder.resolve())
     left_dir, right_dir = case.calibration.chessboard_dir / "left", case.calibration.chessboard_dir / "right"
     names = sorted(p.name for p in left_dir.glob("*.png"))
-    assert len(names) == 4 and names == sorted(p.name for p in right_dir.glob("*.png"))
+    assert len(names) == 18 and names == sorted(p.name for p in right_dir.glob("*.png"))  # as in the paper
     assert case.calibration.board == (9, 6) and case.calibration.square_mm == 2.5
 
     for path in (inputs.left, inputs.right):
@@ -418,7 +415,7 @@ def test_chessboards_are_found_by_opencv(phantom):
     folder = phantom.case.calibration.chessboard_dir
     paths = sorted(folder.glob("left/*.png")) + sorted(folder.glob("right/*.png"))
     found = [cv2.findChessboardCornersSB(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), (9, 6))[0] for p in paths]
-    assert len(paths) == 8 and np.mean(found) >= 0.9
+    assert len(paths) == 36 and np.mean(found) >= 0.9
 
 
 # -- determinism and the command line ------------------------------------------

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import SimpleITK as sitk
 import trimesh
 from scipy.spatial.transform import Rotation
 from scipy.special import ndtr
@@ -19,7 +18,7 @@ from servct_reg.phantom.anatomy import make_anatomy
 from servct_reg.phantom.ct import CTModel, to_image
 from servct_reg.phantom.endoscope import Endoscope, place_endoscope
 from servct_reg.phantom.shapes import Ellipsoid, Sheet, Tube
-from servct_reg.phantom.surface import Grid, TrueSurface, mesh_distance_field, sheet_mesh
+from servct_reg.phantom.surface import Grid, mesh_distance_field, sheet_mesh
 
 
 def oblique_grid(size=(70, 60, 50), spacing=(0.9, 1.1, 1.3)):
