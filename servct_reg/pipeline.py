@@ -34,7 +34,7 @@ from .case import Case, FrameInputs, read_case
 from .ct.endoscope import EndoscopeOptions, locate_endoscope
 from .ct.io import read_ct
 from .ct.segment import SegmentationOptions, read_edits, segment
-from .ct.surface import SurfaceOptions, surface_from_segmentation
+from .ct.surface import SurfaceOptions, extract_surface, surface_from_segmentation
 from .dataset import Experiment, Frame, ReferenceMaps, write_dataset
 from .errors import InputError
 from .initial_pose import initial_pose, propose_marks
@@ -64,6 +64,7 @@ class BuildOptions:
     estimates: tuple = ("sgbm", "quasidense")  # independent disparities for the outlier rule
     alignment: str = "auto"  # "auto" (multi-start), "manual" (the case's file), or "both" pooled
     camera_centre: str = "tip"  # "tip": pinholes symmetric about the measured tip; "marks": the paper's clicked point
+    surface_level_hu: float | None = None  # iso-level of the surface; None: the tissue threshold (paper)
     naming: str = "reference"
     overlays: bool = True
 
@@ -157,7 +158,10 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     edits = read_edits(inputs.segmentation_edits, ct) if inputs.segmentation_edits else None
     seg = segment(ct, options.segmentation, edits)
     lap("segmentation")
-    surface = surface_from_segmentation(ct, seg, options.surface)
+    if options.surface_level_hu is None:
+        surface = surface_from_segmentation(ct, seg, options.surface)
+    else:
+        surface = extract_surface(ct, seg.tissue, options.surface_level_hu, options.surface)
     scene = SurfaceScene(surface.vertices, surface.triangles, source=f"{inputs.ct} surface")
     lap("surface")
     endo_opts = options.endoscope

@@ -200,11 +200,19 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, u
     maps = [disparity_map(scene, p, stereo) for p in poses]
     reasons = [""] * n
 
+    low = []
     bad3 = {name: np.array([bad3_pct(d, est) for _, d in maps]) for name, est in estimates.items()}
     if bad3:
         table = np.vstack(list(bad3.values()))
-        for i in np.flatnonzero(np.all(table > options.bad3_outlier_pct, axis=0)):
-            reasons[i] = f"Bad3 above {options.bad3_outlier_pct:g} % against every estimate"
+        failing = np.all(table > options.bad3_outlier_pct, axis=0)
+        if failing.all():
+            # The estimates disagree with every alignment: on featureless or specular
+            # views it is the matchers that fail, so the rule cannot pick outliers.
+            low.append(f"every alignment has Bad3 above {options.bad3_outlier_pct:g} % against every "
+                       "independent estimate (rule not applied)")
+        else:
+            for i in np.flatnonzero(failing):
+                reasons[i] = f"Bad3 above {options.bad3_outlier_pct:g} % against every estimate"
     if costs is not None:
         costs = np.asarray(costs, dtype=np.float64)
         best = np.nanmin(costs)
@@ -229,7 +237,6 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, u
     disparity_std = _pixel_std([d for (_, d), ok in zip(maps, inliers) if ok])
     depth_std = _pixel_std([z for (z, _), ok in zip(maps, inliers) if ok])
 
-    low = []
     if inliers.sum() < options.min_inliers:
         low.append(f"only {int(inliers.sum())} inlier alignment(s)")
     if inliers.any() and spread[inliers].max() > options.max_spread_px:

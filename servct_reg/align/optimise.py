@@ -48,8 +48,10 @@ class AlignOptions:
     """
 
     levels: tuple = (3, 2, 1, 0)
-    steps: tuple = (2.0, 0.8, 0.3, 0.12)
-    max_evals: tuple = (160, 120, 90, 60)
+    steps: tuple = (2.0, 0.8, 0.3, 0.25)
+    # The full-resolution level decides the result (coarser levels are pulled by
+    # the CT surface's smoothing more than it is), so it gets the largest budget.
+    max_evals: tuple = (160, 120, 90, 150)
     n_starts: int = 6
     start_spread_deg: float = 2.0
     start_spread_mm: float = 1.5
@@ -154,7 +156,7 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
         fn = _Counted(scene, pose, pyramid[level], options.photo)
         simplex = np.vstack([x, x + step * np.eye(4)])
         res = minimize(lambda z: fn(z).cost, x, method="Nelder-Mead", bounds=bounds,
-                       options=dict(initial_simplex=simplex, maxfev=max_evals, xatol=step / 50, fatol=1e-6))
+                       options=dict(initial_simplex=simplex, maxfev=max_evals, xatol=step / 100, fatol=1e-9))
         x = res.x
         score = fn(x)
         level_costs[level] = score.cost

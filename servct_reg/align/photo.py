@@ -40,6 +40,9 @@ class PhotoOptions:
     saturation : int
         A pixel whose brightest channel reaches this value is a specular
         highlight or saturated, and is left out (with a small dilation).
+    whiteness : float
+        A bright pixel whose colour saturation is below this fraction of the
+        image's median tissue saturation is a (non-saturated) highlight.
     min_texture : float
         Windows whose grey-level standard deviation (0-255 scale) is below this
         carry no usable texture and are left out.
@@ -47,6 +50,7 @@ class PhotoOptions:
 
     window: int = 9
     saturation: int = 245
+    whiteness: float = 0.6
     min_texture: float = 1.5
 
     def __post_init__(self):
@@ -71,10 +75,25 @@ def _grey(bgr) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
 
 
-def _unsaturated(bgr, threshold) -> np.ndarray:
-    bright = bgr.max(axis=2) >= threshold
-    bright = cv2.dilate(bright.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    return ~bright
+def _unsaturated(bgr, threshold, whiteness) -> np.ndarray:
+    """Pixels free of saturation and specular highlights.
+
+    A highlight reflects the light's (white) colour, so besides saturated pixels
+    it shows as pixels brighter than their surroundings and of low colour
+    saturation on tissue that is otherwise strongly coloured; highlights sit at
+    different surface points in
+    the two eyes and would pull the disparity, so they are masked with a margin.
+    """
+    top = bgr.max(axis=2).astype(np.float32)
+    low = bgr.min(axis=2).astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        chroma = np.where(top > 0, (top - low) / top, 0.0)
+    tissue_chroma = np.median(chroma[top > 40]) if np.any(top > 40) else 0.0
+    # ... and brighter than its surroundings: pale tissue (fat, membranes) is not.
+    surround = cv2.GaussianBlur(top, (0, 0), 8.0)
+    specular = (top >= threshold) | ((top > 1.12 * surround) & (chroma < whiteness * tissue_chroma))
+    specular = cv2.dilate(specular.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0
+    return ~specular
 
 
 def scaled_stereo(stereo: RectifiedStereo, level: int, size) -> RectifiedStereo:
@@ -111,24 +130,34 @@ def build_pyramid(left_bgr, right_bgr, stereo: RectifiedStereo, levels, options:
             rig = scaled_stereo(stereo, level, (w, h))
             out[level] = PyramidLevel(
                 level, rig, _grey(left), _grey(right),
-                _unsaturated(left, options.saturation), _unsaturated(right, options.saturation),
+                _unsaturated(left, options.saturation, options.whiteness),
+                _unsaturated(right, options.saturation, options.whiteness),
                 pinhole_directions(rig.K1, (w, h)),
             )
     return out
 
 
-def visible_in_right(disparity) -> np.ndarray:
+def visible_in_right(disparity, tolerance_px: float = 0.5) -> np.ndarray:
     """Left pixels whose surface point the right camera can see, from the left
-    disparity alone: inside the right image and not hidden by the ordering
-    constraint (a pixel further right on the row that lands further left in the
-    right image is in front of it)."""
+    disparity alone (a z-buffer in the right image).
+
+    Every left pixel is splatted onto the two right-image columns around
+    ``u - d``; each right pixel keeps the largest disparity (the nearest
+    surface) that lands on it, and a left pixel is visible when its own
+    disparity is within ``tolerance_px`` of that, and it lands inside the image.
+    """
     h, w = disparity.shape
     x_right = np.arange(w, dtype=np.float64)[None, :] - disparity
-    x = np.where(np.isfinite(x_right), x_right, np.inf)
-    # smallest right-image column reached by any pixel to the right of each pixel
-    suffix = np.minimum.accumulate(x[:, ::-1], axis=1)[:, ::-1]
-    beyond = np.concatenate([suffix[:, 1:], np.full((h, 1), np.inf)], axis=1)
-    return np.isfinite(x_right) & (x_right >= -0.5) & (x_right < w - 0.5) & (beyond > x_right - 0.25)
+    inside = np.isfinite(x_right) & (x_right >= -0.5) & (x_right < w - 0.5)
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    zbuf = np.full(h * w, -np.inf)
+    d = np.where(inside, disparity, -np.inf)
+    lo = np.clip(np.floor(np.nan_to_num(x_right, nan=-1.0)), 0, w - 1).astype(np.int64)
+    for cols in (lo, np.minimum(lo + 1, w - 1)):
+        np.maximum.at(zbuf, (rows * w + cols)[inside], d[inside])
+    nearest = np.clip(np.rint(np.nan_to_num(x_right, nan=0.0)), 0, w - 1).astype(np.int64)
+    front = zbuf[rows * w + nearest]
+    return inside & (d >= front - tolerance_px)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,225 @@
+"""Constrained alignment, consensus and the manual path (paper 2.6-2.7).
+
+Ground truth: analytic scenes for the objective and the consensus rules; the
+phantom's truth for the accuracy of the whole frame pipeline.
+"""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import analytic
+from servct_reg import frames
+from servct_reg.align.consensus import ConsensusOptions, consensus
+from servct_reg.align.optimise import AlignOptions, align_once, start_points
+from servct_reg.align.photo import PhotoOptions, build_pyramid, photo_score, visible_in_right
+from servct_reg.errors import InputError
+from servct_reg.phantom.scoring import reference_error, scoring_mask, true_maps
+from servct_reg.pipeline import BuildOptions, build_frame, load_calibration, read_manual_alignments
+from servct_reg.pose import ConstrainedPose
+from servct_reg.reference import render_reference
+from servct_reg.render import SurfaceScene
+
+# --------------------------------------------------------------------------
+# Analytic: a textured height field seen by the analytic rig
+# --------------------------------------------------------------------------
+
+
+def _terrain(n=240):
+    x = np.linspace(-60, 60, n)
+    X, Y = np.meshgrid(x, x)
+    Z = 90 + 8 * np.sin(X / 7) * np.cos(Y / 9) + 3 * np.sin(X / 2.1 + Y / 3.3)
+    V = np.stack([X, Y, Z], -1).reshape(-1, 3)
+    i = np.arange(n - 1)
+    I, J = np.meshgrid(i, i)
+    a = (I * n + J).ravel()
+    F = np.concatenate([np.stack([a, a + n, a + 1], 1), np.stack([a + 1, a + n, a + n + 1], 1)])
+    return V, F
+
+
+def _texture(points):
+    """A smooth, band-limited procedural texture (grey 0-255) of CT points."""
+    p = points / 1.7
+    t = np.sin(p[:, 0]) * np.cos(1.3 * p[:, 1]) + np.sin(0.7 * p[:, 0] + 1.9 * p[:, 2]) + np.cos(2.3 * p[:, 1] - p[:, 2])
+    return 128 + 40 * t
+
+
+def _image(scene, cam_from_ct, K, size):
+    view = scene.render_view(cam_from_ct, K, size)
+    pts = frames.apply(frames.invert(cam_from_ct), view.points()[view.hit])
+    grey = np.zeros(view.depth.shape)
+    grey[view.hit] = _texture(pts)
+    return np.repeat(np.clip(grey, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+
+@pytest.fixture(scope="module")
+def textured():
+    ct_from_cam = analytic.ct_from_cam_example()
+    V, F = _terrain()
+    scene = SurfaceScene(frames.apply(ct_from_cam, V), F)
+    rig = analytic.rig()
+    truth = frames.invert(ct_from_cam)
+    left = _image(scene, truth, rig.K1, rig.image_size)
+    right = _image(scene, rig.right_from_left @ truth, rig.K2, rig.image_size)
+    return scene, rig, truth, left, right, frames.rotate(ct_from_cam, [0, 0, 1.0])
+
+
+def test_visible_in_right_is_a_z_buffer_of_the_left_disparity():
+    # row: a near patch (d = 20) at columns 30-34 lands on right-image columns 10-14
+    # and hides the far pixels (d = 5) that land there too: columns 15-19 (and at
+    # most one more, as splatting covers the column after the patch's last).
+    d = np.full((1, 40), 5.0)
+    d[0, 30:35] = 20.0
+    vis = visible_in_right(d)[0]
+    hidden = set(np.flatnonzero(~vis)) - set(range(5))
+    assert set(range(15, 20)) <= hidden <= set(range(15, 21))
+    assert vis[30:35].all() and vis[21:30].all() and vis[35:].all()
+    assert not vis[:5].any()  # columns 0-4 land left of the right image
+
+
+def test_photo_score_is_lowest_at_the_true_pose(textured):
+    scene, rig, truth, left, right, axis = textured
+    options = PhotoOptions()
+    pyramid = build_pyramid(left, right, rig, (0, 1), options)
+    pose = ConstrainedPose(truth, axis)
+    for level in (0, 1):
+        best = photo_score(scene, truth, pyramid[level], options)
+        assert best.zncc > 0.95 and best.usable_fraction > 0.5
+        for k in range(4):
+            p = np.zeros(4)
+            p[k] = np.deg2rad(0.3) if k < 3 else 0.3
+            assert photo_score(scene, pose.cam_from_ct(p), pyramid[level], options).cost > best.cost
+
+
+def test_align_once_recovers_an_analytic_pose(textured):
+    scene, rig, truth, left, right, axis = textured
+    options = AlignOptions(levels=(2, 1), steps=(1.0, 0.3), max_evals=(120, 80))
+    pyramid = build_pyramid(left, right, rig, options.levels, options.photo)
+    pose = ConstrainedPose(truth, axis)
+    start = np.r_[np.deg2rad([1.2, -0.8, 1.5]), 1.2]  # about 40 px and 1 px of disparity off
+    a = align_once(scene, pyramid, pose, start, options)
+    # What matters is the disparity: within 0.1 px RMS of the truth (a half-pixel or
+    # baseline-sign slip would be 0.5 px or more).
+    d_true = rig.depth_to_disparity(scene.render_view(truth, rig.K1, rig.image_size).depth)
+    d_found = rig.depth_to_disparity(scene.render_view(a.cam_from_ct, rig.K1, rig.image_size).depth)
+    ok = np.isfinite(d_true) & np.isfinite(d_found)
+    assert np.sqrt(np.mean((d_true[ok] - d_found[ok]) ** 2)) < 0.1
+    assert np.rad2deg(np.abs(a.params[:3])).max() < 0.2 and abs(a.params[3]) < 0.1
+    assert a.n_evals <= sum(options.max_evals) + len(options.levels)
+    # deterministic: the same start gives the same pose to the last bit
+    assert np.array_equal(align_once(scene, pyramid, pose, start, options).cam_from_ct, a.cam_from_ct)
+
+
+def test_start_points_are_seeded():
+    a, b = start_points(AlignOptions(n_starts=5, seed=3)), start_points(AlignOptions(n_starts=5, seed=3))
+    assert np.array_equal(a, b) and np.all(a[0] == 0)
+    assert not np.array_equal(a, start_points(AlignOptions(n_starts=5, seed=4)))
+
+
+def test_consensus_rejects_the_outlier_and_averages_the_rest(textured):
+    scene, rig, truth, *_ = textured
+    rng = np.random.default_rng(0)
+    good = [frames.rigid(Rotation.from_rotvec(rng.normal(0, 0.001, 3)), np.zeros(3)) @ truth for _ in range(4)]
+    bad = frames.rigid(Rotation.from_rotvec([0.0, 0.06, 0.0]), np.zeros(3)) @ truth
+    true_disp = rig.depth_to_disparity(scene.render_view(truth, rig.K1, rig.image_size).depth)
+    estimates = {"a": true_disp + rng.normal(0, 0.5, true_disp.shape), "b": true_disp + 0.3}
+    c = consensus(scene, rig, good + [bad], costs=[0.1, 0.1, 0.1, 0.1, 0.1], usable_fraction=0.8,
+                  estimates=estimates)
+    assert c.inliers.tolist() == [True, True, True, True, False]
+    assert "Bad3" in c.outlier_reasons[4]
+    # the mean of near-identical poses is close to the truth, and the frame is confident
+    assert Rotation.from_matrix(c.cam_from_ct[:3, :3] @ truth[:3, :3].T).magnitude() < 0.001
+    assert c.confidence == "high" and c.spread_px[:4].max() < 0.2 and c.spread_px[4] > 3
+    assert c.disparity_std.shape == true_disp.shape and np.nanmedian(c.disparity_std) < 0.2
+    # C_ct lies on the surface, near the middle of the view
+    centre_cam = frames.apply(truth, c.centre_ct)
+    u = rig.f * centre_cam[0] / centre_cam[2] + rig.cx1
+    v = rig.f * centre_cam[1] / centre_cam[2] + rig.cy
+    assert abs(u - rig.width / 2) < rig.width / 4 and abs(v - rig.height / 2) < rig.height / 4
+
+
+def test_consensus_cost_rule_and_low_confidence(textured):
+    scene, rig, truth, *_ = textured
+    tilted = frames.rigid(Rotation.from_rotvec([0.0, 0.01, 0.0]), np.zeros(3)) @ truth
+    c = consensus(scene, rig, [truth, tilted], costs=[0.10, 0.10 + 0.05], usable_fraction=0.05)
+    assert c.inliers.tolist() == [True, False] and "exceeds the best" in c.outlier_reasons[1]
+    assert c.confidence == "low"
+    assert any("texture" in r for r in c.low_confidence_reasons)
+    assert any("inlier" in r for r in c.low_confidence_reasons)
+
+
+def test_manual_alignments_in_both_forms(tmp_path, textured):
+    scene, rig, truth, *_ = textured
+    pose = ConstrainedPose(truth, [0, 0, 1.0])
+    path = tmp_path / "alignments.json"
+    path.write_text(json.dumps({"alignments": [{"cam_from_ct": truth.tolist()},
+                                               {"rotation_deg": [0.5, 0, 0], "shift_mm": 1.0}]}))
+    a, b = read_manual_alignments(path, pose)
+    assert np.allclose(a, truth)
+    assert np.allclose(pose.params(b), [np.deg2rad(0.5), 0, 0, 1.0])
+    path.write_text(json.dumps({"alignments": [{"rotation_deg": [0.5, 0]}]}))
+    with pytest.raises(InputError, match="alignments.json alignment #1"):
+        read_manual_alignments(path, pose)
+    path.write_text("[]")
+    with pytest.raises(InputError, match="alignments.json"):
+        read_manual_alignments(path, pose)
+
+
+# --------------------------------------------------------------------------
+# The phantom: the frame pipeline against the truth
+# --------------------------------------------------------------------------
+
+OPTIONS = replace(BuildOptions(overlays=False), align=replace(AlignOptions(), n_starts=3))
+
+
+def _build_and_score(phantom):
+    case = phantom.case
+    calibration = load_calibration(case)
+    inputs = case.frames[0]
+    frame, result, report = build_frame(inputs, calibration, OPTIONS, case.scope_angle_deg)
+    ft = phantom.truth.frame(inputs.id)
+    tm = true_maps(phantom.truth, ft, calibration)
+    true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct
+    voxel = max(phantom.truth.doc["ct"]["spacing"])
+    mask = scoring_mask(result["scene"], true_pose, calibration.rectified, tm, voxel)
+    ref = frame.references["CT"]
+    final = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm, mask)
+    init = render_reference(result["scene"], result["initial_pose"].cam_from_ct, calibration.rectified)
+    start = reference_error(init.disparity, init.depth_left, init.occlusion_left, tm, mask)
+    return final, start, result, report, ft
+
+
+@pytest.fixture(scope="module")
+def expt1_built(phantom_expt1):
+    return _build_and_score(phantom_expt1)
+
+
+def test_alignment_beats_the_marks_and_meets_the_bounds(expt1_built):
+    final, start, result, report, ft = expt1_built
+    cons = result["consensus"]
+    # Issue bounds: RMS disparity <= 0.3 px and depth <= 0.3 mm (the paper's manual
+    # alignment: about 2 px and 2 mm); the noisy marks start several px away.
+    assert start.rms_disparity_px > 3.0
+    assert final.rms_disparity_px <= 0.3 and final.rms_depth_mm <= 0.3
+    assert final.n_pixels > 0.6 * ref_pixels(result)
+    assert cons.confidence == "high"
+    assert cons.spread_px[cons.inliers].max() <= 0.2
+    # The shift moves the pinhole back into the shaft, as the paper found (2.5);
+    # on the small preset it also absorbs the CT surface's outward offset, see docs.
+    shift = report.figures["final_params"]["shift_mm"]
+    assert 0.5 * ft.pinhole_offset_mm < shift < ft.pinhole_offset_mm + 2.0
+
+
+def ref_pixels(result):
+    return int(np.count_nonzero(result["reference"].occlusion_left == 0))
+
+
+def test_featureless_kidney_is_accurate_or_flagged(phantom_expt2):
+    final, start, result, report, ft = _build_and_score(phantom_expt2)
+    cons = result["consensus"]
+    within = final.rms_disparity_px <= 0.3 and final.rms_depth_mm <= 0.3
+    assert within or cons.confidence == "low", (final, cons.low_confidence_reasons)
+    assert final.rms_disparity_px < start.rms_disparity_px
