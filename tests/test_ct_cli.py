@@ -69,3 +69,12 @@ def test_marks_outside_or_missing_endoscope_fail_cleanly(case, tmp_path, capsys)
     assert main(["segment", str(tmp_path / "noscope.nrrd"), "--out", str(out)]) == 2
     assert "endoscope threshold" in capsys.readouterr().err and not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_same_inputs_give_the_same_bytes(case, tmp_path):
+    d, _, _ = case
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        assert main(["segment", str(d / "ct.nrrd"), "--out", str(out)]) == 0
+    for f in sorted(outs[0].iterdir()):
+        assert f.read_bytes() == (outs[1] / f.name).read_bytes(), f.name

@@ -72,7 +72,8 @@ def run(args) -> int:
         "ct_spacing_mm": ct.spacing.tolist(),
         "edits": args.edits,
         "segmentation": seg.summary(),
-        "surface": surface.summary(),
+        # Timings go to the log, not the file: same inputs, same bytes.
+        "surface": {k: v for k, v in surface.summary().items() if k != "seconds"},
         "endoscope": geometry.to_dict(),
     }
     if marks is not None:
