@@ -346,7 +346,8 @@ def locate_endoscope(
     ts = np.arange(s_start, s_end + 3 * h, step)
     face_rays = c + disc[:, None, :] + ts[None, :, None] * a
     # Radius: radial rays across the whole cross-sections behind the tip.
-    s_rad = s_full[s_full < s_end - 3 * r_mask]
+    # (within 40 mm of the tip: the sampled crop stays small even for a long oblique shaft)
+    s_rad = s_full[(s_full < s_end - 3 * r_mask) & (s_full > s_end - 3 * r_mask - 40.0)]
     if len(s_rad) == 0:
         s_rad = np.array([s_end - 3 * r_mask])
     s_rad = s_rad[np.linspace(0, len(s_rad) - 1, min(8, len(s_rad))).astype(int)]
