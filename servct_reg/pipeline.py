@@ -27,7 +27,7 @@ from . import __version__, frames, pngio
 from .align.consensus import ConsensusOptions, consensus
 from .align.optimise import AlignOptions, align_multistart
 from .align.overlay import overlay_pair
-from .align.photo import build_pyramid, photo_score
+from .align.photo import build_pyramid, photo_score, texture_fraction
 from .baselines import quasidense_disparity, sgbm_disparity
 from .calibration import CalibrationOptions, StereoCalibration, calibrate_stereo_folder
 from .case import Case, FrameInputs, read_case
@@ -195,7 +195,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
 
     if options.alignment not in ("auto", "manual", "both"):
         raise InputError("alignment", f"must be auto, manual or both, got {options.alignment!r}")
-    poses, costs, usable, alignments = [], [], [], None
+    poses, costs, alignments = [], [], None
     if options.alignment in ("manual", "both"):
         if inputs.manual_alignments is None:
             raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no manual_alignments")
@@ -204,17 +204,16 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         scores = [photo_score(scene, p, pyramid[0], options.align.photo) for p in manual]
         poses += manual
         costs += [s.cost for s in scores]
-        usable += [s.usable_fraction for s in scores]
     if options.alignment in ("auto", "both"):
         alignments = align_multistart(scene, left, right, stereo, pose, options.align)
         poses += [a.cam_from_ct for a in alignments]
         costs += [a.cost for a in alignments]
-        usable += [a.usable_fraction for a in alignments]
     report.figures["alignment_source"] = options.alignment
-    usable = usable[int(np.argmin(costs))]
     lap("alignment")
 
-    cons = consensus(scene, stereo, poses, costs, usable, estimates, options=options.consensus)
+    best_view = scene.render_view(poses[int(np.argmin(costs))], stereo.K1, stereo.image_size)
+    texture = texture_fraction(left, best_view.hit, options.align.photo)
+    cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus)
     ref = render_reference(scene, cons.cam_from_ct, stereo, options.reference)
     lap("averaging and reference")
 
@@ -234,6 +233,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
                       "shift_mm": round(float(pose.params(cons.cam_from_ct)[3]), 4)},
         cam_from_ct=cons.cam_from_ct.tolist(),
         coverage=float(np.mean(np.isfinite(ref.disparity))),
+        texture_fraction=texture,
     )
     log.info("frame %03d: %d/%d inlier alignments, spread %.3f px, confidence %s, shift %.2f mm",
              inputs.id, cons.inliers.sum(), len(poses), float(np.max(cons.spread_px[cons.inliers])),

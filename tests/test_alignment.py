@@ -126,7 +126,7 @@ def test_consensus_rejects_the_outlier_and_averages_the_rest(textured):
     bad = frames.rigid(Rotation.from_rotvec([0.0, 0.06, 0.0]), np.zeros(3)) @ truth
     true_disp = rig.depth_to_disparity(scene.render_view(truth, rig.K1, rig.image_size).depth)
     estimates = {"a": true_disp + rng.normal(0, 0.5, true_disp.shape), "b": true_disp + 0.3}
-    c = consensus(scene, rig, good + [bad], costs=[0.1, 0.1, 0.1, 0.1, 0.1], usable_fraction=0.8,
+    c = consensus(scene, rig, good + [bad], costs=[0.1, 0.1, 0.1, 0.1, 0.1], texture_fraction=0.8,
                   estimates=estimates)
     assert c.inliers.tolist() == [True, True, True, True, False]
     assert "Bad3" in c.outlier_reasons[4]
@@ -144,7 +144,7 @@ def test_consensus_rejects_the_outlier_and_averages_the_rest(textured):
 def test_consensus_cost_rule_and_low_confidence(textured):
     scene, rig, truth, *_ = textured
     tilted = frames.rigid(Rotation.from_rotvec([0.0, 0.01, 0.0]), np.zeros(3)) @ truth
-    c = consensus(scene, rig, [truth, tilted], costs=[0.10, 0.10 + 0.05], usable_fraction=0.05)
+    c = consensus(scene, rig, [truth, tilted], costs=[0.10, 0.10 + 0.05], texture_fraction=0.05)
     assert c.inliers.tolist() == [True, False] and "exceeds the best" in c.outlier_reasons[1]
     assert c.confidence == "low"
     assert any("texture" in r for r in c.low_confidence_reasons)

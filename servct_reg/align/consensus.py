@@ -39,9 +39,12 @@ class ConsensusOptions:
     max_spread_px : float
         The frame is low-confidence when an inlier's RMS disparity difference
         from the mean pose exceeds this.
-    min_usable_fraction : float
-        The frame is low-confidence when the best alignment scored fewer of the
-        image's pixels than this (too little texture to decide).
+    min_texture_fraction : float
+        The frame is low-confidence when fewer of the pixels with a reference
+        than this carry texture to align on (see
+        :func:`~servct_reg.align.photo.texture_fraction`). On the phantom the
+        view of bowel, membrane and fat has 0.31, the bare specular kidney 0.20
+        (its alignment is biased by up to 1 px): 0.25 tells them apart.
     min_inliers : int
         The frame is low-confidence with fewer inliers than this.
     """
@@ -49,7 +52,7 @@ class ConsensusOptions:
     bad3_outlier_pct: float = 20.0
     cost_margin: float = 0.01
     max_spread_px: float = 0.5
-    min_usable_fraction: float = 0.15
+    min_texture_fraction: float = 0.25
     min_inliers: int = 2
 
 
@@ -168,7 +171,7 @@ def _pixel_std(maps) -> np.ndarray:
     return np.where(count >= 2, np.sqrt(var), np.nan)
 
 
-def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, usable_fraction=None,
+def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, texture_fraction=None,
               estimates=None, centre_ct=None, options: ConsensusOptions = ConsensusOptions()) -> Consensus:
     """Reject outliers, average the rest, and measure their spread (paper 2.7).
 
@@ -180,8 +183,8 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, u
         The alignments (rectified-left ``cam_from_ct``).
     costs : sequence of float, optional
         Photo-consistency cost of each alignment (automatic alignments).
-    usable_fraction : float, optional
-        Share of pixels the best alignment's score used (texture check).
+    texture_fraction : float, optional
+        Share of the view's pixels with texture to align on (texture check).
     estimates : dict of str -> (H, W) array, optional
         Independent disparity estimates (0 or NaN = none), e.g. SGBM and quasi-dense.
     centre_ct : (3,) array_like, optional
@@ -241,7 +244,8 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, u
         low.append(f"only {int(inliers.sum())} inlier alignment(s)")
     if inliers.any() and spread[inliers].max() > options.max_spread_px:
         low.append(f"inlier alignments disagree by up to {spread[inliers].max():.2f} px RMS disparity")
-    if usable_fraction is not None and usable_fraction < options.min_usable_fraction:
-        low.append(f"only {100 * usable_fraction:.0f} % of the image has texture to align on")
+    if texture_fraction is not None and texture_fraction < options.min_texture_fraction:
+        low.append(f"only {100 * texture_fraction:.0f} % of the view has texture to align on "
+                   f"(below {100 * options.min_texture_fraction:.0f} %)")
     return Consensus(mean, centre_ct, inliers, reasons, spread, bad3, disparity_std, depth_std,
                      "low" if low else "high", low)

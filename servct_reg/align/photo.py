@@ -248,3 +248,27 @@ def photo_score(scene: SurfaceScene, cam_from_ct, level: PyramidLevel, options: 
         return PhotoScore(2.0, -1.0, 0.0, t_render, seconds)
     zncc = float(rho[good].mean())
     return PhotoScore(1.0 - zncc, zncc, n / (h * w), t_render, seconds)
+
+
+def texture_fraction(left_bgr, has_reference, options: PhotoOptions = PhotoOptions(), min_std: float = 4.0) -> float:
+    """Share of the pixels with a reference whose neighbourhood has texture to
+    align on: at half resolution, a ZNCC window's grey-level standard deviation
+    of at least ``min_std`` (0-255 scale, well above sensor noise), away from
+    specular highlights.
+
+    Parameters
+    ----------
+    left_bgr : (H, W, 3) uint8
+        Rectified left image.
+    has_reference : (H, W) bool
+        Pixels where the CT surface is seen.
+    """
+    half = cv2.pyrDown(left_bgr)
+    grey = _grey(half)
+    k = (options.window, options.window)
+    mean = cv2.boxFilter(grey, cv2.CV_32F, k)
+    std = np.sqrt(np.maximum(cv2.boxFilter(grey * grey, cv2.CV_32F, k) - mean * mean, 0))
+    textured = (std >= min_std) & _unsaturated(half, options.saturation, options.whiteness)
+    ref = cv2.resize(np.asarray(has_reference, np.uint8), (half.shape[1], half.shape[0]),
+                     interpolation=cv2.INTER_NEAREST) > 0
+    return float(np.count_nonzero(textured & ref) / max(np.count_nonzero(ref), 1))

@@ -1,0 +1,111 @@
+"""The end-to-end demonstration: phantom -> dataset -> baselines -> evaluation.
+
+What ``make demo`` runs (``servct-reg demo``): it generates the digital-twin
+phantom for both experiments, builds the SERV-CT dataset from the phantom's case
+folders exactly as from a user's (calibration from the chessboards, CT
+segmentation with the hand edits, endoscope and marks, automatic constrained
+alignment, averaging, reference maps), scores that reference against the
+phantom's truth, runs the two stereo baselines on the dataset, and prints the
+paper's evaluation table.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from . import frames
+from .align.optimise import AlignOptions
+from .baselines import write_baseline
+from .ct.io import read_ct
+from .evaluate import DISPARITY, evaluate_dataset
+from .outputs import atomic_dir
+from .phantom.generate import PhantomOptions, generate_phantom
+from .phantom.scoring import reference_error, scoring_mask, true_maps
+from .pipeline import BuildOptions, build_dataset, load_calibration
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    frames: int = 2  # per experiment
+    preset: str = "small"
+    starts: int = 3
+    seed: int = 0
+
+
+def reference_accuracy(case, calibration, results, truth) -> list:
+    """Per-frame error of the built reference against the phantom's truth."""
+    rows = []
+    for inputs in case.frames:
+        _, result = results[inputs.id]
+        ft = truth.frame(inputs.id)
+        tm = true_maps(truth, ft, calibration)
+        true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct
+        voxel = max(read_ct(inputs.ct).spacing)
+        mask = scoring_mask(result["scene"], true_pose, calibration.rectified, tm, voxel)
+        ref = result["reference"]
+        scored = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm, mask)
+        everywhere = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm)
+        cons = result["consensus"]
+        rows.append({"id": inputs.id, "experiment": case.name, "rms_disparity_px": scored.rms_disparity_px,
+                     "rms_depth_mm": scored.rms_depth_mm, "all_rms_disparity_px": everywhere.rms_disparity_px,
+                     "scored_fraction": scored.n_pixels / max(everywhere.n_pixels, 1),
+                     "confidence": cons.confidence, "spread_px": float(np.max(cons.spread_px[cons.inliers]))})
+    return rows
+
+
+def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> str:
+    """Run the demonstration into ``out`` and return the printed report."""
+    out = Path(out)
+    lines = []
+    t0 = time.perf_counter()
+    with atomic_dir(out, force=force) as tmp:
+        cases, truths = [], []
+        for experiment in (1, 2):
+            log.info("demo: phantom for Experiment %d (%s preset, %d frames)", experiment, options.preset,
+                     options.frames)
+            result = generate_phantom(tmp / f"phantom_expt{experiment}", PhantomOptions(
+                experiment=experiment, frames=options.frames, seed=options.seed, preset=options.preset))
+            cases.append(result.case_path)
+            truths.append(result.truth_dir)
+        # Experiment 2's ids must follow Experiment 1's (ids are global in SERV-CT).
+        build = replace(BuildOptions(), align=replace(AlignOptions(), n_starts=options.starts, seed=options.seed))
+        report = build_dataset(cases, tmp / "dataset", build)
+
+        from .case import read_case
+        from .phantom.truth import load_truth
+
+        accuracy = []
+        for case_path, truth_dir in zip(cases, truths):
+            case = read_case(case_path)
+            accuracy += reference_accuracy(case, load_calibration(case), report["_results"], load_truth(truth_dir))
+        lines.append("Reference built from the phantom's case folders, against the phantom's truth")
+        lines.append("(scored where the CT surface is within a voxel of the true surface, away from depth edges):")
+        lines.append(f"{'frame':>6} {'experiment':<13} {'RMS disp px':>11} {'RMS depth mm':>12} "
+                     f"{'all px':>7} {'scored':>6} {'spread px':>9}  confidence")
+        for r in accuracy:
+            lines.append(f"{r['id']:03d}".rjust(6) + f" {r['experiment']:<13} {r['rms_disparity_px']:>11.3f} "
+                         f"{r['rms_depth_mm']:>12.3f} {r['all_rms_disparity_px']:>7.2f} {r['scored_fraction']:>6.0%} "
+                         f"{r['spread_px']:>9.3f}  {r['confidence']}")
+        good = [r for r in accuracy if r["confidence"] == "high"]
+        if good:
+            lines.append(f"median over high-confidence frames: {np.median([r['rms_disparity_px'] for r in good]):.3f} px, "
+                         f"{np.median([r['rms_depth_mm'] for r in good]):.3f} mm")
+        lines.append("")
+
+        for method in ("sgbm", "quasidense"):
+            write_baseline(tmp / "dataset", tmp / "estimates" / method, method)
+            evaluation = evaluate_dataset(tmp / "dataset", tmp / "estimates" / method, DISPARITY)
+            evaluation.write(tmp / "evaluation" / method)
+            lines.append(f"Baseline {method} against the built reference (paper Tables 2-4 layout):")
+            lines.append(evaluation.text_table())
+        lines.append(f"total {time.perf_counter() - t0:.0f} s; outputs in {out}")
+        text = "\n".join(lines) + "\n"
+        (tmp / "demo_report.txt").write_text(text)
+    return text
