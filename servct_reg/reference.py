@@ -4,7 +4,8 @@ Paper section 2.8. Given the CT surface, ``cam_from_ct`` of the rectified left
 camera and the rig, render z-depth for both cameras, derive the left-to-right
 disparity ``d = f*b/Z_left + (cx1 - cx2)``, and classify every pixel of each view:
 
-* no reference (blue): the pixel's ray misses the surface;
+* no reference (blue): the pixel's ray misses the surface, or meets the back of
+  a triangle (it entered the tissue where the scan, and so the mesh, ends);
 * outside (yellow): the corresponding pixel falls outside the other image,
   i.e. its column leaves [-0.5, W - 0.5), the extent of the image's pixels;
 * occluded (red in OcclusionL, green in OcclusionR): the surface point is not
@@ -190,6 +191,21 @@ def _hidden_exact(scene, view, ct_from_view, other_centre_ct, candidates, tol):
     return hidden
 
 
+def _front_faces_only(view: ViewRender, source) -> ViewRender:
+    """The view with back-face hits removed: a ray that reaches the inside of the
+    tissue (through the opening where the scan ends) sees no tissue surface."""
+    facing = np.einsum("hwk,hwk->hw", np.nan_to_num(view.normals), view.directions) < 0
+    back = view.hit & ~facing
+    if not back.any():
+        return view
+    if np.count_nonzero(back) > np.count_nonzero(view.hit & facing):
+        raise InputError(source, "most visible triangles face away from the camera: the mesh normals point "
+                                 "into the tissue (flip the triangles' orientation)")
+    depth = np.where(back, np.nan, view.depth)
+    ids = np.where(back, -1, view.triangle_ids)
+    return ViewRender(depth, ids, view.barycentric, view.directions, view.cam_from_ct, view.face_normals)
+
+
 def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
                      options: ReferenceOptions | None = None) -> StereoReference:
     """Render the reference maps of one frame (paper section 2.8).
@@ -213,8 +229,8 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
     cam_from_ct = frames.validate_rigid(cam_from_ct, "cam_from_ct")
     right_from_ct = stereo.right_from_left @ cam_from_ct
     size = stereo.image_size
-    left = scene.render_view(cam_from_ct, stereo.K1, size)
-    right = scene.render_view(right_from_ct, stereo.K2, size)
+    left = _front_faces_only(scene.render_view(cam_from_ct, stereo.K1, size), scene.source)
+    right = _front_faces_only(scene.render_view(right_from_ct, stereo.K2, size), scene.source)
 
     disparity = stereo.depth_to_disparity(left.depth)
     disparity_right = stereo.depth_to_disparity(right.depth)

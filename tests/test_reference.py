@@ -130,3 +130,26 @@ def test_occlusion_colours_round_trip():
     assert np.array_equal(occlusion_from_bgr(right, "right"), codes)
     with pytest.raises(InputError, match=r"OcclusionL/001.png: pixel \(1, 0\) has colour \(0, 255, 0\)"):
         occlusion_from_bgr(right, "left", source="OcclusionL/001.png")
+
+
+def test_back_faces_are_no_reference_and_inverted_meshes_are_refused():
+    import trimesh
+
+    # A plane at 100 mm (facing the camera) with a square window cut out, and behind the
+    # window a patch facing away from the camera (the inside of tissue, seen through the
+    # opening where a scan ends).
+    front = [[-500, -500, 100], [500, -500, 100], [500, 500, 100], [-500, 500, 100],
+             [-10, -10, 100], [10, -10, 100], [10, 10, 100], [-10, 10, 100]]
+    # frame around the window: four quads (normals -z)
+    quads = [(0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)]
+    faces = [f for a, b, c, d in quads for f in ((a, c, b), (a, d, c))]
+    inner = np.array(front[4:]) + [0, 0, 20]  # behind the window, facing away (+z)
+    verts = np.vstack([front, inner])
+    faces += [(8, 9, 10), (8, 10, 11)]
+    ref = _render(trimesh.Trimesh(verts, faces, process=False))
+    centre = ref.occlusion_left[280:300, 350:370]
+    assert np.all(centre == Occlusion.NO_REFERENCE) and np.all(np.isnan(ref.depth_left[280:300, 350:370]))
+    assert np.all(ref.occlusion_left[:, 700:] != Occlusion.NO_REFERENCE)
+    plane = analytic.plane(80.0)
+    with pytest.raises(InputError, match="normals point into the tissue"):
+        _render(trimesh.Trimesh(plane.vertices, plane.faces[:, ::-1], process=False))
