@@ -296,8 +296,9 @@ class RawStereoRig:
         return Rectification(R1, R2, P1, P2, Q, stereo, maps, tuple(roi1), tuple(roi2))
 
 
-# Nominal optics of the two experiments. Expt. 1 used the straight endoscope and
-# Expt. 2 the 30-degree one (paper section 2.1), so their lenses differ a little.
+# Nominal optics of the two experiments. The phantom gives Expt. 1 the 30-degree
+# endoscope and Expt. 2 the straight one (paper section 2.1: both were used), so
+# their lenses differ a little.
 # 720x576 PAL frames; focal lengths of about 1000 px give a ~40 degree horizontal
 # field of view; the eyes are 5.5 mm apart and toe in slightly.
 _NOMINAL = {
