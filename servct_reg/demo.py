@@ -107,5 +107,5 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
             lines.append(evaluation.text_table())
         lines.append(f"total {time.perf_counter() - t0:.0f} s; outputs in {out}")
         text = "\n".join(lines) + "\n"
-        (tmp / "demo_report.txt").write_text(text)
+        (tmp / "demo_report.txt").write_text(text, encoding="utf-8")
     return text

@@ -263,7 +263,7 @@ def write_mrk_json(path, points: dict, coordinate_system: str = "LPS", force: bo
     }
     path = Path(path)
     with atomic_file(path, force=force) as tmp:
-        tmp.write_text(json.dumps(doc, indent=4) + "\n")
+        tmp.write_text(json.dumps(doc, indent=4) + "\n", encoding="utf-8")
     return path
 
 

@@ -363,9 +363,9 @@ def build_dataset(case_paths, out, options: BuildOptions = BuildOptions(), force
                 blended, edges = result["overlays"]
                 pngio.write_bgr8(tmp / OVERLAY_DIR / exp / f"{name}_blend.png", blended)
                 pngio.write_bgr8(tmp / OVERLAY_DIR / exp / f"{name}_edges.png", edges)
-        (tmp / "build_report.json").write_text(json.dumps(_jsonable(report), indent=2) + "\n")
-        (tmp / "manifest.json").write_text(json.dumps(_jsonable(manifests), indent=2) + "\n")
-        (tmp / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
+        (tmp / "build_report.json").write_text(json.dumps(_jsonable(report), indent=2) + "\n", encoding="utf-8")
+        (tmp / "manifest.json").write_text(json.dumps(_jsonable(manifests), indent=2) + "\n", encoding="utf-8")
+        (tmp / "timings.json").write_text(json.dumps(timings, indent=2) + "\n", encoding="utf-8")
 
     write_dataset(out, experiments, naming=options.naming, force=force, extras=extras)
     report["_results"] = results

@@ -25,6 +25,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from . import frames
@@ -49,6 +50,31 @@ _COLOURS = {
     "right": {Occlusion.VALID: (0, 0, 0), Occlusion.OCCLUDED: (0, 255, 0),
               Occlusion.OUTSIDE: (0, 255, 255), Occlusion.NO_REFERENCE: (255, 0, 0)},
 }
+
+
+def depth_edges(depth, relative_jump: float = 0.02) -> np.ndarray:
+    """Pixels next to a depth jump of more than ``relative_jump`` of the depth, or to
+    the edge of the surface (reference / no reference)."""
+    z = np.asarray(depth, dtype=np.float64)
+    hit = np.isfinite(z)
+    out = np.zeros(z.shape, bool)
+    for axis in (0, 1):
+        a, b = np.moveaxis(z, axis, 0)[1:], np.moveaxis(z, axis, 0)[:-1]
+        ha, hb = np.moveaxis(hit, axis, 0)[1:], np.moveaxis(hit, axis, 0)[:-1]
+        with np.errstate(invalid="ignore"):
+            jump = (ha != hb) | (ha & hb & (np.abs(a - b) > relative_jump * np.fmin(a, b)))
+        o = np.moveaxis(out, axis, 0)
+        o[1:] |= jump
+        o[:-1] |= jump
+    return out
+
+
+def near_depth_edges(depth, band_px: int = 3) -> np.ndarray:
+    """Pixels within ``band_px`` of a depth discontinuity (Middlebury's "disc"
+    region): there a sub-pixel shift of an edge swaps surfaces and the error of a
+    pixel is the size of the depth jump, whatever the quality of the reference."""
+    k = 2 * band_px + 1
+    return cv2.dilate(depth_edges(depth).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
 
 
 def _side(side: str) -> str:

@@ -189,7 +189,7 @@ class SurfaceScene:
         rays[..., 3:] = directions
         return o3c.Tensor(rays)
 
-    def cast(self, origins, directions) -> RayHits:
+    def cast(self, origins, directions, exact: bool = True) -> RayHits:
         """First hits of rays given in CT coordinates.
 
         Parameters
@@ -198,6 +198,10 @@ class SurfaceScene:
             Ray origins in CT mm (broadcast against ``directions``).
         directions : (..., 3) array_like
             Ray directions in CT coordinates, not necessarily unit length.
+        exact : bool
+            Recompute each hit distance in float64 from the hit triangle's plane
+            (the default, for reference maps); False keeps Embree's float32
+            distance (about 1e-5 mm here), which is enough inside an optimiser.
 
         Returns
         -------
@@ -209,6 +213,10 @@ class SurfaceScene:
         ids = result["primitive_ids"].numpy().astype(np.int64)
         hit = ids != o3d.t.geometry.RaycastingScene.INVALID_ID
         ids[~hit] = -1
+        if not exact:
+            t = result["t_hit"].numpy().astype(np.float64)
+            t[~hit] = np.inf
+            return RayHits(t, ids, result["primitive_uvs"].numpy())
         # Embree finds the triangle in float32; the distance to its plane is then
         # recomputed in float64 so that depth does not inherit float32 rounding of
         # large triangles or of coordinates far from the scene origin.
@@ -263,7 +271,7 @@ class SurfaceScene:
         pts[~hit] = np.nan
         return pts
 
-    def render_view(self, cam_from_ct, K, image_size, directions=None) -> ViewRender:
+    def render_view(self, cam_from_ct, K, image_size, directions=None, exact: bool = True) -> ViewRender:
         """Render depth, hit triangles and normals for one camera.
 
         Parameters
@@ -277,6 +285,8 @@ class SurfaceScene:
         directions : (H, W, 3) array_like, optional
             Camera-frame ray directions with z = 1, for cameras that are not
             ideal pinholes (for example through lens distortion).
+        exact : bool
+            Float64 hit distances (see :meth:`cast`).
 
         Returns
         -------
@@ -287,7 +297,7 @@ class SurfaceScene:
             directions = pinhole_directions(K, image_size)
         ct_from_cam = frames.invert(cam_from_ct)
         directions = np.asarray(directions, dtype=np.float64)
-        hits = self.cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions))
+        hits = self.cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions), exact=exact)
         depth = hits.t * directions[..., 2]
         depth[~hits.hit] = np.nan
         return ViewRender(depth, hits.triangle_ids, hits.barycentric, directions, cam_from_ct, self.face_normals)

@@ -56,7 +56,8 @@ def plane_scene(tilt_deg=20.0, z0=50.0, half_size=40.0):
     """The plane z = z0 + tan(tilt) * x in the left camera frame (= CT frame)."""
     xy = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=float) * half_size
     z = z0 + np.tan(np.deg2rad(tilt_deg)) * xy[:, 0]
-    return SurfaceScene(np.column_stack([xy, z]), np.array([[0, 1, 2], [0, 2, 3]]))
+    # wound so that the normals face the camera (into the air), as CT surfaces are
+    return SurfaceScene(np.column_stack([xy, z]), np.array([[0, 2, 1], [0, 3, 2]]))
 
 
 def analytic_plane_disparity(stereo, tilt_deg=20.0, z0=50.0):

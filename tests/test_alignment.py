@@ -96,19 +96,19 @@ def test_photo_score_is_lowest_at_the_true_pose(textured):
 
 def test_align_once_recovers_an_analytic_pose(textured):
     scene, rig, truth, left, right, axis = textured
-    options = AlignOptions(levels=(2, 1), steps=(1.0, 0.3), max_evals=(120, 80))
-    pyramid = build_pyramid(left, right, rig, options.levels, options.photo)
+    options = AlignOptions(levels=(2,), steps=(8.0,), max_evals=(120,), refine_levels=(1, 0))
+    pyramid = build_pyramid(left, right, rig, (2, 1, 0), options.photo)
     pose = ConstrainedPose(truth, axis)
     start = np.r_[np.deg2rad([1.2, -0.8, 1.5]), 1.2]  # about 40 px and 1 px of disparity off
     a = align_once(scene, pyramid, pose, start, options)
-    # What matters is the disparity: within 0.1 px RMS of the truth (a half-pixel or
-    # baseline-sign slip would be 0.5 px or more).
+    # What matters is the disparity: within 0.05 px RMS of the truth (measured 0.03; a
+    # half-pixel or baseline-sign slip would be 0.5 px or more).
     d_true = rig.depth_to_disparity(scene.render_view(truth, rig.K1, rig.image_size).depth)
     d_found = rig.depth_to_disparity(scene.render_view(a.cam_from_ct, rig.K1, rig.image_size).depth)
     ok = np.isfinite(d_true) & np.isfinite(d_found)
-    assert np.sqrt(np.mean((d_true[ok] - d_found[ok]) ** 2)) < 0.1
-    assert np.rad2deg(np.abs(a.params[:3])).max() < 0.2 and abs(a.params[3]) < 0.1
-    assert a.n_evals <= sum(options.max_evals) + len(options.levels)
+    assert np.sqrt(np.mean((d_true[ok] - d_found[ok]) ** 2)) < 0.05
+    assert np.rad2deg(np.abs(a.params[:3])).max() < 0.05 and abs(a.params[3]) < 0.05
+    assert a.n_evals <= sum(options.max_evals) + len(options.levels) + 2 * 55  # + two refinements
     # deterministic: the same start gives the same pose to the last bit
     assert np.array_equal(align_once(scene, pyramid, pose, start, options).cam_from_ct, a.cam_from_ct)
 
@@ -160,10 +160,10 @@ def test_manual_alignments_in_both_forms(tmp_path, textured):
     a, b = read_manual_alignments(path, pose)
     assert np.allclose(a, truth)
     assert np.allclose(pose.params(b), [np.deg2rad(0.5), 0, 0, 1.0])
-    path.write_text(json.dumps({"alignments": [{"rotation_deg": [0.5, 0]}]}))
+    path.write_text(json.dumps({"alignments": [{"rotation_deg": [0.5, 0]}]}), encoding="utf-8")
     with pytest.raises(InputError, match="alignments.json alignment #1"):
         read_manual_alignments(path, pose)
-    path.write_text("[]")
+    path.write_text("[]", encoding="utf-8")
     with pytest.raises(InputError, match="alignments.json"):
         read_manual_alignments(path, pose)
 
@@ -205,7 +205,7 @@ def test_alignment_beats_the_marks_and_meets_the_bounds(expt1_built):
     assert start.rms_disparity_px > 3.0
     assert final.rms_disparity_px <= 0.3 and final.rms_depth_mm <= 0.3
     assert final.n_pixels > 0.6 * ref_pixels(result)
-    assert cons.confidence == "high"
+    assert cons.confidence == "high", cons.low_confidence_reasons
     assert cons.spread_px[cons.inliers].max() <= 0.2
     # The shift moves the pinhole back into the shaft, as the paper found (2.5);
     # on the small preset it also absorbs the CT surface's outward offset, see docs.

@@ -398,7 +398,7 @@ def test_options_are_validated(kwargs, match):
 def test_calibration_file_round_trip(tmp_path, calibration):
     path = tmp_path / "calib.json"
     calibration.write_json(path)
-    doc = json.loads(path.read_text())
+    doc = json.loads(path.read_text(encoding="utf-8"))
     assert len(doc["P1"]["data"]) == 12 and doc["image_size"]["data"] == [720, 576]
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     assert np.array_equal(fs.getNode("K1").mat(), calibration.K1)
@@ -419,9 +419,9 @@ def test_calibration_file_round_trip(tmp_path, calibration):
 def _tampered(tmp_path, calibration, edit):
     path = tmp_path / "calib.json"
     calibration.write_json(path, force=True)
-    doc = json.loads(path.read_text())
+    doc = json.loads(path.read_text(encoding="utf-8"))
     edit(doc)
-    path.write_text(json.dumps(doc))
+    path.write_text(json.dumps(doc), encoding="utf-8")
     return path
 
 
@@ -442,7 +442,7 @@ def test_calibration_file_is_validated(tmp_path, calibration, edit, match):
 
 def test_unreadable_calibration_file(tmp_path):
     path = tmp_path / "calib.json"
-    path.write_text("{not json")
+    path.write_text("{not json", encoding="utf-8")
     with pytest.raises(InputError, match="not valid JSON"):
         StereoCalibration.read_json(path)
     with pytest.raises(InputError, match="cannot read"):

@@ -72,7 +72,7 @@ def test_calibration_json_reads_with_json_and_filestorage(tmp_path):
     experiments = small_dataset(seed=2)
     write_dataset(tmp_path / "ds", experiments)
     path = tmp_path / "ds" / "Experiment_1" / "Rectified_calibration" / "001.json"
-    doc = json.loads(path.read_text())
+    doc = json.loads(path.read_text(encoding="utf-8"))
     assert len(doc["P1"]["data"]) == 12 and len(doc["P2"]["data"]) == 12 and len(doc["Q"]["data"]) == 16
     stereo = experiments[0].frames[0].stereo
     assert np.array_equal(np.reshape(doc["P2"]["data"], (3, 4)), stereo.P2)
@@ -216,7 +216,7 @@ def test_wrong_png_kinds_named(tmp_path):
     cv2.imwrite(str(left), np.zeros((24, 32), np.uint16))
     with pytest.raises(InputError, match=f"{left}: expected an 8-bit 3-channel"):
         read_dataset(tmp_path / "ds")[0].frames[1]
-    (tmp_path / "ds/Experiment_1/Left_rectified/003.txt").write_text("x")
+    (tmp_path / "ds/Experiment_1/Left_rectified/003.txt").write_text("x", encoding="utf-8")
     with pytest.raises(InputError, match="003.txt: unexpected entry"):
         read_dataset(tmp_path / "ds")
 
@@ -246,9 +246,9 @@ def test_missing_files_named(tmp_path):
 
 
 def _p1_3x3(path: Path):
-    doc = json.loads(path.read_text())
+    doc = json.loads(path.read_text(encoding="utf-8"))
     doc["P1"].update(rows=3, cols=3, data=doc["P1"]["data"][:9])
-    path.write_text(json.dumps(doc))
+    path.write_text(json.dumps(doc), encoding="utf-8")
 
 
 def test_json_with_3x3_p1_named(tmp_path):

@@ -218,11 +218,11 @@ def test_cli_evaluate_writes_outputs_and_refuses_existing(tmp_path, dataset, cap
         "Experiment_2/CT/disparity_error_noc.csv", "Experiment_2/CT/disparity_error_occ.csv",
         "Experiment_2/RGB/disparity_error_noc.csv", "Experiment_2/RGB/disparity_error_occ.csv",
         "disparity_error_summary.csv"]
-    rows = list(csv.DictReader(io.StringIO((out / "Experiment_1/CT/disparity_error_noc.csv").read_text())))
+    rows = list(csv.DictReader(io.StringIO((out / "Experiment_1/CT/disparity_error_noc.csv").read_text(encoding="utf-8"))))
     assert [r["Sample"] for r in rows] == ["001", "002"] and float(rows[1]["RMS"]) == 4.0
-    summary = list(csv.DictReader(io.StringIO((out / "disparity_error_summary.csv").read_text())))
+    summary = list(csv.DictReader(io.StringIO((out / "disparity_error_summary.csv").read_text(encoding="utf-8"))))
     assert float(next(r for r in summary if r["Experiment"] == "Experiment_1" and r["occ"] == "True")["RMS"]) == 2.5
-    assert "| Experiment_1 - CT | 50.00 (±70.71) |" in (out / "table.md").read_text()
+    assert "| Experiment_1 - CT | 50.00 (±70.71) |" in (out / "table.md").read_text(encoding="utf-8")
 
     assert cli.main(argv) == 2
     assert capsys.readouterr().err == f"servct-reg: error: {out}: output already exists (use --force to replace it)\n"

@@ -55,7 +55,7 @@ def check(marks):
 def test_mrk_json_in_lps_or_ras_gives_the_same_lps_points(tmp_path, system):
     points = {k: (v if system == "LPS" else ras(v)) for k, v in LPS.items()}
     path = tmp_path / "marks.mrk.json"
-    path.write_text(json.dumps(slicer_json(system, points)))
+    path.write_text(json.dumps(slicer_json(system, points)), encoding="utf-8")
     check(read_marks(path))
 
 
@@ -76,7 +76,7 @@ def test_fcsv_coordinate_system_header(tmp_path, header, convert):
         q = ras(p) if convert else p
         lines.append(f"vtkMRMLMarkupsFiducialNode_{i},{q[0]},{q[1]},{q[2]},0,0,0,1,1,1,0,{label},,\n")
     path = tmp_path / "marks.fcsv"
-    path.write_text("".join(lines))
+    path.write_text("".join(lines), encoding="utf-8")
     check(read_marks(path))
 
 
@@ -84,7 +84,7 @@ def test_fcsv_columns_line_sets_the_order(tmp_path):
     lines = ["# CoordinateSystem = LPS\n", "# columns = label,z,y,x\n"]
     lines += [f'"{label}",{p[2]},{p[1]},{p[0]}\n' for label, p in LPS.items()]
     path = tmp_path / "reordered.fcsv"
-    path.write_text("".join(lines))
+    path.write_text("".join(lines), encoding="utf-8")
     check(read_marks(path))
 
 
@@ -93,7 +93,7 @@ def test_plain_json_and_label_spelling(tmp_path):
     path.write_text(json.dumps({"Left camera": list(LPS["left_camera"]), "right-camera": list(LPS["right_camera"]),
                                 "TARGET": list(LPS["target"])}))  # fmt: skip
     check(read_marks(path))
-    path.write_text(json.dumps({"coordinate_system": "RAS", **{k: ras(v) for k, v in LPS.items()}}))
+    path.write_text(json.dumps({"coordinate_system": "RAS", **{k: ras(v) for k, v in LPS.items()}}), encoding="utf-8")
     check(read_marks(path))
 
 
@@ -101,7 +101,7 @@ def test_plain_json_and_label_spelling(tmp_path):
 def test_written_marks_read_back_and_declare_their_system(tmp_path, system):
     marks = Marks(**LPS, source="test")
     path = write_marks(tmp_path / "marks.mrk.json", marks, coordinate_system=system)
-    doc = json.loads(path.read_text())
+    doc = json.loads(path.read_text(encoding="utf-8"))
     assert doc["markups"][0]["coordinateSystem"] == system
     labels = [cp["label"] for cp in doc["markups"][0]["controlPoints"]]
     assert labels == ["left_camera", "right_camera", "target"]
@@ -115,25 +115,25 @@ def test_written_marks_read_back_and_declare_their_system(tmp_path, system):
 def test_missing_duplicate_and_undefined_marks_are_named(tmp_path):
     two = {k: v for k, v in LPS.items() if k != "target"}
     path = tmp_path / "two.mrk.json"
-    path.write_text(json.dumps(slicer_json("LPS", two)))
+    path.write_text(json.dumps(slicer_json("LPS", two)), encoding="utf-8")
     with pytest.raises(InputError) as err:
         read_marks(path)
     assert str(err.value) == f"{path}: missing mark(s) target (labels found: left_camera, right_camera)"
     doc = slicer_json("LPS", LPS)
     doc["markups"][0]["controlPoints"][2]["positionStatus"] = "undefined"
-    path.write_text(json.dumps(doc))
+    path.write_text(json.dumps(doc), encoding="utf-8")
     with pytest.raises(InputError, match="missing mark"):
         read_marks(path)
     doc = slicer_json("LPS", LPS)
     doc["markups"][0]["controlPoints"][1]["label"] = "left_camera"
-    path.write_text(json.dumps(doc))
+    path.write_text(json.dumps(doc), encoding="utf-8")
     with pytest.raises(InputError, match="more than once"):
         read_marks(path)
     doc = slicer_json("IJK", LPS)
-    path.write_text(json.dumps(doc))
+    path.write_text(json.dumps(doc), encoding="utf-8")
     with pytest.raises(InputError, match="coordinate system"):
         read_marks(path)
-    (tmp_path / "bad.json").write_text("{not json")
+    (tmp_path / "bad.json").write_text("{not json", encoding="utf-8")
     with pytest.raises(InputError, match="JSON"):
         read_marks(tmp_path / "bad.json")
     with pytest.raises(InputError, match="no such file"):
@@ -144,7 +144,7 @@ def test_micrometre_units_and_extra_points(tmp_path):
     doc = slicer_json("LPS", {**{k: list(v * 1000) for k, v in LPS.items()}, "F-4": [1.0, 2.0, 3.0]})
     doc["markups"][0]["coordinateUnits"] = "um"
     path = tmp_path / "um.mrk.json"
-    path.write_text(json.dumps(doc))
+    path.write_text(json.dumps(doc), encoding="utf-8")
     check(read_marks(path))
     assert set(read_points(path)) == {"left_camera", "right_camera", "target", "f_4"}
     write_mrk_json(tmp_path / "any.mrk.json", {"bead_1": [1.0, 2.0, 3.0]})

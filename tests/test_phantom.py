@@ -116,7 +116,7 @@ def test_case_folder_holds_every_input_in_public_formats(phantom):
     direction = lambda m: (m.target - m.left_camera) / np.linalg.norm(m.target - m.left_camera)  # noqa: E731
     assert np.degrees(np.arccos(direction(marks) @ direction(true))) < 8.0
 
-    alignments = json.loads(Path(inputs.manual_alignments).read_text())["alignments"]
+    alignments = json.loads(Path(inputs.manual_alignments).read_text(encoding="utf-8"))["alignments"]
     assert len(alignments) == 5
     for a in alignments:
         pose = frames.validate_rigid(a["cam_from_ct"])
@@ -433,7 +433,7 @@ def test_same_seed_same_bytes(tmp_path):
     digest_a, digest_b = _tree_digest(a.root), _tree_digest(b.root)
     assert len(digest_a) > 15 and digest_a == digest_b
     # Experiment 2 continues the frame ids and uses the straight scope.
-    doc = tomllib.loads(a.case_path.read_text())
+    doc = tomllib.loads(a.case_path.read_text(encoding="utf-8"))
     assert doc["scope_angle_deg"] == 0 and [f["id"] for f in doc["frames"]] == [2]
     truth = load_truth(a.truth_dir)
     assert np.allclose(truth.frames[0].tip_normal, truth.frames[0].shaft_direction)

@@ -66,7 +66,7 @@ def test_json_round_trip_is_opencv_filestorage(tmp_path, rectified):
     st, *_ = rectified
     path = tmp_path / "001.json"
     st.write_json(path)
-    doc = json.loads(path.read_text())
+    doc = json.loads(path.read_text(encoding="utf-8"))
     assert len(doc["P1"]["data"]) == 12 and len(doc["P2"]["data"]) == 12 and len(doc["Q"]["data"]) == 16
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     for name in ("P1", "P2", "Q"):
@@ -113,12 +113,12 @@ def test_bad_json_names_the_file(tmp_path):
     st = RectifiedStereo.from_matrices(P1, P2, (720, 576))
     path = tmp_path / "003.json"
     st.write_json(path)
-    doc = json.loads(path.read_text())
+    doc = json.loads(path.read_text(encoding="utf-8"))
     doc["P1"].update(rows=3, cols=3, data=doc["P1"]["data"][:9])
-    path.write_text(json.dumps(doc))
+    path.write_text(json.dumps(doc), encoding="utf-8")
     with pytest.raises(InputError, match=r"003\.json: P1 must be 3x4"):
         RectifiedStereo.read_json(path, (720, 576))
-    path.write_text("{ not json")
+    path.write_text("{ not json", encoding="utf-8")
     with pytest.raises(InputError, match=r"003\.json: not valid JSON"):
         RectifiedStereo.read_json(path, (720, 576))
 

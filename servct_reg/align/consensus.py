@@ -20,6 +20,7 @@ import numpy as np
 from .. import frames
 from ..errors import InputError
 from ..pose import mean_pose
+from ..reference import near_depth_edges
 from ..render import SurfaceScene
 from ..stereo import RectifiedStereo
 
@@ -70,7 +71,8 @@ class Consensus:
     outlier_reasons : list of str
         Empty string for inliers.
     spread_px : (n,) ndarray
-        RMS disparity difference of each alignment from the mean pose (px).
+        RMS disparity difference of each alignment from the mean pose (px), on
+        the pixels more than 3 px from a depth edge of the mean pose's render.
     bad3_pct : dict of str -> (n,) ndarray
         Bad3 of each alignment against each independent estimate.
     disparity_std, depth_std : (H, W) ndarray
@@ -79,6 +81,8 @@ class Consensus:
     confidence : str
         "high" or "low".
     low_confidence_reasons : list of str
+    notes : list of str
+        What was measured but did not decide anything (e.g. a rule not applied).
     """
 
     cam_from_ct: np.ndarray
@@ -91,6 +95,7 @@ class Consensus:
     depth_std: np.ndarray
     confidence: str
     low_confidence_reasons: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
 
     def summary(self) -> dict:
         """Per-frame figures, JSON-ready."""
@@ -106,6 +111,7 @@ class Consensus:
             "bad3_pct": {k: [float(x) for x in v] for k, v in self.bad3_pct.items()},
             "confidence": self.confidence,
             "low_confidence_reasons": list(self.low_confidence_reasons),
+            "notes": list(self.notes),
             "centre_ct": [float(x) for x in self.centre_ct],
         }
 
@@ -153,8 +159,8 @@ def bad3_pct(disparity, estimate) -> float:
     return float(100.0 * np.mean(np.abs(disparity[ok] - est[ok]) > 3.0))
 
 
-def _rms_diff(a, b) -> float:
-    ok = np.isfinite(a) & np.isfinite(b)
+def _rms_diff(a, b, mask) -> float:
+    ok = np.isfinite(a) & np.isfinite(b) & mask
     return float(np.sqrt(np.mean((a[ok] - b[ok]) ** 2))) if ok.any() else float("inf")
 
 
@@ -203,16 +209,17 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
     maps = [disparity_map(scene, p, stereo) for p in poses]
     reasons = [""] * n
 
-    low = []
+    low, notes = [], []
     bad3 = {name: np.array([bad3_pct(d, est) for _, d in maps]) for name, est in estimates.items()}
     if bad3:
         table = np.vstack(list(bad3.values()))
         failing = np.all(table > options.bad3_outlier_pct, axis=0)
         if failing.all():
-            # The estimates disagree with every alignment: on featureless or specular
-            # views it is the matchers that fail, so the rule cannot pick outliers.
-            low.append(f"every alignment has Bad3 above {options.bad3_outlier_pct:g} % against every "
-                       "independent estimate (rule not applied)")
+            # The estimates disagree with every alignment alike: it is the matchers
+            # that fail on this view (the phantom's are 25-30 % Bad3 against the
+            # truth), so the rule cannot tell outliers and is not applied.
+            notes.append(f"every alignment has Bad3 above {options.bad3_outlier_pct:g} % against every "
+                         "independent estimate: the outlier rule was not applied")
         else:
             for i in np.flatnonzero(failing):
                 reasons[i] = f"Bad3 above {options.bad3_outlier_pct:g} % against every estimate"
@@ -235,7 +242,9 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
     centre_ct = np.asarray(centre_ct, dtype=np.float64)
     mean = mean_pose(inlier_poses, centre_ct)
     mean_depth, mean_disp = disparity_map(scene, mean, stereo)
-    spread = np.array([_rms_diff(d, mean_disp) for _, d in maps])
+    # Away from depth edges, where a sub-pixel move of a silhouette swaps surfaces.
+    smooth = ~near_depth_edges(mean_depth)
+    spread = np.array([_rms_diff(d, mean_disp, smooth) for _, d in maps])
 
     disparity_std = _pixel_std([d for (_, d), ok in zip(maps, inliers) if ok])
     depth_std = _pixel_std([z for (z, _), ok in zip(maps, inliers) if ok])
@@ -248,4 +257,4 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
         low.append(f"only {100 * texture_fraction:.0f} % of the view has texture to align on "
                    f"(below {100 * options.min_texture_fraction:.0f} %)")
     return Consensus(mean, centre_ct, inliers, reasons, spread, bad3, disparity_std, depth_std,
-                     "low" if low else "high", low)
+                     "low" if low else "high", low, notes)

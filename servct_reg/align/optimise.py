@@ -3,8 +3,8 @@
 Paper sections 2.6-2.7: a person rotates the CT surface about the left camera
 (and shifts it slightly along the shaft) until it matches the stereo view, and
 repeats the alignment several times. Here each alignment is a bounded
-Nelder-Mead search of the four constrained parameters (rotation vector in
-degrees, shift in mm) over an image pyramid; several starts perturbed from the
+Nelder-Mead search of the four constrained parameters, scaled to pixels of
+image motion, over an image pyramid; several starts perturbed from the
 initial pose play the part of the repeated manual alignments.
 """
 
@@ -21,6 +21,7 @@ from ..errors import InputError
 from ..pose import ConstrainedPose
 from ..render import SurfaceScene
 from .photo import PhotoOptions, PhotoScore, PyramidLevel, build_pyramid, photo_score
+from .refine import RefineOptions, refine_pose
 
 log = logging.getLogger(__name__)
 
@@ -32,11 +33,17 @@ class AlignOptions:
     Attributes
     ----------
     levels : tuple of int
-        Pyramid levels, coarse to fine (0 = full resolution).
+        Pyramid levels of the Nelder-Mead search, coarse to fine (0 = full
+        resolution).
     steps : tuple of float
-        Initial simplex step per level, in degrees (rotations) and mm (shift).
+        Initial simplex step per level, in full-resolution pixels of image motion
+        (see :func:`pixel_scales`).
     max_evals : tuple of int
         Cost evaluations allowed per level.
+    refine_levels : tuple of int
+        Levels of the Gauss-Newton refinement that follows
+        (:func:`~servct_reg.align.refine.refine_pose`).
+    refine : RefineOptions
     n_starts : int
         Number of alignments in the multi-start set (the first starts at the
         initial pose itself).
@@ -47,11 +54,14 @@ class AlignOptions:
     photo : PhotoOptions
     """
 
-    levels: tuple = (3, 2, 1, 0)
-    steps: tuple = (2.0, 0.8, 0.3, 0.25)
-    # The full-resolution level decides the result (coarser levels are pulled by
-    # the CT surface's smoothing more than it is), so it gets the largest budget.
-    max_evals: tuple = (160, 120, 90, 150)
+    levels: tuple = (3, 2, 1)
+    steps: tuple = (24.0, 8.0, 3.0)
+    max_evals: tuple = (160, 120, 90)
+    # Gauss-Newton then finishes at half and full resolution: the full-resolution
+    # level decides the result (coarser levels are pulled by the CT surface's
+    # smoothing more than it is), and Nelder-Mead would crawl there.
+    refine_levels: tuple = (1, 0)
+    refine: RefineOptions = field(default_factory=RefineOptions)
     n_starts: int = 6
     start_spread_deg: float = 2.0
     start_spread_mm: float = 1.5
@@ -59,7 +69,7 @@ class AlignOptions:
     photo: PhotoOptions = field(default_factory=PhotoOptions)
 
     def __post_init__(self):
-        if not (len(self.levels) == len(self.steps) == len(self.max_evals)) or not self.levels:
+        if not (len(self.levels) == len(self.steps) == len(self.max_evals)) or not (self.levels or self.refine_levels):
             raise InputError("alignment options", "levels, steps and max_evals must have the same non-zero length")
         if self.n_starts < 1:
             raise InputError("alignment options", "n_starts must be at least 1")
@@ -103,25 +113,44 @@ class Alignment:
     render_seconds: float
 
 
-def _to_x(params):
-    return np.r_[np.rad2deg(params[:3]), params[3]]
+def pixel_scales(scene: SurfaceScene, pose: ConstrainedPose, stereo) -> np.ndarray:
+    """Image motion (full-resolution pixels) caused by a unit change of each
+    parameter (per radian of rx, ry, rz; per mm of shift), at the initial pose.
+
+    The search runs in these units so that one step moves the view by about the
+    same number of pixels whichever parameter it changes: a degree of tilt moves
+    the image by f*pi/180 (about 17 px), a degree of roll only by the mean
+    distance from the principal point times pi/180 (about 4 px), a millimetre of
+    shift rescales the image by r/Z and changes the disparity by f*b/Z^2.
+    """
+    view = scene.render_view(pose.cam_from_ct(np.zeros(4)), stereo.K1, stereo.image_size)
+    z = float(np.median(view.depth[view.hit])) if view.hit.any() else 100.0
+    h, w = view.depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    r = float(np.mean(np.hypot(u - stereo.cx1, v - stereo.cy)))
+    shift = max(r / z, stereo.f * stereo.baseline / z**2)
+    return np.array([stereo.f, stereo.f, r, shift])
 
 
-def _to_params(x):
-    return np.r_[np.deg2rad(x[:3]), x[3]]
+def _to_x(params, scales):
+    return np.asarray(params, dtype=np.float64) * scales
+
+
+def _to_params(x, scales):
+    return np.asarray(x, dtype=np.float64) / scales
 
 
 class _Counted:
     """Wraps the score to count evaluations and the time spent rendering."""
 
-    def __init__(self, scene, pose, level, options):
-        self.scene, self.pose, self.level, self.options = scene, pose, level, options
+    def __init__(self, scene, pose, level, options, scales):
+        self.scene, self.pose, self.level, self.options, self.scales = scene, pose, level, options, scales
         self.n = 0
         self.render_seconds = 0.0
 
     def __call__(self, x) -> PhotoScore:
         self.n += 1
-        score = photo_score(self.scene, self.pose.cam_from_ct(_to_params(x)), self.level, self.options)
+        score = photo_score(self.scene, self.pose.cam_from_ct(_to_params(x, self.scales)), self.level, self.options)
         self.render_seconds += score.render_seconds
         return score
 
@@ -147,13 +176,14 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
     Alignment
     """
     t0 = time.perf_counter()
+    scales = pixel_scales(scene, pose, pyramid[min(pyramid)].stereo) * 2.0 ** min(pyramid)
     lo, hi = pose.lower_upper()
-    bounds = list(zip(_to_x(lo), _to_x(hi)))
-    x = np.clip(_to_x(np.asarray(start_params, dtype=np.float64)), _to_x(lo), _to_x(hi))
+    bounds = list(zip(_to_x(lo, scales), _to_x(hi, scales)))
+    x = np.clip(_to_x(start_params, scales), _to_x(lo, scales), _to_x(hi, scales))
     level_costs, n_evals, render_s = {}, 0, 0.0
     score = None
     for level, step, max_evals in zip(options.levels, options.steps, options.max_evals):
-        fn = _Counted(scene, pose, pyramid[level], options.photo)
+        fn = _Counted(scene, pose, pyramid[level], options.photo, scales)
         simplex = np.vstack([x, x + step * np.eye(4)])
         res = minimize(lambda z: fn(z).cost, x, method="Nelder-Mead", bounds=bounds,
                        options=dict(initial_simplex=simplex, maxfev=max_evals, xatol=step / 100, fatol=1e-9))
@@ -163,7 +193,18 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
         n_evals += fn.n
         render_s += fn.render_seconds
         log.debug("level %d: cost %.4f after %d evaluations, params %s", level, score.cost, fn.n, np.round(x, 3))
-    params = _to_params(x)
+    params = _to_params(x, scales)
+    for level in options.refine_levels:
+        t_ref = time.perf_counter()
+        refined = refine_pose(scene, pyramid[level], pose, params, scales, options.photo, options.refine)
+        params = refined.params
+        n_evals += refined.renders
+        render_s += refined.render_seconds
+        log.debug("refinement at level %d: %d iterations, %d renders, %.1f s", level, refined.iterations,
+                  refined.renders, time.perf_counter() - t_ref)
+    final = min(pyramid)
+    score = photo_score(scene, pose.cam_from_ct(params), pyramid[final], options.photo)
+    level_costs[final] = score.cost
     return Alignment(pose.cam_from_ct(params), params, np.asarray(start_params, float), score.cost, score.zncc,
                      score.usable_fraction, level_costs, n_evals, time.perf_counter() - t0, render_s)
 
@@ -187,7 +228,8 @@ def align_multistart(scene: SurfaceScene, left_bgr, right_bgr, stereo, pose: Con
     list of Alignment
         One per start, in start order.
     """
-    pyramid = build_pyramid(left_bgr, right_bgr, stereo, options.levels, options.photo)
+    pyramid = build_pyramid(left_bgr, right_bgr, stereo, tuple(options.levels) + tuple(options.refine_levels),
+                            options.photo)
     out = []
     for i, start in enumerate(start_points(options)):
         a = align_once(scene, pyramid, pose, start, options)

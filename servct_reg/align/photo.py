@@ -193,10 +193,12 @@ def zncc_map(a, b, weight, window: int):
     k = (window, window)
 
     def box(x):
-        return cv2.boxFilter(x, cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        return cv2.boxFilter(x, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
 
-    a = a.astype(np.float64)
-    b = b.astype(np.float64)
+    # float32 is ample: window sums of at most 31x31 values of 0-255 squared.
+    a = a.astype(np.float32)
+    b = b.astype(np.float32)
+    weight = weight.astype(np.float32)
     wsum = box(weight)
     with np.errstate(invalid="ignore", divide="ignore"):
         ma = box(weight * a) / wsum
@@ -227,7 +229,7 @@ def photo_score(scene: SurfaceScene, cam_from_ct, level: PyramidLevel, options: 
     """
     t0 = time.perf_counter()
     rig = level.stereo
-    view = scene.render_view(cam_from_ct, rig.K1, rig.image_size, directions=level.directions)
+    view = scene.render_view(cam_from_ct, rig.K1, rig.image_size, directions=level.directions, exact=False)
     t_render = time.perf_counter() - t0
     disparity = rig.depth_to_disparity(view.depth)
     h, w = disparity.shape
@@ -238,7 +240,7 @@ def photo_score(scene: SurfaceScene, cam_from_ct, level: PyramidLevel, options: 
     ok_r = cv2.remap(level.right_ok.astype(np.uint8), np.nan_to_num(map_x, nan=-1e4), np.ascontiguousarray(map_y),
                      cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
     usable = visible_in_right(disparity) & level.left_ok & ok_r
-    weight = usable.astype(np.float64)
+    weight = usable.astype(np.float32)
     rho, wsum, sa, sb = zncc_map(level.left, warped, weight, options.window)
     full = wsum >= 0.5 * options.window**2
     good = usable & full & (sa >= options.min_texture) & (sb >= options.min_texture) & np.isfinite(rho)

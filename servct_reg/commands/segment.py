@@ -87,7 +87,7 @@ def run(args) -> int:
         if args.propose_marks is not None:
             proposal = initial_pose.propose_marks(geometry, args.propose_marks, source=str(out / "proposed_marks"))
             markups.write_marks(tmp / "proposed_marks.mrk.json", proposal)
-        (tmp / "segmentation.json").write_text(json.dumps(_strict(report), indent=2) + "\n")
+        (tmp / "segmentation.json").write_text(json.dumps(_strict(report), indent=2) + "\n", encoding="utf-8")
     log.info("wrote %s", Path(out))
     return 0
 

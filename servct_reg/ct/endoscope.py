@@ -138,7 +138,7 @@ class EndoscopeGeometry:
     def write_json(self, path, force: bool = False) -> Path:
         path = Path(path)
         with atomic_file(path, force=force) as tmp:
-            tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+            tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
         return path
 
 
@@ -146,7 +146,7 @@ def read_endoscope_json(path) -> EndoscopeGeometry:
     """Read what :meth:`EndoscopeGeometry.write_json` wrote."""
     path = Path(path)
     try:
-        d = json.loads(path.read_text())
+        d = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise InputError(path, f"cannot read JSON ({exc})") from None
     return EndoscopeGeometry.from_dict(d, path)

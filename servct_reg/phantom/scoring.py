@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from .. import frames
-from ..reference import Occlusion
+from ..reference import Occlusion, near_depth_edges
 from ..render import SurfaceScene, pinhole_directions
 from .truth import FrameTruth, Truth
 
@@ -94,31 +94,6 @@ def true_maps(truth: Truth, frame: FrameTruth, calibration, scene: SurfaceScene 
     return TrueMaps(depth.reshape(h, w), disparity.reshape(h, w), row.reshape(h, w), materials.reshape(h, w))
 
 
-def discontinuities(depth, relative_jump: float = 0.02) -> np.ndarray:
-    """Pixels next to a depth jump of more than ``relative_jump`` of the depth, or to
-    the edge of the surface (reference / no reference)."""
-    z = np.asarray(depth, dtype=np.float64)
-    hit = np.isfinite(z)
-    out = np.zeros(z.shape, bool)
-    for axis in (0, 1):
-        a, b = np.moveaxis(z, axis, 0)[1:], np.moveaxis(z, axis, 0)[:-1]
-        ha, hb = np.moveaxis(hit, axis, 0)[1:], np.moveaxis(hit, axis, 0)[:-1]
-        with np.errstate(invalid="ignore"):
-            jump = (ha != hb) | (ha & hb & (np.abs(a - b) > relative_jump * np.fmin(a, b)))
-        o = np.moveaxis(out, axis, 0)
-        o[1:] |= jump
-        o[:-1] |= jump
-    return out
-
-
-def near_discontinuities(depth, band_px: int = 3) -> np.ndarray:
-    """Pixels within ``band_px`` of a depth discontinuity (Middlebury's "disc"
-    region): there a sub-pixel shift of an edge swaps surfaces and the error of a
-    pixel is the size of the depth jump, whatever the quality of the reference."""
-    k = 2 * band_px + 1
-    return cv2.dilate(discontinuities(depth).astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-
-
 def scoring_mask(scene: SurfaceScene, cam_from_ct, stereo, truth_maps: TrueMaps, tolerance_mm: float,
                  band_px: int = 3) -> np.ndarray:
     """Where a reference built on the pipeline's CT surface can be scored for its
@@ -150,7 +125,7 @@ def scoring_mask(scene: SurfaceScene, cam_from_ct, stereo, truth_maps: TrueMaps,
     depth = scene.render_view(cam_from_ct, stereo.K1, stereo.image_size).depth
     with np.errstate(invalid="ignore"):
         agree = np.abs(depth - truth_maps.depth) <= tolerance_mm
-    return agree & ~near_discontinuities(depth, band_px) & ~near_discontinuities(truth_maps.depth, band_px)
+    return agree & ~near_depth_edges(depth, band_px) & ~near_depth_edges(truth_maps.depth, band_px)
 
 
 @dataclass(frozen=True)
