@@ -33,7 +33,9 @@ def terrain_mesh(n: int = 708):
     x = np.linspace(-80, 80, n)
     X, Y = np.meshgrid(x, x)
     Z = 105 + 8 * np.sin(X / 7) * np.cos(Y / 9) + 4 * np.sin(X / 2.3 + Y / 3.1)
-    Z -= 14 * np.exp(-((X - 6) ** 2) / 8) * (np.abs(Y) < 40)  # a fold that occludes
+    # a steep-sided fold 14 mm proud of the surface that hides a band from each eye
+    step = lambda x: 1 / (1 + np.exp(-x / 0.05))  # noqa: E731
+    Z -= 14 * (step(X - 2) - step(X - 10)) * step(40 - np.abs(Y))
     V = np.stack([X, Y, Z], -1).reshape(-1, 3)
     i = np.arange(n - 1)
     I, J = np.meshgrid(i, i)

@@ -201,30 +201,30 @@ def _classify(view: ViewRender, other_columns, width, hidden) -> np.ndarray:
     return codes
 
 
-def _hidden_exact(scene, view, ct_from_view, other_centre_ct, candidates, tol):
+def _hidden_exact(scene, view, ct_from_view, other_centre_ct, other_facing, candidates, tol):
     hidden = np.zeros(view.depth.shape, dtype=bool)
     if not np.any(candidates):
         return hidden
     # Points on the ray and on the hit triangle's plane, in float64.
     points = frames.apply(ct_from_view, view.points()[candidates])
-    normals = scene.face_normals[view.triangle_ids[candidates]]
-    # A triangle seen from the front by one camera and from the back by the
-    # other hides the point behind tissue even on an open surface.
-    own_side = np.einsum("ij,ij->i", normals, points - ct_from_view[:3, 3])
-    other_side = np.einsum("ij,ij->i", normals, points - other_centre_ct)
-    back = np.sign(own_side) != np.sign(other_side)
+    # A triangle seen from the front by this camera (all hits are, see
+    # _front_faces_only) and from the back by the other hides the point behind
+    # tissue even on an open surface.
+    back = ~other_facing[view.triangle_ids[candidates]]
     hidden[candidates] = back | scene.segment_blocked(other_centre_ct, points, tol)
     return hidden
 
 
-def _front_faces_only(view: ViewRender, source) -> ViewRender:
+def _front_faces_only(view: ViewRender, facing, source) -> ViewRender:
     """The view with back-face hits removed: a ray that reaches the inside of the
-    tissue (through the opening where the scan ends) sees no tissue surface."""
-    facing = np.einsum("hwk,hwk->hw", np.nan_to_num(view.normals), view.directions) < 0
-    back = view.hit & ~facing
+    tissue (through the opening where the scan ends) sees no tissue surface.
+    ``facing`` is :meth:`SurfaceScene.facing` of this camera's centre."""
+    hit = view.hit
+    front = facing[np.maximum(view.triangle_ids, 0)]
+    back = hit & ~front
     if not back.any():
         return view
-    if np.count_nonzero(back) > np.count_nonzero(view.hit & facing):
+    if np.count_nonzero(back) > np.count_nonzero(hit & front):
         raise InputError(source, "most visible triangles face away from the camera: the mesh normals point "
                                  "into the tissue (flip the triangles' orientation)")
     depth = np.where(back, np.nan, view.depth)
@@ -255,8 +255,12 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
     cam_from_ct = frames.validate_rigid(cam_from_ct, "cam_from_ct")
     right_from_ct = stereo.right_from_left @ cam_from_ct
     size = stereo.image_size
-    left = _front_faces_only(scene.render_view(cam_from_ct, stereo.K1, size), scene.source)
-    right = _front_faces_only(scene.render_view(right_from_ct, stereo.K2, size), scene.source)
+    ct_from_left = frames.invert(cam_from_ct)
+    ct_from_right = frames.invert(right_from_ct)
+    facing_l = scene.facing(ct_from_left[:3, 3])
+    facing_r = scene.facing(ct_from_right[:3, 3])
+    left = _front_faces_only(scene.render_view(cam_from_ct, stereo.K1, size), facing_l, scene.source)
+    right = _front_faces_only(scene.render_view(right_from_ct, stereo.K2, size), facing_r, scene.source)
 
     disparity = stereo.depth_to_disparity(left.depth)
     disparity_right = stereo.depth_to_disparity(right.depth)
@@ -266,13 +270,11 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
     left_columns = u + disparity_right  # where each right pixel lands in the left image
 
     if options.visibility == "exact":
-        ct_from_left = frames.invert(cam_from_ct)
-        ct_from_right = frames.invert(right_from_ct)
         cand_l = left.hit & ~_outside(right_columns, w)
         cand_r = right.hit & ~_outside(left_columns, w)
         tol = options.ray_tolerance_mm
-        hidden_l = _hidden_exact(scene, left, ct_from_left, ct_from_right[:3, 3], cand_l, tol)
-        hidden_r = _hidden_exact(scene, right, ct_from_right, ct_from_left[:3, 3], cand_r, tol)
+        hidden_l = _hidden_exact(scene, left, ct_from_left, ct_from_right[:3, 3], facing_r, cand_l, tol)
+        hidden_r = _hidden_exact(scene, right, ct_from_right, ct_from_left[:3, 3], facing_l, cand_r, tol)
     else:
         tol = options.depth_tolerance_mm
         with np.errstate(invalid="ignore"):

@@ -183,6 +183,10 @@ class SurfaceScene:
     def n_triangles(self) -> int:
         return len(self.triangles)
 
+    def facing(self, point) -> np.ndarray:
+        """(M,) bool: which triangles show their front (normal side) to ``point`` (CT mm)."""
+        return np.einsum("ij,j->i", self.face_normals, np.asarray(point, dtype=np.float64)) > self.plane_offsets
+
     def _rays(self, origins, directions) -> o3c.Tensor:
         rays = np.empty(np.shape(directions)[:-1] + (6,), dtype=np.float32)
         rays[..., :3] = np.asarray(origins, dtype=np.float64) - self.origin
