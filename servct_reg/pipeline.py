@@ -18,7 +18,7 @@ import json
 import logging
 import platform
 import time
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ from .ct.surface import SurfaceOptions, extract_surface, surface_from_segmentati
 from .dataset import Experiment, Frame, ReferenceMaps, write_dataset
 from .errors import InputError
 from .initial_pose import initial_pose, propose_marks
+from .jsonio import read_json, to_jsonable
 from .markups import read_marks
 from .pose import ConstrainedPose, PoseBounds
 from .rectify import rectify_pair
@@ -96,10 +97,7 @@ def read_manual_alignments(path, pose: ConstrainedPose) -> list:
     "shift_mm": s}`` relative to the initial pose from the marks.
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(path, f"cannot read manual alignments ({exc})") from None
+    doc = read_json(path)
     items = doc.get("alignments") if isinstance(doc, dict) else None
     if not isinstance(items, list) or not items:
         raise InputError(path, 'expected {"alignments": [...]} with at least one entry')
@@ -253,22 +251,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _jsonable(obj):
-    if is_dataclass(obj):
-        return {k: _jsonable(v) for k, v in asdict(obj).items()}
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def manifest(case: Case, options: BuildOptions) -> dict:
     """Inputs' hashes, parameters and versions (for the run's ``manifest.json``)."""
     import cv2
@@ -293,7 +275,7 @@ def manifest(case: Case, options: BuildOptions) -> dict:
                       "scikit-image": skimage.__version__},
         "case": case.name,
         "inputs_sha256": inputs,
-        "options": _jsonable(options),
+        "options": to_jsonable(options),
     }
 
 
@@ -363,8 +345,8 @@ def build_dataset(case_paths, out, options: BuildOptions = BuildOptions(), force
                 blended, edges = result["overlays"]
                 pngio.write_bgr8(tmp / OVERLAY_DIR / exp / f"{name}_blend.png", blended)
                 pngio.write_bgr8(tmp / OVERLAY_DIR / exp / f"{name}_edges.png", edges)
-        (tmp / "build_report.json").write_text(json.dumps(_jsonable(report), indent=2) + "\n", encoding="utf-8")
-        (tmp / "manifest.json").write_text(json.dumps(_jsonable(manifests), indent=2) + "\n", encoding="utf-8")
+        (tmp / "build_report.json").write_text(json.dumps(to_jsonable(report), indent=2) + "\n", encoding="utf-8")
+        (tmp / "manifest.json").write_text(json.dumps(to_jsonable(manifests), indent=2) + "\n", encoding="utf-8")
         (tmp / "timings.json").write_text(json.dumps(timings, indent=2) + "\n", encoding="utf-8")
 
     write_dataset(out, experiments, naming=options.naming, force=force, extras=extras)

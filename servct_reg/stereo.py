@@ -12,7 +12,6 @@ point at z-depth Z has disparity ``d = u_left - u_right = f*b/Z + (cx1 - cx2)``.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
+from .jsonio import read_json
 from .outputs import atomic_file
 
 
@@ -272,13 +272,7 @@ class RectifiedStereo:
             Unreadable file, missing or malformed matrices, or an inconsistent rig.
         """
         path = Path(path)
-        try:
-            with open(path, "r", encoding="utf-8") as fh:
-                doc = json.load(fh)
-        except OSError as exc:
-            raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(path, f"not valid JSON ({exc})") from None
+        doc = read_json(path)
         mats = {}
         for name, shape in (("P1", (3, 4)), ("P2", (3, 4)), ("Q", (4, 4))):
             node = doc.get(name) if isinstance(doc, dict) else None

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 import analytic
 from servct_reg import frames
-from servct_reg.align.consensus import ConsensusOptions, consensus
+from servct_reg.align.consensus import consensus
 from servct_reg.align.optimise import AlignOptions, align_once, start_points
 from servct_reg.align.photo import PhotoOptions, build_pyramid, photo_score, visible_in_right
 from servct_reg.errors import InputError

@@ -25,7 +25,6 @@ from scipy.spatial.transform import Rotation
 from skimage.measure import marching_cubes
 
 from servct_reg import frames, markups
-from servct_reg.case import read_case
 from servct_reg.cli import main
 from servct_reg.dataset import read_dataset
 from servct_reg.initial_pose import cam_from_marks

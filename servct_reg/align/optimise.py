@@ -20,7 +20,7 @@ from scipy.optimize import minimize
 from ..errors import InputError
 from ..pose import ConstrainedPose
 from ..render import SurfaceScene
-from .photo import PhotoOptions, PhotoScore, PyramidLevel, build_pyramid, photo_score
+from .photo import PhotoOptions, PhotoScore, build_pyramid, photo_score
 from .refine import RefineOptions, refine_pose
 
 log = logging.getLogger(__name__)

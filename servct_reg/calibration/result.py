@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +11,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..jsonio import read_json
 from ..outputs import atomic_file
 from ..rectify import rectification_maps
 from ..stereo import RectifiedStereo
@@ -252,13 +252,7 @@ class StereoCalibration:
             R and T.
         """
         path = Path(path)
-        try:
-            with open(path, "r", encoding="utf-8") as fh:
-                doc = json.load(fh)
-        except OSError as exc:
-            raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(path, f"not valid JSON ({exc})") from None
+        doc = read_json(path)
         if not isinstance(doc, dict):
             raise InputError(path, "not a calibration file (expected a JSON object)")
         m = {}

@@ -6,13 +6,12 @@ import json
 import logging
 from pathlib import Path
 
-import numpy as np
-
 from ..ct import endoscope as endo
 from ..ct.io import read_ct, write_volume
 from ..ct.segment import SegmentationOptions, read_edits, segment
 from ..ct.surface import SurfaceOptions, surface_from_segmentation
 from ..errors import InputError
+from ..jsonio import to_jsonable
 from ..outputs import atomic_dir, refuse_existing
 
 NAME = "segment"
@@ -87,21 +86,8 @@ def run(args) -> int:
         if args.propose_marks is not None:
             proposal = initial_pose.propose_marks(geometry, args.propose_marks, source=str(out / "proposed_marks"))
             markups.write_marks(tmp / "proposed_marks.mrk.json", proposal)
-        (tmp / "segmentation.json").write_text(json.dumps(_strict(report), indent=2) + "\n", encoding="utf-8")
+        (tmp / "segmentation.json").write_text(json.dumps(to_jsonable(report), indent=2) + "\n", encoding="utf-8")
     log.info("wrote %s", Path(out))
     return 0
 
 
-def _strict(value):
-    """JSON-ready copy: NumPy values as Python ones, NaN and infinities as null."""
-    if isinstance(value, dict):
-        return {str(k): _strict(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_strict(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _strict(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..jsonio import to_jsonable
 from ..markups import Marks
 from ..outputs import atomic_file
 from ..stereo import RectifiedStereo
@@ -42,23 +43,6 @@ from .surface import TrueSurface
 
 TRUTH_FILE = "truth.json"
 FORMAT_VERSION = 1
-
-
-def to_jsonable(value):
-    """numpy arrays and scalars to lists and floats, recursively."""
-    if isinstance(value, dict):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return to_jsonable(value.tolist())
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    if isinstance(value, Path):
-        return str(value)
-    return value
 
 
 def write_truth(path, doc: dict) -> None:
