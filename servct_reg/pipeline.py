@@ -218,7 +218,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     overlays = overlay_pair(scene, cons.cam_from_ct, stereo, left, right) if options.overlays else None
     report.figures.update(
         segmentation=seg.summary(),
-        surface=surface.summary(),
+        surface={k: v for k, v in surface.summary().items() if k != "seconds"},  # times go to timings.json
         endoscope={k: v for k, v in endoscope.to_dict().items() if k in (
             "axis", "tip_face_centre", "tip_face_normal", "radius_mm", "bevel_deg", "axis_rms_mm")},
         initial_pose={"baseline_mm": init.baseline_mm, "target_distance_mm": init.target_distance_mm,
