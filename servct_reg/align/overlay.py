@@ -39,7 +39,7 @@ def _surface_edges(depth) -> np.ndarray:
 
 
 def overlay_pair(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo, left_bgr, right_bgr,
-                 alpha: float = 0.5):
+                 alpha: float = 0.35):
     """Overlays of the surface on a rectified pair for one pose.
 
     Parameters
