@@ -65,11 +65,11 @@ def main():
         summary[f"median_{key}"] = float(np.median([r[key] for r in rows]))
         summary[f"median_{key}_high_confidence"] = float(np.median([r[key] for r in high])) if high else None
     (out / "accuracy.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    print("| frame | experiment | RMS disparity (px) | RMS depth (mm) | all-pixel RMS (px) | scored | spread (px) "
-          "| shift (mm) | true offset (mm) | texture | confidence |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| frame | experiment | marks (px) | RMS disparity (px) | RMS depth (mm) | all-pixel RMS (px) | scored "
+          "| spread (px) | shift (mm) | true offset (mm) | texture | confidence |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['id']:03d} | {r['experiment']} | {r['rms_disparity_px']:.3f} | {r['rms_depth_mm']:.3f} | "
+        print(f"| {r['id']:03d} | {r['experiment']} | {r['initial_rms_disparity_px']:.2f} | {r['rms_disparity_px']:.3f} | {r['rms_depth_mm']:.3f} | "
               f"{r['all_rms_disparity_px']:.2f} | {r['scored_fraction']:.0%} | {r['spread_px']:.3f} | "
               f"{r['shift_mm']:.2f} | {r['true_offset_mm']:.2f} | {r['texture_fraction']:.2f} | {r['confidence']} |")
     print(f"median over frames: {summary['median_rms_disparity_px']:.3f} px, {summary['median_rms_depth_mm']:.3f} mm;"

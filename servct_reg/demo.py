@@ -27,6 +27,7 @@ from .outputs import atomic_dir
 from .phantom.generate import PhantomOptions, generate_phantom
 from .phantom.scoring import reference_error, scoring_mask, true_maps
 from .pipeline import BuildOptions, build_dataset, load_calibration
+from .reference import render_reference
 
 log = logging.getLogger(__name__)
 
@@ -52,10 +53,13 @@ def reference_accuracy(case, calibration, results, truth) -> list:
         ref = result["reference"]
         scored = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm, mask)
         everywhere = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm)
+        init = render_reference(result["scene"], result["initial_pose"].cam_from_ct, calibration.rectified)
+        start = reference_error(init.disparity, init.depth_left, init.occlusion_left, tm, mask)
         cons = result["consensus"]
         rows.append({"id": inputs.id, "experiment": case.name, "rms_disparity_px": scored.rms_disparity_px,
                      "rms_depth_mm": scored.rms_depth_mm, "all_rms_disparity_px": everywhere.rms_disparity_px,
                      "scored_fraction": scored.n_pixels / max(everywhere.n_pixels, 1),
+                     "initial_rms_disparity_px": start.rms_disparity_px,
                      "confidence": cons.confidence, "spread_px": float(np.max(cons.spread_px[cons.inliers]))})
     return rows
 
@@ -86,11 +90,13 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
             case = read_case(case_path)
             accuracy += reference_accuracy(case, load_calibration(case), report["_results"], load_truth(truth_dir))
         lines.append("Reference built from the phantom's case folders, against the phantom's truth")
-        lines.append("(scored where the CT surface is within a voxel of the true surface, away from depth edges):")
-        lines.append(f"{'frame':>6} {'experiment':<13} {'RMS disp px':>11} {'RMS depth mm':>12} "
+        lines.append("(scored where the CT surface is within a voxel of the true surface, away from depth edges;")
+        lines.append(" 'marks px' is the initial pose from the clicked marks, 'all px' every valid pixel):")
+        lines.append(f"{'frame':>6} {'experiment':<13} {'marks px':>8} {'RMS disp px':>11} {'RMS depth mm':>12} "
                      f"{'all px':>7} {'scored':>6} {'spread px':>9}  confidence")
         for r in accuracy:
-            lines.append(f"{r['id']:03d}".rjust(6) + f" {r['experiment']:<13} {r['rms_disparity_px']:>11.3f} "
+            lines.append(f"{r['id']:03d}".rjust(6) + f" {r['experiment']:<13} {r['initial_rms_disparity_px']:>8.2f} "
+                         f"{r['rms_disparity_px']:>11.3f} "
                          f"{r['rms_depth_mm']:>12.3f} {r['all_rms_disparity_px']:>7.2f} {r['scored_fraction']:>6.0%} "
                          f"{r['spread_px']:>9.3f}  {r['confidence']}")
         good = [r for r in accuracy if r["confidence"] == "high"]
