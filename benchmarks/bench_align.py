@@ -30,7 +30,7 @@ from servct_reg.ct.surface import surface_from_segmentation
 from servct_reg.initial_pose import initial_pose
 from servct_reg.markups import read_marks
 from servct_reg.phantom.generate import PhantomOptions, generate_phantom
-from servct_reg.pipeline import _read_pair, load_calibration
+from servct_reg.pipeline import read_rectified_pair, load_calibration
 from servct_reg.pose import ConstrainedPose
 from servct_reg.render import SurfaceScene
 
@@ -48,7 +48,7 @@ def prepare(root: Path):
     init = initial_pose(read_marks(inputs.marks))
     stereo = calibration.rectified
     pose = ConstrainedPose(init.cam_from_ct, endo.axis, tip_centre=endo.tip_face_centre, baseline_mm=stereo.baseline)
-    left, right = _read_pair(inputs, calibration)
+    left, right = read_rectified_pair(inputs, calibration)
     return scene, stereo, pose, left, right
 
 

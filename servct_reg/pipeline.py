@@ -18,7 +18,7 @@ import json
 import logging
 import platform
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,7 @@ from .errors import InputError
 from .initial_pose import initial_pose, propose_marks
 from .jsonio import read_json, to_jsonable
 from .markups import read_marks
+from .outputs import refuse_existing
 from .pose import ConstrainedPose, PoseBounds
 from .rectify import rectify_pair
 from .reference import ReferenceOptions, render_reference
@@ -120,7 +121,8 @@ def read_manual_alignments(path, pose: ConstrainedPose) -> list:
     return out
 
 
-def _read_pair(inputs: FrameInputs, calibration: StereoCalibration):
+def read_rectified_pair(inputs: FrameInputs, calibration: StereoCalibration):
+    """A frame's image pair, rectified with ``calibration`` (or checked, if already rectified)."""
     left = pngio.read_bgr8(inputs.left)
     right = pngio.read_bgr8(inputs.right)
     if inputs.images == "raw":
@@ -164,8 +166,6 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     lap("surface")
     endo_opts = options.endoscope
     if scope_angle_deg is not None and endo_opts.scope_angle_deg is None:
-        from dataclasses import replace
-
         endo_opts = replace(endo_opts, scope_angle_deg=scope_angle_deg)
     endoscope = locate_endoscope(ct, seg.endoscope, seg.tissue, endo_opts)
     if inputs.marks is not None:
@@ -183,7 +183,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         raise InputError("camera_centre", f"must be 'tip' or 'marks', got {options.camera_centre!r}")
     lap("endoscope and marks")
 
-    left, right = _read_pair(inputs, calibration)
+    left, right = read_rectified_pair(inputs, calibration)
     estimates = {}
     for name in options.estimates:
         fn = {"sgbm": lambda: sgbm_disparity(left, right, stereo),
@@ -301,8 +301,6 @@ def build_dataset(case_paths, out, options: BuildOptions = BuildOptions(), force
         ``"_results"`` (not written). Timings go to ``out/timings.json``, the one
         output that is not byte-identical between runs.
     """
-    from .outputs import refuse_existing
-
     if isinstance(case_paths, (str, Path)):
         case_paths = [case_paths]
     cases = [read_case(p) for p in case_paths]
