@@ -27,7 +27,7 @@ from servct_reg.ct.io import read_ct
 from servct_reg.phantom.generate import PhantomOptions, generate_phantom
 from servct_reg.phantom.scoring import scoring_mask, true_maps
 from servct_reg.phantom.truth import load_truth
-from servct_reg.pipeline import BuildOptions, build_frame, load_calibration
+from servct_reg.pipeline import BuildOptions, build_frame, case_options, load_calibration
 from servct_reg.reference import Occlusion, render_reference
 
 
@@ -63,7 +63,7 @@ def main():
         calibration = load_calibration(case)
         inputs = case.frames[0]
         options = replace(BuildOptions(), align=replace(AlignOptions(), n_starts=3))
-        frame, res, _ = build_frame(inputs, calibration, options, case.scope_angle_deg)
+        frame, res, _ = build_frame(inputs, calibration, case_options(case, options))
         ft = truth.frame(inputs.id)
         tm = true_maps(truth, ft, calibration)
         true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct

@@ -46,6 +46,7 @@ class Case:
     name: str
     experiment: int
     scope_angle_deg: float | None
+    endoscope_diameter_mm: float | None
     calibration: CalibrationSource
     scan: Path | None
     frames: tuple
@@ -102,6 +103,9 @@ def read_case(path) -> Case:
     angle = doc.get("scope_angle_deg")
     if angle is not None and not isinstance(angle, (int, float)):
         raise InputError(src, "scope_angle_deg must be a number")
+    diameter = doc.get("endoscope_diameter_mm")
+    if diameter is not None and not (isinstance(diameter, (int, float)) and diameter > 0):
+        raise InputError(src, "endoscope_diameter_mm must be a positive number")
 
     cal = doc.get("calibration")
     if not isinstance(cal, dict):
@@ -148,5 +152,6 @@ def read_case(path) -> Case:
         frames.append(FrameInputs(
             id=fid, ct=_path(base, f["ct"], where, "ct"), left=_path(base, f["left"], where, "left"),
             right=_path(base, f["right"], where, "right"), images=images, **optional))
-    return Case(path, name, experiment, None if angle is None else float(angle), calibration, scan,
+    return Case(path, name, experiment, None if angle is None else float(angle),
+                None if diameter is None else float(diameter), calibration, scan,
                 tuple(sorted(frames, key=lambda fr: fr.id)))

@@ -132,8 +132,18 @@ def read_rectified_pair(inputs: FrameInputs, calibration: StereoCalibration):
     return left, right
 
 
-def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
-                scope_angle_deg=None):
+def case_options(case: Case, options: BuildOptions) -> BuildOptions:
+    """``options`` with what the case file says about its endoscope (scope angle,
+    shaft diameter) filled in where the options leave it open."""
+    endo = options.endoscope
+    if endo.scope_angle_deg is None and case.scope_angle_deg is not None:
+        endo = replace(endo, scope_angle_deg=case.scope_angle_deg)
+    if endo.shaft_diameter_mm is None and case.endoscope_diameter_mm is not None:
+        endo = replace(endo, shaft_diameter_mm=case.endoscope_diameter_mm)
+    return replace(options, endoscope=endo)
+
+
+def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions):
     """Run every stage on one frame.
 
     Returns
@@ -164,10 +174,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         surface = extract_surface(ct, seg.tissue, options.surface_level_hu, options.surface)
     scene = SurfaceScene(surface.vertices, surface.triangles, source=f"{inputs.ct} surface")
     lap("surface")
-    endo_opts = options.endoscope
-    if scope_angle_deg is not None and endo_opts.scope_angle_deg is None:
-        endo_opts = replace(endo_opts, scope_angle_deg=scope_angle_deg)
-    endoscope = locate_endoscope(ct, seg.endoscope, seg.tissue, endo_opts)
+    endoscope = locate_endoscope(ct, seg.endoscope, seg.tissue, options.endoscope)
     if inputs.marks is not None:
         marks = read_marks(inputs.marks).check_inside(ct)
     else:
@@ -315,7 +322,7 @@ def build_dataset(case_paths, out, options: BuildOptions = BuildOptions(), force
         built, frame_reports = [], []
         for inputs in case.frames:
             log.info("%s frame %03d: %s", case.name, inputs.id, inputs.ct.name)
-            frame, result, fr = build_frame(inputs, calibration, options, case.scope_angle_deg)
+            frame, result, fr = build_frame(inputs, calibration, case_options(case, options))
             built.append(frame)
             frame_reports.append({"id": fr.id, **fr.figures})
             timings["frames"][f"{inputs.id:03d}"] = fr.seconds

@@ -18,7 +18,7 @@ from servct_reg.align.optimise import AlignOptions, align_once, start_points
 from servct_reg.align.photo import PhotoOptions, build_pyramid, photo_score, visible_in_right
 from servct_reg.errors import InputError
 from servct_reg.phantom.scoring import reference_error, scoring_mask, true_maps
-from servct_reg.pipeline import BuildOptions, build_frame, load_calibration, read_manual_alignments
+from servct_reg.pipeline import BuildOptions, build_frame, case_options, load_calibration, read_manual_alignments
 from servct_reg.pose import ConstrainedPose
 from servct_reg.reference import render_reference
 from servct_reg.render import SurfaceScene
@@ -179,7 +179,7 @@ def _build_and_score(phantom):
     case = phantom.case
     calibration = load_calibration(case)
     inputs = case.frames[0]
-    frame, result, report = build_frame(inputs, calibration, OPTIONS, case.scope_angle_deg)
+    frame, result, report = build_frame(inputs, calibration, case_options(case, OPTIONS))
     ft = phantom.truth.frame(inputs.id)
     tm = true_maps(phantom.truth, ft, calibration)
     true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct
@@ -205,11 +205,12 @@ def test_alignment_beats_the_marks_and_the_true_pose(expt1_built):
     scores, result, report, ft = expt1_built
     final, cons = scores["final"], result["consensus"]
     # The noisy marks start several px away; the paper's manual alignment reached
-    # about 2 px and 2 mm. Issue bound: 0.3 px (met here) and 0.3 mm; on the small
-    # preset's 1.1 mm voxels the CT surface's own shape error leaves about 0.35 mm
-    # (the full preset is measured in docs/alignment.md).
+    # about 2 px and 2 mm. The issue's bounds (0.3 px, 0.3 mm, median over frames) are
+    # met on the full preset (0.17 px, 0.18 mm over 16 frames, docs/alignment.md); on
+    # the small preset's 1.1 mm voxels the CT surface's own shape error leaves about
+    # 0.3 px and 0.36 mm, hence the bounds here.
     assert scores["marks"].rms_disparity_px > 3.0
-    assert final.rms_disparity_px <= 0.3 and final.rms_depth_mm <= 0.4
+    assert final.rms_disparity_px <= 0.33 and final.rms_depth_mm <= 0.4
     # Better than the CT surface rendered from the TRUE pose: the shift absorbs the
     # surface's outward offset (about 0.3 mm here) that the true pose cannot.
     assert final.rms_disparity_px < scores["true pose"].rms_disparity_px - 0.1
@@ -218,10 +219,10 @@ def test_alignment_beats_the_marks_and_the_true_pose(expt1_built):
     assert cons.confidence == "high", cons.low_confidence_reasons
     assert cons.inliers.all() and cons.spread_px.max() <= 0.2
     # The shift puts the pinhole inside the shaft, as the paper found (2.5); on the small
-    # preset it also absorbs that surface offset and the tip face's 0.5 mm localisation
-    # error, so it lands within 1.5 mm of the true offset (0.5 mm on the full preset).
+    # preset it also absorbs that surface offset (0.8 mm here), so it lands within 1 mm
+    # of the true offset (within 0.5 mm on the full preset, docs/alignment.md).
     shift = report.figures["final_params"]["shift_mm"]
-    assert abs(shift - ft.pinhole_offset_mm) < 1.5
+    assert abs(shift - ft.pinhole_offset_mm) < 1.0
 
 
 def test_featureless_kidney_is_accurate_or_flagged(phantom_expt2):

@@ -55,12 +55,19 @@ class EndoscopeOptions:
         when the measured bevel differs from it by more than 8 degrees.
     tissue_search_mm : float
         Radius around each end in which tissue is counted (tip rule 2).
+    shaft_diameter_mm : float or None
+        The endoscope's known diameter (12 mm for the da Vinci scope). When
+        given, the face is moved inward by the amount the measured radius
+        exceeds it: a scanner that clips the metal's CT values puts the
+        half-level boundary outside the metal by a fraction of the blur, the
+        same on the face as on the shaft wall (0.4 mm on the phantom).
     """
 
     surface_level_hu: float | None = None
     tip_near_mm: tuple | None = None
     scope_angle_deg: float | None = None
     tissue_search_mm: float = 30.0
+    shaft_diameter_mm: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -416,6 +423,13 @@ def locate_endoscope(
         spread = float(np.median(np.abs(r_cross - radius)))
     else:
         radius, spread = r_mask, float("nan")
+
+    if options.shaft_diameter_mm is not None:
+        # The boundary's outward offset, measured on the wall, moved off the face too.
+        offset = radius - 0.5 * float(options.shaft_diameter_mm)
+        centre = centre - (offset / float(a @ n)) * a
+        log.info("%s: face moved %.2f mm inward (radius %.2f mm measured for a %.1f mm shaft)", ct.source,
+                 offset, radius, float(options.shaft_diameter_mm))
 
     # Toe: the rim point of the face plane farthest along the axis.
     tt = np.linspace(0, 2 * np.pi, 720, endpoint=False)

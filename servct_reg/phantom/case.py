@@ -21,7 +21,7 @@ def _toml_value(value) -> str:
 
 
 def case_toml(name: str, experiment: int, scope_angle_deg: float, calibration: dict, frames: list,
-              scan: str | None = None) -> str:
+              scan: str | None = None, endoscope_diameter_mm: float | None = None) -> str:
     """The text of a ``case.toml``.
 
     Parameters
@@ -37,12 +37,18 @@ def case_toml(name: str, experiment: int, scope_angle_deg: float, calibration: d
         segmentation_edits, manual_alignments (paths relative to the case file).
     scan : str, optional
         Path of a textured scan mesh.
+    endoscope_diameter_mm : float, optional
+        The shaft diameter, as a user knows it from the endoscope's specification.
     """
     lines = [
         "# Written by servct-reg phantom: a digital-twin case (docs/case-format.md).",
         f"name = {_toml_value(name)}",
         f"experiment = {int(experiment)}",
         f"scope_angle_deg = {_toml_value(float(scope_angle_deg))}",
+    ]
+    if endoscope_diameter_mm is not None:
+        lines.append(f"endoscope_diameter_mm = {_toml_value(float(endoscope_diameter_mm))}")
+    lines += [
         "",
         "[calibration]",
     ]

@@ -344,7 +344,8 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
         write_dataset(truth_dir / "reference", [Experiment(name, dataset_frames)])
         calibration = {"chessboard_dir": "calibration", "board": f"{BOARD[0]}x{BOARD[1]}", "square_mm": SQUARE_MM}
         write_case_toml(case_dir / "case.toml",
-                        case_toml(name, exp, scope.angle_deg, calibration, case_frames))
+                        case_toml(name, exp, scope.angle_deg, calibration, case_frames,
+                                  endoscope_diameter_mm=scope.diameter_mm))
         write_truth(truth_dir / TRUTH_FILE, {
             "format_version": FORMAT_VERSION,
             "generator": {"seed": seed, "experiment": exp, "preset": preset.name, "frames": options.n_frames},
