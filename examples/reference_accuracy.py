@@ -25,7 +25,7 @@ import numpy as np
 from servct_reg.align.optimise import AlignOptions
 from servct_reg.case import read_case
 from servct_reg.demo import reference_accuracy
-from servct_reg.phantom.generate import PhantomOptions, generate_phantom
+from servct_reg.phantom.generate import PhantomOptions, PhantomResult, generate_phantom
 from servct_reg.phantom.truth import load_truth
 from servct_reg.pipeline import BuildOptions, build_dataset, load_calibration
 
@@ -37,14 +37,20 @@ def main():
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--starts", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--reuse", action="store_true", help="reuse phantoms already in OUT (same options)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     out = Path(args.out)
     t0 = time.perf_counter()
     results = []
     for experiment in (1, 2):
-        results.append(generate_phantom(out / f"expt{experiment}", PhantomOptions(
-            experiment=experiment, frames=args.frames, seed=args.seed, preset=args.preset), force=True))
+        folder = out / f"expt{experiment}"
+        phantom = PhantomOptions(experiment=experiment, frames=args.frames, seed=args.seed, preset=args.preset)
+        if args.reuse and (folder / "case" / "case.toml").exists():
+            ids = phantom.frame_ids()
+            results.append(PhantomResult(folder, folder / "case" / "case.toml", folder / "truth", ids, {}))
+        else:
+            results.append(generate_phantom(folder, phantom, force=True))
     t_phantom = time.perf_counter() - t0
     options = replace(BuildOptions(), align=replace(AlignOptions(), n_starts=args.starts, seed=args.seed))
     report = build_dataset([r.case_path for r in results], out / "dataset", options, force=True)
