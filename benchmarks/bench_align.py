@@ -1,11 +1,13 @@
 """Benchmark: constrained alignment of one phantom frame at full resolution.
 
-Times one alignment (the pyramid 1/8 -> 1/1 with the default budget) and the
-default multi-start set, on a small-preset phantom frame generated here, and
-splits the time between rendering the CT surface and scoring the
-photo-consistency. The alternative measured in the same run is a single-level
-search at full resolution only (no pyramid), with the same evaluation budget as
-the pyramid's full-resolution level plus all the coarse levels' evaluations.
+Times one alignment (the default Nelder-Mead pyramid 1/8 -> 1/2 and the
+Gauss-Newton finish at 1/2 and 1/1, on the 720x576 images) and the default
+multi-start set, on a full-preset phantom frame generated here (about 70 s;
+``--case CASE.toml`` reuses one, ``--preset small`` is quicker), and splits the
+time between rendering the CT surface and scoring the photo-consistency. The
+alternative measured in the same run is the same search without the pyramid:
+Nelder-Mead at full resolution only, with the pyramid's total evaluation budget,
+then the same Gauss-Newton finish at full resolution.
 """
 
 from __future__ import annotations
@@ -23,43 +25,31 @@ import numpy as np
 from servct_reg.align.optimise import AlignOptions, align_once, start_points
 from servct_reg.align.photo import build_pyramid
 from servct_reg.case import read_case
-from servct_reg.ct.endoscope import locate_endoscope
-from servct_reg.ct.io import read_ct
-from servct_reg.ct.segment import read_edits, segment
-from servct_reg.ct.surface import surface_from_segmentation
-from servct_reg.initial_pose import initial_pose
-from servct_reg.markups import read_marks
 from servct_reg.phantom.generate import PhantomOptions, generate_phantom
-from servct_reg.pipeline import read_rectified_pair, load_calibration
-from servct_reg.pose import ConstrainedPose
-from servct_reg.render import SurfaceScene
+from servct_reg.pipeline import BuildOptions, case_options, frame_geometry, load_calibration, read_rectified_pair
 
 
-def prepare(root: Path):
-    result = generate_phantom(root / "phantom", PhantomOptions(experiment=1, frames=1, seed=0, preset="small"))
-    case = read_case(result.case_path)
+def prepare(case_path: Path):
+    case = read_case(case_path)
     calibration = load_calibration(case)
     inputs = case.frames[0]
-    ct = read_ct(inputs.ct)
-    seg = segment(ct, None, read_edits(inputs.segmentation_edits, ct))
-    surface = surface_from_segmentation(ct, seg)
-    scene = SurfaceScene(surface.vertices, surface.triangles)
-    endo = locate_endoscope(ct, seg.endoscope, seg.tissue)
-    init = initial_pose(read_marks(inputs.marks))
-    stereo = calibration.rectified
-    pose = ConstrainedPose(init.cam_from_ct, endo.axis, tip_centre=endo.tip_face_centre, baseline_mm=stereo.baseline)
+    geometry = frame_geometry(inputs, calibration, case_options(case, BuildOptions()))
     left, right = read_rectified_pair(inputs, calibration)
-    return scene, stereo, pose, left, right
+    return geometry.scene, calibration.rectified, geometry.pose, left, right
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--preset", choices=("small", "full"), default="full")
+    parser.add_argument("--case", type=Path, help="an existing case.toml (its first frame) instead of a new phantom")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        scene, stereo, pose, left, right = prepare(Path(tmp))
+        case_path = args.case or generate_phantom(
+            Path(tmp) / "phantom", PhantomOptions(experiment=1, frames=1, seed=0, preset=args.preset)).case_path
+        scene, stereo, pose, left, right = prepare(case_path)
     options = AlignOptions()
-    pyramid = build_pyramid(left, right, stereo, options.levels, options.photo)
+    pyramid = build_pyramid(left, right, stereo, options.levels + options.refine_levels, options.photo)
     starts = start_points(options)
 
     singles, renders, evals = [], [], []
@@ -72,11 +62,13 @@ def main(argv=None):
     multi = [align_once(scene, pyramid, pose, s, options) for s in starts]
     multi_s = time.perf_counter() - t0
 
-    flat = replace(options, levels=(0,), steps=(options.steps[0],), max_evals=(sum(options.max_evals),))
+    flat = replace(options, levels=(0,), steps=(options.steps[0],), max_evals=(sum(options.max_evals),),
+                   refine_levels=(0,))
     flat_pyr = build_pyramid(left, right, stereo, (0,), options.photo)
     flat_times = [align_once(scene, flat_pyr, pose, starts[i % len(starts)], flat).seconds for i in range(args.repeats)]
 
-    print(f"# Alignment of one small-preset phantom frame, 720x576, {scene.n_triangles:,} triangles")
+    source = args.case or f"one {args.preset}-preset phantom frame"
+    print(f"# Alignment of {source}, 720x576, {scene.n_triangles:,} triangles")
     print("| run | median s | share rendering |")
     print("|---|---|---|")
     print(f"| one alignment, pyramid {options.levels} ({int(np.median(evals))} evaluations) | "

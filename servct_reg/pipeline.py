@@ -31,13 +31,13 @@ from .align.photo import build_pyramid, photo_score, texture_fraction
 from .baselines import quasidense_disparity, sgbm_disparity
 from .calibration import CalibrationOptions, StereoCalibration, calibrate_stereo_folder
 from .case import Case, FrameInputs, read_case
-from .ct.endoscope import EndoscopeOptions, locate_endoscope
+from .ct.endoscope import EndoscopeGeometry, EndoscopeOptions, locate_endoscope
 from .ct.io import read_ct
-from .ct.segment import SegmentationOptions, read_edits, segment
-from .ct.surface import SurfaceOptions, extract_surface, surface_from_segmentation
+from .ct.segment import Segmentation, SegmentationOptions, read_edits, segment
+from .ct.surface import Surface, SurfaceOptions, extract_surface, surface_from_segmentation
 from .dataset import Experiment, Frame, ReferenceMaps, write_dataset
 from .errors import InputError
-from .initial_pose import initial_pose, propose_marks
+from .initial_pose import InitialPose, initial_pose, propose_marks
 from .jsonio import read_json, to_jsonable
 from .markups import read_marks
 from .outputs import refuse_existing
@@ -143,27 +143,37 @@ def case_options(case: Case, options: BuildOptions) -> BuildOptions:
     return replace(options, endoscope=endo)
 
 
-def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions):
-    """Run every stage on one frame.
+@dataclass
+class FrameGeometry:
+    """The CT side of one frame: what the alignment starts from (paper 2.3-2.4)."""
+
+    segmentation: Segmentation
+    surface: Surface
+    scene: SurfaceScene
+    endoscope: EndoscopeGeometry
+    initial_pose: InitialPose
+    pose: ConstrainedPose  # the initial pose with the shaft axis and the bounds
+
+
+def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
+                   lap=lambda name: None) -> FrameGeometry:
+    """Segment the frame's CT, extract the surface, locate the endoscope, form the initial pose.
+
+    Parameters
+    ----------
+    inputs : FrameInputs
+        The frame's files (CT, hand edits, marks).
+    calibration : StereoCalibration
+        Gives the baseline that places the pinholes about the tip centre.
+    options : BuildOptions
+    lap : callable, optional
+        Called with a stage name after each stage (the build's timings).
 
     Returns
     -------
-    frame : dataset.Frame
-    result : dict
-        ``consensus`` (:class:`~servct_reg.align.consensus.Consensus`), ``scene``,
-        ``endoscope``, ``initial_pose``, ``alignments`` and the overlay images.
-    report : FrameReport
+    FrameGeometry
     """
-    report = FrameReport(inputs.id)
     stereo = calibration.rectified
-    t = time.perf_counter()
-
-    def lap(name):
-        nonlocal t
-        now = time.perf_counter()
-        report.seconds[name] = round(now - t, 3)
-        t = now
-
     ct = read_ct(inputs.ct)
     edits = read_edits(inputs.segmentation_edits, ct) if inputs.segmentation_edits else None
     seg = segment(ct, options.segmentation, edits)
@@ -189,6 +199,33 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     else:
         raise InputError("camera_centre", f"must be 'tip' or 'marks', got {options.camera_centre!r}")
     lap("endoscope and marks")
+    return FrameGeometry(seg, surface, scene, endoscope, init, pose)
+
+
+def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions):
+    """Run every stage on one frame.
+
+    Returns
+    -------
+    frame : dataset.Frame
+    result : dict
+        ``consensus`` (:class:`~servct_reg.align.consensus.Consensus`), ``scene``,
+        ``endoscope``, ``initial_pose``, ``alignments`` and the overlay images.
+    report : FrameReport
+    """
+    report = FrameReport(inputs.id)
+    stereo = calibration.rectified
+    t = time.perf_counter()
+
+    def lap(name):
+        nonlocal t
+        now = time.perf_counter()
+        report.seconds[name] = round(now - t, 3)
+        t = now
+
+    geometry = frame_geometry(inputs, calibration, options, lap)
+    seg, surface, scene, endoscope = geometry.segmentation, geometry.surface, geometry.scene, geometry.endoscope
+    init, pose = geometry.initial_pose, geometry.pose
 
     left, right = read_rectified_pair(inputs, calibration)
     estimates = {}

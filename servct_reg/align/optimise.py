@@ -164,7 +164,8 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
     scene : SurfaceScene
         The CT surface.
     pyramid : dict of int -> PyramidLevel
-        From :func:`~servct_reg.align.photo.build_pyramid` with ``options.levels``.
+        From :func:`~servct_reg.align.photo.build_pyramid` with ``options.levels``
+        and ``options.refine_levels``.
     pose : ConstrainedPose
         The initial pose, shaft direction and bounds.
     start_params : (4,) array_like
