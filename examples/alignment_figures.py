@@ -23,7 +23,6 @@ import numpy as np
 from servct_reg import frames
 from servct_reg.align.optimise import AlignOptions
 from servct_reg.case import read_case
-from servct_reg.ct.io import read_ct
 from servct_reg.phantom.generate import PhantomOptions, generate_phantom
 from servct_reg.phantom.scoring import scoring_mask, true_maps
 from servct_reg.phantom.truth import load_truth
@@ -67,7 +66,7 @@ def main():
         ft = truth.frame(inputs.id)
         tm = true_maps(truth, ft, calibration)
         true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct
-        mask = scoring_mask(res["scene"], true_pose, calibration.rectified, tm, max(read_ct(inputs.ct).spacing))
+        mask = scoring_mask(res["scene"], true_pose, calibration.rectified, tm, max(res["ct_spacing_mm"]))
         ref = res["reference"]
         init = render_reference(res["scene"], res["initial_pose"].cam_from_ct, calibration.rectified)
         blended, edges = res["overlays"]

@@ -27,7 +27,7 @@ from servct_reg.case import read_case
 from servct_reg.demo import reference_accuracy
 from servct_reg.phantom.generate import PhantomOptions, PhantomResult, generate_phantom
 from servct_reg.phantom.truth import load_truth
-from servct_reg.pipeline import BuildOptions, build_dataset, load_calibration
+from servct_reg.pipeline import BuildOptions, build_dataset
 
 
 def main():
@@ -56,13 +56,14 @@ def main():
     report = build_dataset([r.case_path for r in results], out / "dataset", options, force=True)
     rows = []
     for r in results:
-        case = read_case(r.case_path)
-        rows += reference_accuracy(case, load_calibration(case), report["_results"], load_truth(r.truth_dir))
+        truth = load_truth(r.truth_dir)
+        case_rows = reference_accuracy(read_case(r.case_path), report["_results"], truth)
+        for row in case_rows:
+            row["true_offset_mm"] = truth.frame(row["id"]).pinhole_offset_mm
+        rows += case_rows
     for row in rows:
         figures = next(f for c in report["cases"] for f in c["frames"] if f["id"] == row["id"])
         row["shift_mm"] = figures["final_params"]["shift_mm"]
-        row["true_offset_mm"] = next(load_truth(r.truth_dir).frame(row["id"]).pinhole_offset_mm
-                                     for r in results if row["id"] in r.frame_ids)
         row["texture_fraction"] = figures["texture_fraction"]
     summary = {"preset": args.preset, "frames": rows, "phantom_seconds": round(t_phantom),
                "build_seconds": round(time.perf_counter() - t0 - t_phantom)}

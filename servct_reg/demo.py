@@ -21,12 +21,13 @@ import numpy as np
 from . import frames
 from .align.optimise import AlignOptions
 from .baselines import write_baseline
-from .ct.io import read_ct
+from .case import read_case
 from .evaluate import DISPARITY, evaluate_dataset
 from .outputs import atomic_dir
 from .phantom.generate import PhantomOptions, generate_phantom
 from .phantom.scoring import reference_error, scoring_mask, true_maps
-from .pipeline import BuildOptions, build_dataset, load_calibration
+from .phantom.truth import load_truth
+from .pipeline import BuildOptions, build_dataset
 from .reference import render_reference
 
 log = logging.getLogger(__name__)
@@ -40,15 +41,20 @@ class DemoOptions:
     seed: int = 0
 
 
-def reference_accuracy(case, calibration, results, truth) -> list:
-    """Per-frame error of the built reference against the phantom's truth."""
+def reference_accuracy(case, results, truth) -> list:
+    """Per-frame error of the built reference against the phantom's truth.
+
+    ``results`` is ``build_dataset(...)["_results"]``: each frame's result holds the
+    calibration and CT spacing it was built with, so nothing is recomputed here.
+    """
     rows = []
     for inputs in case.frames:
         _, result = results[inputs.id]
+        calibration = result["calibration"]
         ft = truth.frame(inputs.id)
         tm = true_maps(truth, ft, calibration)
         true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct
-        voxel = max(read_ct(inputs.ct).spacing)
+        voxel = max(result["ct_spacing_mm"])
         mask = scoring_mask(result["scene"], true_pose, calibration.rectified, tm, voxel)
         ref = result["reference"]
         scored = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm, mask)
@@ -82,13 +88,9 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
         build = replace(BuildOptions(), align=replace(AlignOptions(), n_starts=options.starts, seed=options.seed))
         report = build_dataset(cases, tmp / "dataset", build)
 
-        from .case import read_case
-        from .phantom.truth import load_truth
-
         accuracy = []
         for case_path, truth_dir in zip(cases, truths):
-            case = read_case(case_path)
-            accuracy += reference_accuracy(case, load_calibration(case), report["_results"], load_truth(truth_dir))
+            accuracy += reference_accuracy(read_case(case_path), report["_results"], load_truth(truth_dir))
         lines.append("Reference built from the phantom's case folders, against the phantom's truth")
         lines.append("(scored where the CT surface is within a voxel of the true surface, away from depth edges;")
         lines.append(" 'marks px' is the initial pose from the clicked marks, 'all px' every valid pixel):")

@@ -28,7 +28,7 @@ from .align.consensus import ConsensusOptions, consensus
 from .align.optimise import AlignOptions, align_multistart
 from .align.overlay import overlay_pair
 from .align.photo import build_pyramid, photo_score, texture_fraction
-from .baselines import quasidense_disparity, sgbm_disparity
+from .baselines import METHODS, compute_disparity
 from .calibration import CalibrationOptions, StereoCalibration, calibrate_stereo_folder
 from .case import Case, FrameInputs, read_case
 from .ct.endoscope import EndoscopeGeometry, EndoscopeOptions, locate_endoscope
@@ -69,6 +69,16 @@ class BuildOptions:
     surface_level_hu: float | None = None  # iso-level of the surface; None: the tissue threshold (paper)
     naming: str = "reference"
     overlays: bool = True
+
+    def __post_init__(self):
+        # Checked here, before any frame's CT is read.
+        if self.alignment not in ("auto", "manual", "both"):
+            raise InputError("alignment", f"must be auto, manual or both, got {self.alignment!r}")
+        if self.camera_centre not in ("tip", "marks"):
+            raise InputError("camera_centre", f"must be 'tip' or 'marks', got {self.camera_centre!r}")
+        unknown = [m for m in self.estimates if m not in METHODS]
+        if unknown:
+            raise InputError("estimates", f"must be among {', '.join(METHODS)}, got {unknown}")
 
 
 @dataclass
@@ -153,6 +163,7 @@ class FrameGeometry:
     endoscope: EndoscopeGeometry
     initial_pose: InitialPose
     pose: ConstrainedPose  # the initial pose with the shaft axis and the bounds
+    ct_spacing_mm: tuple  # the CT's voxel size (x, y, z), the scale of the surface's own error
 
 
 def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
@@ -194,12 +205,10 @@ def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options:
     if options.camera_centre == "tip":
         pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds,
                                tip_centre=endoscope.tip_face_centre, baseline_mm=stereo.baseline)
-    elif options.camera_centre == "marks":
+    else:  # "marks"
         pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds)
-    else:
-        raise InputError("camera_centre", f"must be 'tip' or 'marks', got {options.camera_centre!r}")
     lap("endoscope and marks")
-    return FrameGeometry(seg, surface, scene, endoscope, init, pose)
+    return FrameGeometry(seg, surface, scene, endoscope, init, pose, tuple(ct.spacing))
 
 
 def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions):
@@ -210,9 +219,12 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     frame : dataset.Frame
     result : dict
         ``consensus`` (:class:`~servct_reg.align.consensus.Consensus`), ``scene``,
-        ``endoscope``, ``initial_pose``, ``alignments`` and the overlay images.
+        ``endoscope``, ``initial_pose``, ``alignments``, the overlay images,
+        ``reference``, and the ``calibration`` and ``ct_spacing_mm`` it was built with.
     report : FrameReport
     """
+    if options.alignment in ("manual", "both") and inputs.manual_alignments is None:
+        raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no manual_alignments")
     report = FrameReport(inputs.id)
     stereo = calibration.rectified
     t = time.perf_counter()
@@ -228,19 +240,11 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     init, pose = geometry.initial_pose, geometry.pose
 
     left, right = read_rectified_pair(inputs, calibration)
-    estimates = {}
-    for name in options.estimates:
-        fn = {"sgbm": lambda: sgbm_disparity(left, right, stereo),
-              "quasidense": lambda: quasidense_disparity(left, right)}[name]
-        estimates[name] = fn()
+    estimates = {name: compute_disparity(name, left, right, stereo) for name in options.estimates}
     lap("independent estimates")
 
-    if options.alignment not in ("auto", "manual", "both"):
-        raise InputError("alignment", f"must be auto, manual or both, got {options.alignment!r}")
     poses, costs, alignments = [], [], None
     if options.alignment in ("manual", "both"):
-        if inputs.manual_alignments is None:
-            raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no manual_alignments")
         manual = read_manual_alignments(inputs.manual_alignments, pose)
         pyramid = build_pyramid(left, right, stereo, (0,), options.align.photo)
         scores = [photo_score(scene, p, pyramid[0], options.align.photo) for p in manual]
@@ -282,7 +286,8 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
              cons.confidence, report.figures["final_params"]["shift_mm"])
     frame = Frame(inputs.id, left, right, stereo, {"CT": ReferenceMaps.from_reference(ref)})
     return frame, {"consensus": cons, "scene": scene, "endoscope": endoscope, "initial_pose": init,
-                   "alignments": alignments, "overlays": overlays, "reference": ref}, report
+                   "alignments": alignments, "overlays": overlays, "reference": ref, "calibration": calibration,
+                   "ct_spacing_mm": geometry.ct_spacing_mm}, report
 
 
 def _sha256(path: Path) -> str:

@@ -94,10 +94,6 @@ class ConstrainedPose:
             return frames.camera_centre(self.initial_cam_from_ct)
         return self.tip_centre - 0.5 * self.baseline_mm * rot[0]
 
-    @property
-    def initial_centre(self) -> np.ndarray:
-        return self._anchor(self.initial_cam_from_ct[:3, :3])
-
     def cam_from_ct(self, params) -> np.ndarray:
         """The pose for parameters ``(rx, ry, rz, s)`` (radians, radians, radians, mm)."""
         params = np.asarray(params, dtype=np.float64)

@@ -71,6 +71,13 @@ def rectification_maps(calibration) -> RectificationMaps:
     return RectificationMaps(*maps)
 
 
+def _maps(calibration, maps):
+    """``maps``, else the calibration's cached ones (``calibration.maps``) if it has them, else computed."""
+    if maps is None:
+        maps = getattr(calibration, "maps", None) or rectification_maps(calibration)
+    return maps
+
+
 def rectify_image(calibration, image, side, source=None, maps=None) -> np.ndarray:
     """Resample one raw image into the rectified rig.
 
@@ -83,7 +90,9 @@ def rectify_image(calibration, image, side, source=None, maps=None) -> np.ndarra
     source : str, optional
         File name used in error messages.
     maps : RectificationMaps, optional
-        Precomputed maps (:func:`rectification_maps`), to rectify many images.
+        Precomputed maps (:func:`rectification_maps`); by default the
+        calibration's cached maps are used when it has them
+        (``calibration.maps``), else they are computed.
 
     Returns
     -------
@@ -105,8 +114,7 @@ def rectify_image(calibration, image, side, source=None, maps=None) -> np.ndarra
         raise InputError(
             source or f"{side} image", f"image is {w}x{h} but the calibration is for {width}x{height}"
         )
-    if maps is None:
-        maps = rectification_maps(calibration)
+    maps = _maps(calibration, maps)
     mx, my = (maps.left_x, maps.left_y) if side == "left" else (maps.right_x, maps.right_y)
     return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -134,8 +142,7 @@ def rectify_pair(calibration, left_bgr, right_bgr, sources=(None, None), maps=No
     InputError
         An image whose size is not the calibration's (naming that image).
     """
-    if maps is None:
-        maps = getattr(calibration, "maps", None) or rectification_maps(calibration)
+    maps = _maps(calibration, maps)  # resolved once for both images
     left = rectify_image(calibration, left_bgr, "left", sources[0], maps)
     right = rectify_image(calibration, right_bgr, "right", sources[1], maps)
     return left, right

@@ -182,18 +182,16 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
     bounds = list(zip(_to_x(lo, scales), _to_x(hi, scales)))
     x = np.clip(_to_x(start_params, scales), _to_x(lo, scales), _to_x(hi, scales))
     level_costs, n_evals, render_s = {}, 0, 0.0
-    score = None
     for level, step, max_evals in zip(options.levels, options.steps, options.max_evals):
         fn = _Counted(scene, pose, pyramid[level], options.photo, scales)
         simplex = np.vstack([x, x + step * np.eye(4)])
         res = minimize(lambda z: fn(z).cost, x, method="Nelder-Mead", bounds=bounds,
                        options=dict(initial_simplex=simplex, maxfev=max_evals, xatol=step / 100, fatol=1e-9))
         x = res.x
-        score = fn(x)
-        level_costs[level] = score.cost
+        level_costs[level] = float(res.fun)  # the cost at res.x, already evaluated
         n_evals += fn.n
         render_s += fn.render_seconds
-        log.debug("level %d: cost %.4f after %d evaluations, params %s", level, score.cost, fn.n, np.round(x, 3))
+        log.debug("level %d: cost %.4f after %d evaluations, params %s", level, res.fun, fn.n, np.round(x, 3))
     params = _to_params(x, scales)
     for level in options.refine_levels:
         t_ref = time.perf_counter()

@@ -25,13 +25,14 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
 from ..errors import InputError
+from ..jsonio import read_json, to_jsonable
 from ..outputs import atomic_file
 from .io import CTVolume
 
@@ -118,14 +119,7 @@ class EndoscopeGeometry:
     voxels: int
 
     def to_dict(self) -> dict:
-        out = {"coordinate_system": "LPS", "units": "mm"}
-        for k, v in asdict(self).items():
-            if isinstance(v, np.ndarray):
-                v = v.tolist()
-            elif isinstance(v, float) and not np.isfinite(v):
-                v = None  # strict JSON has no NaN
-            out[k] = v
-        return out
+        return {"coordinate_system": "LPS", "units": "mm", **to_jsonable(self)}  # NaN -> None (strict JSON)
 
     @classmethod
     def from_dict(cls, d: dict, source="endoscope") -> "EndoscopeGeometry":
@@ -152,11 +146,7 @@ class EndoscopeGeometry:
 def read_endoscope_json(path) -> EndoscopeGeometry:
     """Read what :meth:`EndoscopeGeometry.write_json` wrote."""
     path = Path(path)
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise InputError(path, f"cannot read JSON ({exc})") from None
-    return EndoscopeGeometry.from_dict(d, path)
+    return EndoscopeGeometry.from_dict(read_json(path), path)
 
 
 # ------------------------------------------------------------------------------------------
@@ -228,7 +218,7 @@ def _last_exit(values, level):
     return np.where(any_exit, last + t, np.nan)
 
 
-def _tip_end(ct, mask_zyx, s, s_lo, s_hi, ends, radius, tissue_mask, options):
+def _tip_end(ct, mask_zyx, s, s_lo, s_hi, ends, tissue_mask, options):
     """Which end (0: low s, 1: high s) is the tip, and by which rule."""
     if options.tip_near_mm is not None:
         hint = np.asarray(options.tip_near_mm, dtype=np.float64).reshape(3)
@@ -328,7 +318,7 @@ def locate_endoscope(
     s = (P - c) @ a
     s_lo, s_hi = float(s.min()), float(s.max())
     ends = np.stack([c + s_lo * a, c + s_hi * a])
-    end, rule = _tip_end(ct, mask_zyx, s, s_lo, s_hi, ends, r_mask, tissue_mask, options)
+    end, rule = _tip_end(ct, mask_zyx, s, s_lo, s_hi, ends, tissue_mask, options)
     if end == 0:
         a, s = -a, -s
         s_lo, s_hi = -s_hi, -s_lo

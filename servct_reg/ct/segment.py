@@ -22,7 +22,7 @@ convention of ITK-SNAP's connected components.
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy import ndimage
@@ -111,13 +111,11 @@ class Segmentation:
     tissue_hu: float = float("nan")
     air_hu: float = float("nan")
     voxel_volume_mm3: float = float("nan")
-    extra: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         """The measured figures and the options, JSON-ready."""
-        out = {k: v for k, v in self.__dict__.items() if k not in ("tissue", "endoscope", "options", "extra")}
+        out = {k: v for k, v in self.__dict__.items() if k not in ("tissue", "endoscope", "options")}
         out["options"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.options).items()}
-        out.update(self.extra)
         return out
 
 

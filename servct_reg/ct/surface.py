@@ -39,6 +39,7 @@ from scipy import ndimage
 from ..errors import InputError
 from ..outputs import atomic_file
 from .io import CTVolume
+from .segment import _bbox
 
 log = logging.getLogger(__name__)
 
@@ -176,7 +177,7 @@ def masked_field(values, mask, level_hu: float, inside_hu: float, outside_hu: fl
     values, a boundary drawn by the mask next to unmodified CT sits half-way
     between voxel centres, like a sharp edge of that contrast.
     """
-    f = np.asarray(values, dtype=np.float32).copy()
+    f = np.array(values, dtype=np.float32)  # always a copy, made once
     if mask is not None:
         mask = np.asarray(mask, bool)
         if mask.shape != f.shape:
@@ -188,14 +189,8 @@ def masked_field(values, mask, level_hu: float, inside_hu: float, outside_hu: fl
 
 def _crop_box(region, shape, pad=2):
     """Bounding box of ``region`` (where the surface can be) grown by ``pad``, as [lo, hi) pairs."""
-    box = []
-    for axis in range(3):
-        other = tuple(a for a in range(3) if a != axis)
-        hit = np.flatnonzero(region.any(axis=other))
-        if hit.size == 0:
-            return None
-        box.append([max(0, hit[0] - pad), min(shape[axis], hit[-1] + pad + 1)])
-    return box
+    box = _bbox(region, pad, shape)
+    return None if box is None else [[s.start, s.stop] for s in box]
 
 
 def _even_box(box, shape, step):

@@ -107,9 +107,7 @@ class Anatomy:
         return frames.invert(self.ct_from_anatomy)
 
     def to_anatomy(self, points_ct) -> np.ndarray:
-        t = self.anatomy_from_ct
-        p = np.asarray(points_ct, dtype=np.float64).reshape(-1, 3)
-        return np.einsum("ij,nj->ni", t[:3, :3], p) + t[:3, 3]
+        return frames.apply(self.anatomy_from_ct, np.asarray(points_ct, dtype=np.float64).reshape(-1, 3))
 
     def to_ct(self, points_anatomy) -> np.ndarray:
         return frames.apply(self.ct_from_anatomy, np.asarray(points_anatomy, dtype=np.float64).reshape(-1, 3))

@@ -55,7 +55,7 @@ def _index_box(grid: Grid, lo, hi, pad: int):
     return start, stop
 
 
-def _paint(labels, grid: Grid, start, stop, inside, label) -> int:
+def _paint(labels, start, stop, inside, label) -> int:
     """Set ``label`` where ``inside`` (flat, i slowest, over the box) is true; return the count."""
     shape = tuple(stop - start)
     mask = inside.reshape(shape).transpose(2, 1, 0)
@@ -95,7 +95,7 @@ def hand_edits(anatomy, fascia: bool, pose, grid: Grid, rng) -> HandEdits:
         points = anatomy.to_anatomy(grid.block_points(start, stop - start))
         s, _, edge = membrane.sheet.mid_distance(points)
         inside = (np.abs(s) < half_width) & (edge > -0.5 * h)
-        n = _paint(labels, grid, start, stop, inside, ADD)
+        n = _paint(labels, start, stop, inside, ADD)
         regions.append({"kind": "membrane", "name": membrane.name, "label": ADD, "voxels": n,
                         "brush_half_width_mm": round(half_width, 3)})
 
@@ -110,7 +110,7 @@ def hand_edits(anatomy, fascia: bool, pose, grid: Grid, rng) -> HandEdits:
         points_ct = grid.block_points(start, stop - start)
         near_pocket = pocket.shape.distance(anatomy.to_anatomy(points_ct)) < margin
         under_surface = anatomy.distance(points_ct, fascia=fascia)[0] < surface_slack
-        n = _paint(labels, grid, start, stop, near_pocket & under_surface, ADD)
+        n = _paint(labels, start, stop, near_pocket & under_surface, ADD)
         regions.append({"kind": "pocket", "name": pocket.name, "label": ADD, "voxels": n,
                         "margin_mm": round(margin, 3), "surface_slack_mm": round(surface_slack, 3)})
 
@@ -133,7 +133,7 @@ def hand_edits(anatomy, fascia: bool, pose, grid: Grid, rng) -> HandEdits:
                     idx = np.flatnonzero(inside)
                     away = anatomy.distance(points[idx], fascia=fascia)[0] > clear
                     inside[idx[~away]] = False
-                total += _paint(labels, grid, s0, s1, inside, REMOVE)
+                total += _paint(labels, s0, s1, inside, REMOVE)
             regions.append({"kind": "endoscope", "name": "endoscope", "label": REMOVE, "voxels": total,
                             "radius_mm": round(radius, 3), "tissue_clearance_mm": clear})
     return HandEdits(labels, regions)

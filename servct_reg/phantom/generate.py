@@ -317,8 +317,8 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                 "pupils": pose.pupils,
                 "pinholes": pose.pinholes,
                 "pinhole_offset_mm": scope.pinhole_offset_mm,
-                "marks_true": marks_dict(marks),
-                "marks_clicked": marks_dict(clicked),
+                "marks_true": marks.points(),
+                "marks_clicked": clicked.points(),
                 "edits": edits.regions,
                 "manual_alignments": {"bias": bias, "n": len(alignments)},
                 "image_seed": image_seed,
@@ -391,6 +391,3 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
     log.info("phantom written to %s (%s)", out, ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     return PhantomResult(out, out / "case" / "case.toml", out / "truth", options.frame_ids(), timings)
 
-
-def marks_dict(marks) -> dict:
-    return {"left_camera": marks.left_camera, "right_camera": marks.right_camera, "target": marks.target}

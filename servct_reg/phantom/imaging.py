@@ -400,11 +400,11 @@ def vertex_material_fractions(scene: SurfaceScene, triangle_materials):
     return cached[1], cached[2]
 
 
-def _blend_materials(scene, triangle_materials, ids, bary, points_ct, texture_seed, jitter):
+def _blend_materials(scene, triangle_materials, fractions, mixed, ids, bary, points_ct, texture_seed, jitter):
     """Material of each hit with boundaries that follow the 0.5 iso-line of the
     interpolated vertex fractions (smooth curves, not the triangles' staircase),
-    wiggled by a small solid noise so they look organic."""
-    fractions, mixed = vertex_material_fractions(scene, triangle_materials)
+    wiggled by a small solid noise so they look organic. ``fractions`` and
+    ``mixed`` are :func:`vertex_material_fractions` of the scene."""
     mats = triangle_materials[ids].copy()
     sel = np.flatnonzero(mixed[ids])
     if sel.size:
@@ -422,22 +422,18 @@ def _blend_materials(scene, triangle_materials, ids, bary, points_ct, texture_se
     return mats
 
 
-def _rotate(rotation, vectors):
-    # einsum, not matmul: BLAS threading makes (N, 3) @ (3, 3) very slow on a busy machine.
-    return np.einsum("ij,nj->ni", rotation, vectors)
-
-
 def _scene_sampler(scene, triangle_materials, cam_from_ct, light, texture_seed, options, max_layers=3):
     ct_from_cam = frames.invert(cam_from_ct)
     centre = ct_from_cam[:3, 3]
     rot_ct = ct_from_cam[:3, :3]
     rot_cam = cam_from_ct[:3, :3]
     normals_v = vertex_normals(scene)
+    fractions, mixed = vertex_material_fractions(scene, triangle_materials)
     background = np.asarray(options.background_rgb, dtype=np.float64)
 
     def trace(dirs_cam, start=None, layer=0):
         n = len(dirs_cam)
-        dirs_ct = _rotate(rot_ct, dirs_cam)
+        dirs_ct = frames.rotate(rot_ct, dirs_cam)
         if start is None:
             hits = scene.cast(centre, dirs_ct)
             t = hits.t
@@ -455,14 +451,14 @@ def _scene_sampler(scene, triangle_materials, cam_from_ct, light, texture_seed, 
         if ids.size:
             pts_cam = t[hit, None] * dirs_cam[hit]
             pts_ct = centre + t[hit, None] * dirs_ct[hit]
-            face_n = _rotate(rot_cam, scene.face_normals[ids])
+            face_n = frames.rotate(rot_cam, scene.face_normals[ids])
             facing = np.einsum("ij,ij->i", face_n, pts_cam) < 0
             face_n[~facing] *= -1
             bary = hits.barycentric[hit].astype(np.float64)
             tri = scene.triangles[ids]
             smooth = ((1 - bary[:, 0] - bary[:, 1])[:, None] * normals_v[tri[:, 0]]
                       + bary[:, 0:1] * normals_v[tri[:, 1]] + bary[:, 1:2] * normals_v[tri[:, 2]])
-            smooth = _rotate(rot_cam, smooth)
+            smooth = frames.rotate(rot_cam, smooth)
             # Orient the smooth normal with the viewer-facing face normal; fall
             # back to the face normal where vertex normals are degenerate.
             agree = np.einsum("ij,ij->i", smooth, face_n)
@@ -471,11 +467,11 @@ def _scene_sampler(scene, triangle_materials, cam_from_ct, light, texture_seed, 
             good = length > 1e-6
             smooth[good] /= length[good, None]
             smooth[~good] = face_n[~good]
-            hit_mats = _blend_materials(scene, triangle_materials, ids, bary, pts_ct, texture_seed,
+            hit_mats = _blend_materials(scene, triangle_materials, fractions, mixed, ids, bary, pts_ct, texture_seed,
                                         options.boundary_jitter)
             mats[hit] = hit_mats
             # Micro-relief: tilt the normal by the tangential part of a 3D field.
-            relief = _rotate(rot_cam, surface_relief(pts_ct, hit_mats, texture_seed).astype(np.float64))
+            relief = frames.rotate(rot_cam, surface_relief(pts_ct, hit_mats, texture_seed).astype(np.float64))
             relief -= np.einsum("ij,ij->i", relief, smooth)[:, None] * smooth
             smooth += relief
             smooth /= np.linalg.norm(smooth, axis=1, keepdims=True)

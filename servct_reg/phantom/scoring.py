@@ -28,9 +28,8 @@ import numpy as np
 from .. import frames
 from ..reference import Occlusion, near_depth_edges
 from ..render import SurfaceScene, pinhole_directions
+from .optics import _UNDISTORT_CRITERIA
 from .truth import FrameTruth, Truth
-
-_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,7 +62,7 @@ def true_maps(truth: Truth, frame: FrameTruth, calibration, scene: SurfaceScene 
     """
     surface = frame.surface()
     if scene is None:
-        scene = SurfaceScene(surface.vertices, surface.triangles, source=str(frame.surface_path))
+        scene = surface.scene(source=str(frame.surface_path))
     rig = truth.rig
     w, h = calibration.image_size
     # 1. rectified pixel -> raw pixel through the pipeline's calibration
@@ -71,8 +70,7 @@ def true_maps(truth: Truth, frame: FrameTruth, calibration, scene: SurfaceScene 
     raw_dirs_cal = rect_dirs @ calibration.R1  # R1^T applied to row vectors
     raw_px, _ = cv2.projectPoints(raw_dirs_cal, np.zeros(3), np.zeros(3), calibration.K1, calibration.D1)
     # 2. the true ray of that raw pixel, and the true surface point
-    norm = cv2.undistortPoints(raw_px, rig.K1, rig.D1, criteria=_CRITERIA).reshape(-1, 2)
-    true_dirs = np.c_[norm, np.ones(len(norm))]
+    true_dirs = rig.directions_at("left", raw_px.reshape(-1, 2))
     ct_from_raw = frames.invert(frame.left_raw_from_ct)
     hits = scene.cast(ct_from_raw[:3, 3], frames.rotate(ct_from_raw, true_dirs))
     x_raw = true_dirs * hits.t[:, None]  # true raw-left frame
@@ -86,7 +84,7 @@ def true_maps(truth: Truth, frame: FrameTruth, calibration, scene: SurfaceScene 
     if ok.any():
         q, _ = cv2.projectPoints(x_right[ok], np.zeros(3), np.zeros(3), rig.K2, rig.D2)
         rect_r = cv2.undistortPoints(q, calibration.K2, calibration.D2, R=calibration.R2, P=calibration.P2,
-                                     criteria=_CRITERIA).reshape(-1, 2)
+                                     criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
         v, u = np.divmod(np.flatnonzero(ok), w)
         disparity[ok] = u - rect_r[:, 0]
         row[ok] = rect_r[:, 1] - v
@@ -136,9 +134,6 @@ class ReferenceError:
     rms_depth_mm: float
     median_abs_disparity_px: float
     n_pixels: int
-
-    def as_dict(self) -> dict:
-        return dict(self.__dict__)
 
 
 def reference_error(disparity, depth, occlusion_left, truth_maps: TrueMaps, mask=None) -> ReferenceError:

@@ -96,9 +96,10 @@ class TrueSurface:
     def n_triangles(self) -> int:
         return len(self.triangles)
 
-    def scene(self) -> SurfaceScene:
-        """An Open3D ray-casting scene of this surface (the foundation's renderer)."""
-        return SurfaceScene(self.vertices, self.triangles, source="true surface")
+    def scene(self, source: str = "true surface") -> SurfaceScene:
+        """An Open3D ray-casting scene of this surface (the foundation's renderer);
+        ``source`` names it in error messages."""
+        return SurfaceScene(self.vertices, self.triangles, source=source)
 
     def write_ply(self, path, force: bool = True) -> None:
         """Write binary PLY: double vertices, int32 indices, uchar ``material`` per face."""
@@ -137,7 +138,7 @@ class TrueSurface:
         return cls(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64), materials)
 
 
-def _merge(vertices_index, triangles, materials):
+def _merge(vertices_index, triangles):
     """Weld vertices that blocks share on their common faces (exactly equal up
     to float rounding), drop triangles that collapse."""
     keys = np.round(vertices_index * 1e4).astype(np.int64)
@@ -145,7 +146,7 @@ def _merge(vertices_index, triangles, materials):
     inverse = inverse.reshape(-1)
     triangles = inverse[triangles]
     ok = (triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2]) & (triangles[:, 0] != triangles[:, 2])
-    return vertices_index[first], triangles[ok], materials[ok]
+    return vertices_index[first], triangles[ok]
 
 
 def _upsample_linear(values, factor: int, shape) -> np.ndarray:
@@ -233,7 +234,7 @@ def mesh_distance_field(distance, grid: Grid, block: int = _BLOCK):
         n_verts += len(v)
     if not verts:
         raise RuntimeError("the distance field has no zero level inside the grid")
-    vertices_index, triangles, _ = _merge(np.concatenate(verts), np.concatenate(tris), np.zeros(sum(len(t) for t in tris)))
+    vertices_index, triangles = _merge(np.concatenate(verts), np.concatenate(tris))
     vertices = grid.points(vertices_index)
     # Orient every triangle so that its normal points towards increasing distance.
     centroid = vertices[triangles].mean(axis=1)

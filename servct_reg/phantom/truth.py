@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..jsonio import to_jsonable
+from ..jsonio import read_json, to_jsonable
 from ..markups import Marks
 from ..outputs import atomic_file
 from ..stereo import RectifiedStereo
@@ -105,12 +105,21 @@ class Truth:
     rig: RawStereoRig
     R1: np.ndarray
     R2: np.ndarray
-    P1: np.ndarray
-    P2: np.ndarray
-    Q: np.ndarray
     stereo: RectifiedStereo
     frames: list
     doc: dict
+
+    @property
+    def P1(self) -> np.ndarray:
+        return self.stereo.P1
+
+    @property
+    def P2(self) -> np.ndarray:
+        return self.stereo.P2
+
+    @property
+    def Q(self) -> np.ndarray:
+        return self.stereo.Q
 
     def frame(self, frame_id: int) -> FrameTruth:
         for f in self.frames:
@@ -134,12 +143,7 @@ def load_truth(path) -> Truth:
     """
     path = Path(path)
     file = path / TRUTH_FILE if path.is_dir() else path
-    try:
-        doc = json.loads(file.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(file, f"cannot read: {exc.strerror or exc}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(file, f"not valid JSON ({exc})") from None
+    doc = read_json(file)
     if doc.get("format_version") != FORMAT_VERSION:
         raise InputError(file, f"unknown truth format version {doc.get('format_version')!r}")
     root = file.parent
@@ -167,4 +171,4 @@ def load_truth(path) -> Truth:
             marks_clicked=marks(f["marks_clicked"], f"{file} marks_clicked"),
             surface_path=root / f["surface"], doc=f,
         ))
-    return Truth(root, rig, mats["R1"], mats["R2"], mats["P1"], mats["P2"], mats["Q"], stereo, frames, doc)
+    return Truth(root, rig, mats["R1"], mats["R2"], stereo, frames, doc)
