@@ -229,5 +229,7 @@ def test_featureless_kidney_is_accurate_or_flagged(phantom_expt2):
     scores, result, report, ft = _build_and_score(phantom_expt2)
     final, cons = scores["final"], result["consensus"]
     within = final.rms_disparity_px <= 0.3 and final.rms_depth_mm <= 0.3
-    assert within or cons.confidence == "low", (final, cons.low_confidence_reasons)
+    # Outside the bounds it must be flagged, and flagged for what it is: too little texture.
+    flagged = cons.confidence == "low" and any("texture" in r for r in cons.low_confidence_reasons)
+    assert within or flagged, (final, cons.low_confidence_reasons)
     assert final.rms_disparity_px < scores["marks"].rms_disparity_px

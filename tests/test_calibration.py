@@ -178,8 +178,9 @@ def test_rectified_rig_matches_truth(phantom, calibration):
     truth = rig.rectify(alpha=OPTIONS.alpha)
     rect = calibration.rectified
     assert rect.cx1 == rect.cx2  # CALIB_ZERO_DISPARITY
-    assert rect.f == pytest.approx(truth.stereo.f, rel=0.005)
-    assert rect.baseline == pytest.approx(truth.stereo.baseline, rel=0.01)
+    # A few times the measured errors (f 0.03 %, baseline 0.003 %), as in the test above.
+    assert rect.f == pytest.approx(truth.stereo.f, rel=1e-3)
+    assert rect.baseline == pytest.approx(truth.stereo.baseline, rel=2e-3)
     assert abs(rect.cx1 - truth.stereo.cx1) <= 2.0 and abs(rect.cy - truth.stereo.cy) <= 2.0
     # The rectifying rotations differ from the truth by a tiny amount.
     assert rotation_error_deg(calibration.R1, truth.R1) <= 0.1

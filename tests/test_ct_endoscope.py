@@ -56,14 +56,30 @@ def test_axis_tip_face_and_radius_match_the_analytic_scope(bevel):
         assert np.linalg.norm(g.tip_point - toe) < 0.3
 
 
-def test_mask_only_boundary_is_still_within_a_voxel():
-    # Without intensities (the segment itself as the field) the boundary is the mask's: the
-    # face centre falls inside the metal by the high threshold's offset, still under a voxel.
+def test_explicit_surface_level_on_a_binary_volume():
+    # A given iso-level is used as it is, even on a volume that is only metal or air.
     ct, scope = make_scene(30.0)
     seg = segment(ct)
     flat = ct.with_array(np.where(seg.endoscope, 3000, -1000).astype(np.int16))
     g = locate_endoscope(flat, seg.endoscope, seg.tissue, EndoscopeOptions(surface_level_hu=0.0))
     assert np.linalg.norm(g.tip_face_centre - scope.face_centre) < S.SPACING.max()
+    assert angle_deg(g.axis, scope.axis) < 1.0
+
+
+@pytest.mark.parametrize("bevel", [0.0, 30.0])
+def test_mask_only_boundary_sits_inside_by_the_threshold_offset(bevel):
+    # No metal-air contrast in the CT values: the segment itself is the field, so the face is
+    # the mask's, which the 2885 HU threshold puts inside the blurred metal edge by the
+    # analytic iso-offset; along the axis that is offset / cos(bevel) (0.84 and 0.97 mm here).
+    ct, scope = make_scene(bevel)
+    seg = segment(ct)
+    low = ct.with_array(np.where(seg.endoscope, 300, 0).astype(np.int16))
+    g = locate_endoscope(low, seg.endoscope, seg.tissue)
+    assert np.isnan(g.level_hu)  # the mask branch was taken
+    inside = -S.iso_offset(2885.0, S.METAL, SIGMA) / np.cos(np.radians(bevel))
+    d = g.tip_face_centre - scope.face_centre
+    assert d @ scope.axis == pytest.approx(-inside, abs=0.05)
+    assert np.linalg.norm(d - (d @ scope.axis) * scope.axis) < 0.1
     assert angle_deg(g.axis, scope.axis) < 1.0
 
 

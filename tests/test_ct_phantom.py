@@ -10,6 +10,7 @@ import pytest
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
+import ct_synthetic as S
 from servct_reg.ct.endoscope import EndoscopeOptions, locate_endoscope
 from servct_reg.ct.io import read_ct
 from servct_reg.ct.segment import read_edits, segment
@@ -34,11 +35,7 @@ class Measured:
         self.surface_plain = surface_from_segmentation(self.ct, self.plain)
         self.surface_edited = surface_from_segmentation(self.ct, self.edited)
         true = self.truth.surface()
-        rng = np.random.default_rng(0)
-        tri = true.vertices[true.triangles]
-        u = rng.random((len(tri), 2))
-        u[u.sum(1) > 1] = 1 - u[u.sum(1) > 1]
-        pts = tri[:, 0] + u[:, :1] * (tri[:, 1] - tri[:, 0]) + u[:, 1:] * (tri[:, 2] - tri[:, 0])
+        pts = S.mesh_sample_points(true.vertices, true.triangles, per_triangle=1, seed=0)
         inside = self.ct.contains(pts, margin_voxels=-2)  # away from where the scan cuts the anatomy
         self.points, self.materials = pts[inside], true.materials[inside]
         self.true_vertices, self.true_triangles = true.vertices, true.triangles
@@ -118,7 +115,10 @@ def test_marks_and_initial_pose(measured):
     # rectified camera up to the rectification's small rotation.
     t = m.truth.marks_true
     assert angle(cam_from_marks(t.left_camera, t.right_camera, t.target)) < 2.0
-    assert initial_pose(marks).baseline_mm == pytest.approx(np.linalg.norm(m.truth.pupils[1] - m.truth.pupils[0]), abs=2)
+    clicked = m.truth.marks_clicked
+    assert initial_pose(marks).baseline_mm == pytest.approx(
+        np.linalg.norm(clicked.right_camera - clicked.left_camera), abs=1e-6
+    )
 
 
 def test_proposed_marks_from_the_measured_tip(measured):

@@ -38,7 +38,10 @@ def test_sphere_surface_lies_on_the_analytic_iso_surface(sphere_ct, step):
     surface = surface_from_segmentation(ct, seg, SurfaceOptions(step_size=step, target_triangles=None))
     # Step 2: coarse, with full-resolution patches at most at the poles (a one-voxel summit).
     assert surface.route in (("coarse", "hybrid") if step == 2 else ("full",))
-    assert surface.fine_fraction < (0.05 if step == 2 else 1.1)
+    if step == 2:
+        assert surface.fine_fraction < 0.05
+    else:
+        assert surface.fine_fraction == 1.0
     err = radial_errors(surface, c)
     assert np.abs(err).mean() < 0.1 * VOXEL
     assert np.abs(err).max() < 0.5 * VOXEL

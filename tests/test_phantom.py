@@ -388,10 +388,15 @@ def test_reference_maps_are_the_true_surface_rendered_in_the_true_rectified_rig(
 
 
 def test_depths_span_the_papers_range(phantom):
-    view = phantom.frame.doc["view"]
-    lo, hi = view["depth_p2_p98_mm"]
-    assert 40.0 <= lo < hi <= 150.0 and view["coverage"] >= 0.97
-    lo_ref, hi_ref = phantom.frame.doc["reference"]["depth_left_mm"]
+    # On the reference depth map read back from truth/, not the numbers the
+    # generator recorded (sample_view already required those before accepting the pose).
+    [experiment] = read_dataset(phantom.truth.reference_dir)
+    files = experiment.files[0]
+    depth = files.read_reference("CT", files.read_stereo()).depth_left
+    finite = depth[np.isfinite(depth)]
+    lo, hi = np.percentile(finite, [2.0, 98.0])
+    assert 40.0 <= lo < hi <= 150.0 and finite.size / depth.size >= 0.97
+    lo_ref, hi_ref = finite.min(), finite.max()
     assert 35.0 < lo_ref and hi_ref < 170.0 and hi_ref - lo_ref > 25.0
 
 

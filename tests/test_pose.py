@@ -31,6 +31,27 @@ def test_parameters_rotate_about_the_camera_and_shift_along_the_shaft():
     assert pose.off_axis_mm(cam) < 1e-9
 
 
+def test_tip_rule_puts_the_pinholes_symmetric_about_the_tip():
+    # Analytic: the left centre is tip - (b/2) x - s a for the ROTATED camera's x, so
+    # the midpoint of the two pinholes stays on the shaft, shifted by s, whatever the rotation.
+    cam0, centre = _initial()
+    shaft = np.array([0.3, 0.5, 0.8])
+    a = shaft / np.linalg.norm(shaft)
+    tip, b = centre + np.array([0.7, -0.4, 0.2]), 5.5
+    pose = ConstrainedPose(cam0, shaft, tip_centre=tip, baseline_mm=b)
+    p = np.array([0.05, -0.03, 0.2, 2.5])
+    cam = pose.cam_from_ct(p)
+    left = frames.camera_centre(cam)
+    x_axis = cam[0, :3]  # the camera's x axis in CT coordinates
+    assert np.allclose(left + 0.5 * b * x_axis, tip - 2.5 * a, atol=1e-12)
+    # only the rotation of the initial pose is used, and the parameters round-trip
+    assert np.allclose(Rotation.from_matrix(cam[:3, :3] @ cam0[:3, :3].T).as_rotvec(), p[:3])
+    assert np.allclose(pose.params(cam), p, atol=1e-12)
+    assert pose.off_axis_mm(cam) < 1e-9
+    with pytest.raises(InputError, match="baseline"):
+        ConstrainedPose(cam0, shaft, tip_centre=tip)
+
+
 def test_rotation_about_x_tilts_the_view_vertically():
     pose = ConstrainedPose(np.eye(4), [0, 0, 1])
     point = np.array([0.0, 0.0, 100.0])
