@@ -81,6 +81,9 @@ def test_mask_only_boundary_sits_inside_by_the_threshold_offset(bevel):
     assert d @ scope.axis == pytest.approx(-inside, abs=0.05)
     assert np.linalg.norm(d - (d @ scope.axis) * scope.axis) < 0.1
     assert angle_deg(g.axis, scope.axis) < 1.0
+    # The known shaft diameter removes the offset (measured 0.03 mm).
+    known = locate_endoscope(low, seg.endoscope, seg.tissue, EndoscopeOptions(shaft_diameter_mm=2 * RADIUS))
+    assert np.linalg.norm(known.tip_face_centre - scope.face_centre) < 0.1
 
 
 def test_tip_end_by_tissue_and_by_hint():
