@@ -2,7 +2,7 @@
 
 The method is Edwards, Psychogyios et al., "SERV-CT: A disparity dataset from CT
 for validation of endoscopic 3D reconstruction" (the paper). Conventions (frames,
-units, pixel centres, the rectified rig) are those of DESIGN.md.
+units, pixel centres, the rectified rig) are those of docs/conventions.md.
 """
 
 __version__ = "0.1.0"

@@ -1,4 +1,4 @@
-"""The SERV-CT dataset layout: writer and reader (paper section 2.10, DESIGN.md).
+"""The SERV-CT dataset layout: writer and reader (paper section 2.10, docs/conventions.md).
 
 ::
 

@@ -8,7 +8,7 @@ compression level, so the same array always gives the same bytes.
 
 Depth (mm) and disparity (px) maps are stored as uint16 holding
 ``round(value * 256)`` with 0 meaning "no reference" (paper section 2.10,
-DESIGN.md). Rounding is half up, ``floor(value * 256 + 0.5)``, so a value is
+docs/conventions.md). Rounding is half up, ``floor(value * 256 + 0.5)``, so a value is
 stored exactly when it is a multiple of 1/256 and otherwise to its nearest
 multiple of 1/256 (ties go up, not to even).
 """

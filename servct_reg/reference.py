@@ -43,7 +43,7 @@ class Occlusion(enum.IntEnum):
     NO_REFERENCE = 3
 
 
-# BGR as stored in the SERV-CT occlusion PNGs (DESIGN.md).
+# BGR as stored in the SERV-CT occlusion PNGs (docs/conventions.md).
 _COLOURS = {
     "left": {Occlusion.VALID: (0, 0, 0), Occlusion.OCCLUDED: (0, 0, 255),
              Occlusion.OUTSIDE: (0, 255, 255), Occlusion.NO_REFERENCE: (255, 0, 0)},

@@ -64,7 +64,7 @@ def _matrix(value, shape, source, name) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class RectifiedStereo:
-    """A horizontally rectified stereo pair (paper section 2.2, DESIGN.md).
+    """A horizontally rectified stereo pair (paper section 2.2, docs/conventions.md).
 
     Build it with :meth:`from_matrices` (which validates) or :meth:`read_json`.
 
