@@ -1,19 +1,29 @@
-"""Outputs that appear whole or not at all.
+"""Outputs that appear whole or not at all, and never over an input.
 
 Files and folders are written under a temporary name beside their final place
 and renamed when complete, so an interrupted or failed run leaves nothing
-half-written. An existing output is refused unless ``force`` is given.
+half-written. Before any work, :func:`prepare_output` checks the output's
+place: an existing output is refused unless ``force`` is given; an output
+equal to, inside, or containing one of the inputs is refused always (paths
+compared with symlinks resolved); the parent folder must exist and be
+writable. Temporaries are named ``.<NAME>.<pid>.<random>.tmp`` so that one
+left by a killed run (its process is gone) can be told from a live one and is
+removed by the next run of the same output, with a warning.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
 
 from .errors import InputError
+
+log = logging.getLogger(__name__)
 
 
 def _umask() -> int:
@@ -25,26 +35,177 @@ def _umask() -> int:
 def refuse_existing(path, force: bool) -> Path:
     """Raise :class:`InputError` when ``path`` exists and ``force`` is false."""
     path = Path(path)
-    if path.exists() and not force:
+    if os.path.lexists(path) and not force:
         raise InputError(path, "output already exists (use --force to replace it)")
     return path
 
 
+def refuse_overlap(path, inputs=()) -> Path:
+    """Raise :class:`InputError` when ``path`` is, is inside, or contains an input.
+
+    Paths are compared after resolving symlinks (``os.path.realpath``), so an
+    output reached through a link to an input is refused too. Returns the
+    resolved ``path``.
+    """
+    resolved = Path(os.path.realpath(path))
+    for source in inputs:
+        if source is None:
+            continue
+        src = Path(os.path.realpath(source))
+        if resolved == src:
+            problem = f"output is the input {source} (outputs never replace inputs, even with --force)"
+        elif src in resolved.parents:
+            problem = f"output lies inside the input {source} (outputs never go inside inputs)"
+        elif resolved in src.parents:
+            problem = f"output contains the input {source} (replacing it would destroy that input)"
+        else:
+            continue
+        raise InputError(path, problem)
+    return resolved
+
+
+def check_writable(folder, source=None) -> Path:
+    """Raise :class:`InputError` unless ``folder`` is an existing, writable folder."""
+    folder = Path(folder)
+    source = folder if source is None else source
+    if not folder.is_dir():
+        where = "is not a folder" if folder.exists() else "does not exist"
+        raise InputError(source, f"output folder {folder} {where}")
+    # Creating and renaming entries needs write and search permission on the folder.
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(source, f"output folder {folder} is not writable")
+    return folder
+
+
+_TEMP_KINDS = ("tmp", "old")
+
+
+def _temp_pattern(name: str) -> re.Pattern:
+    # .NAME.<pid>.<random>.tmp[.suffix] or .NAME.<pid>.<random>.old; the random part has no dot.
+    return re.compile(rf"^\.{re.escape(name)}\.(\d+)\.[A-Za-z0-9_]+\.(?:tmp(?:\..*)?|old)$")
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, owned by someone else
+        return True
+    except OSError:
+        return False
+    return True
+
+
+def remove_stale_temporaries(path) -> list:
+    """Remove temporaries of ``path`` left by runs whose process is gone.
+
+    Only entries named like this module's temporaries of the same output
+    (``.<NAME>.<pid>.<random>.tmp``, ``.old``) whose pid is not a running
+    process are removed; each removal logs one warning. Returns the removed paths.
+    """
+    path = Path(path)
+    parent = path.parent
+    pattern = _temp_pattern(path.name)
+    removed = []
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return removed
+    for entry in entries:
+        match = pattern.match(entry.name)
+        if not match or _pid_alive(int(match.group(1))):
+            continue
+        stale = Path(entry.path)
+        previous = stale / path.name
+        if entry.name.endswith(".old") and previous.exists() and not os.path.lexists(path):
+            # Killed between moving the previous output aside and moving the new one in.
+            os.replace(previous, path)
+            log.warning("%s: restored the previous output from %s, left by an interrupted run", path, stale.name)
+        log.warning("%s: removing %s, a temporary left by an interrupted run (process %s is gone)",
+                    path, stale.name, match.group(1))
+        if entry.is_dir(follow_symlinks=False):
+            shutil.rmtree(stale, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
+        removed.append(stale)
+    return removed
+
+
+def prepare_output(path, inputs=(), force: bool = False) -> Path:
+    """Check an output's place before any work is done; return its resolved path.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file or folder to be written.
+    inputs : iterable of str or os.PathLike
+        Every file or folder the run reads. ``None`` entries are skipped.
+    force : bool
+        Allow replacing an existing ``path`` (never an input).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path`` with symlinks resolved.
+
+    Raises
+    ------
+    InputError
+        ``path`` exists and ``force`` is false; ``path`` equals, lies inside or
+        contains an input (whatever ``force``); the parent folder is missing,
+        not a folder, or not writable.
+
+    Notes
+    -----
+    Temporaries of the same output left by a killed run are removed (with a
+    warning line), so they do not accumulate.
+    """
+    resolved = refuse_overlap(path, inputs)
+    refuse_existing(path, force)
+    check_writable(resolved.parent, source=path)
+    remove_stale_temporaries(resolved)
+    return resolved
+
+
+def _check_place(path, force: bool, inputs, create_parents: bool) -> Path:
+    """The checks shared by :func:`atomic_file` and :func:`atomic_dir`."""
+    path = Path(path)
+    refuse_overlap(path, inputs)
+    refuse_existing(path, force)
+    if create_parents:
+        # Library convenience: missing parents are made, but the nearest existing
+        # ancestor must be writable, checked before any content is produced.
+        ancestor = path.parent
+        while not ancestor.exists() and ancestor != ancestor.parent:
+            ancestor = ancestor.parent
+        check_writable(ancestor, source=path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        check_writable(path.parent, source=path)
+    remove_stale_temporaries(path)
+    return path
+
+
 @contextlib.contextmanager
-def atomic_file(path, force: bool = True):
+def atomic_file(path, force: bool = True, inputs=()):
     """Yield a temporary path beside ``path``; rename it to ``path`` on success.
 
     The temporary name keeps the final suffix so that libraries choosing a format
-    by extension (OpenCV, SimpleITK, trimesh) still do the right thing.
+    by extension (OpenCV, SimpleITK, trimesh) still do the right thing. The place
+    is checked as by :func:`prepare_output` (missing parents are created); on
+    any exception, including an interruption, the temporary is removed.
     """
-    path = refuse_existing(path, force)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = _check_place(path, force, inputs, create_parents=True)
     suffix = "".join(path.suffixes) or ""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=f".tmp{suffix}", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs are shared like any file
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs are shared like any file
         yield tmp
         os.replace(tmp, path)
     finally:
@@ -53,22 +214,30 @@ def atomic_file(path, force: bool = True):
 
 
 @contextlib.contextmanager
-def atomic_dir(path, force: bool = False):
+def atomic_dir(path, force: bool = False, inputs=()):
     """Yield a temporary folder beside ``path``; move it to ``path`` on success.
 
     With ``force`` an existing ``path`` is replaced, but only once the new
     content is complete; without it an existing ``path`` is refused up front.
+    A ``path`` equal to, inside, or containing one of ``inputs`` is refused
+    always. On any exception, including an interruption, the temporary is removed.
     """
-    path = refuse_existing(path, force)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
+    path = _check_place(path, force, inputs, create_parents=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent))
     try:
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
         yield tmp
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
-            os.replace(path, old / path.name)
-            os.replace(tmp, path)
+        if os.path.lexists(path):
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".old", dir=path.parent))
+            moved = old / path.name
+            try:
+                os.replace(path, moved)
+                os.replace(tmp, path)
+            except BaseException:
+                # Interrupted between the two renames: put the previous output back.
+                if os.path.lexists(moved) and not os.path.lexists(path):
+                    os.replace(moved, path)
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
