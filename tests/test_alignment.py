@@ -205,7 +205,7 @@ def test_alignment_beats_the_marks_and_the_true_pose(expt1_built):
     scores, result, report, ft = expt1_built
     final, cons = scores["final"], result["consensus"]
     # The noisy marks start several px away; the paper's manual alignment reached
-    # about 2 px and 2 mm. The bounds (0.3 px, 0.3 mm, median over frames) are
+    # about 2 px and 2 mm. The project's targets (0.3 px, 0.3 mm, median over frames) are
     # met on the full preset (0.17 px, 0.18 mm over 16 frames, docs/alignment.md); on
     # the small preset's 1.1 mm voxels the CT surface's own shape error leaves about
     # 0.3 px and 0.36 mm, hence the bounds here.

@@ -141,7 +141,7 @@ def test_calibration_recovers_the_phantom_rig(phantom, calibration):
     c = calibration
     assert len(c.used_views) == 16 and c.rejected == ()
     f_err, pp_err, b_err = intrinsic_errors(rig, c.K1, c.K2, c.T)
-    # The issue's bounds ...
+    # The project's accuracy targets (docs/calibration.md) ...
     assert c.rms_stereo <= 0.3 and c.rms_left <= 0.3 and c.rms_right <= 0.3
     assert f_err <= 0.005 and b_err <= 0.01 and pp_err <= 2.0
     # ... and tighter ones, a few times the measured errors (see docs/calibration.md),
@@ -189,7 +189,7 @@ def test_rectified_rig_matches_truth(phantom, calibration):
 def test_row_error_after_rectification(phantom, calibration):
     rig, _ = phantom
     c = calibration
-    # Detected corners, rectified: RMS of v_left - v_right (the issue's bound;
+    # Detected corners, rectified: RMS of v_left - v_right (the project's target;
     # measured 0.073 px, nearly all the corners' own noise of ~0.05 px per image).
     assert c.row_error_rms <= 0.2
     assert c.row_error_max <= 1.0  # measured 0.45 px
@@ -213,7 +213,7 @@ def test_row_error_is_computed_from_the_rectified_corners(phantom, calibration):
 
 def test_at_least_as_good_as_plain_opencv(phantom, calibration):
     """Same phantom images through the textbook pipeline: our errors must not be larger
-    (a margin of 10 % of the issue's tolerance absorbs noise-level ties).
+    (a margin of 10 % of the project's tolerance absorbs noise-level ties).
     Measured: f 0.038 % vs 0.056 %, pp 0.64 vs 1.52 px, baseline 0.003 % vs 0.020 %,
     true row error over the whole image 0.036 vs 0.220 px."""
     rig, pairs = phantom

@@ -41,7 +41,7 @@ def test_axis_tip_face_and_radius_match_the_analytic_scope(bevel):
     g = locate_endoscope(ct, seg.endoscope, seg.tissue)
     assert g.tip_rule == "border"  # the shaft leaves the scan at its back
     assert angle_deg(g.axis, scope.axis) < 1.0 and g.axis @ scope.axis > 0
-    # The brief asks for one voxel; hold a quarter of the smallest so a half-voxel slip fails.
+    # The target is one voxel; hold a quarter of the smallest so a half-voxel slip fails.
     assert np.linalg.norm(g.tip_face_centre - scope.face_centre) < 0.25 * S.SPACING.min()
     assert angle_deg(g.tip_face_normal, scope.face_normal) < 1.0
     assert g.bevel_deg == pytest.approx(bevel, abs=1.0)
