@@ -51,7 +51,7 @@ from .views import VIEWS, sample_view_or_fallback
 
 log = logging.getLogger(__name__)
 
-SCOPE_ANGLE_DEG = {1: 30.0, 2: 0.0}  # the paper used both scopes; here Expt. 1 has the 30 degree one, Expt. 2 the straight one
+SCOPE_ANGLE_DEG = {1: 30.0, 2: 0.0}  # the paper used both; Expt. 1: 30 degrees, Expt. 2: straight
 CALIBRATION_PAIRS = {1: 18, 2: 14}  # paper section 2.2
 BOARD, SQUARE_MM = (9, 6), 2.5
 RECTIFY_ALPHA, RECTIFY_FLAGS = 0.0, cv2.CALIB_ZERO_DISPARITY
