@@ -181,7 +181,7 @@ class EncodeCounts:
     def total(self) -> int:
         return self.too_large + self.negative + self.below_resolution
 
-    def __add__(self, other: "EncodeCounts") -> "EncodeCounts":
+    def __add__(self, other: EncodeCounts) -> EncodeCounts:
         return EncodeCounts(self.too_large + other.too_large, self.negative + other.negative,
                             self.below_resolution + other.below_resolution)
 

@@ -13,6 +13,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from dataset_helpers import analytic_plane_disparity, make_frame, make_stereo, plane_scene, small_dataset
 from servct_reg import cli, pngio
@@ -37,6 +40,53 @@ def test_encode_rounds_half_up_and_drops_what_does_not_fit():
     decoded = pngio.decode_subpixel(encoded)
     assert decoded[0] == 1 / 256 and decoded[5] == 65535 / 256
     assert np.isnan(decoded[4]) and np.isnan(decoded[8])
+
+
+# Property tests (hypothesis): the fixed-point rules of docs/conventions.md for any float.
+_ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(max_examples=400, deadline=None)
+@given(hnp.arrays(np.float64, st.integers(1, 64), elements=_ANY_FLOAT))
+def test_encode_property_nearest_step_half_up_or_zero_and_counted(values):
+    encoded, counts = pngio.encode_subpixel(values)
+    decoded = pngio.decode_subpixel(encoded)
+    # The storable interval, written from the rule and not from pngio's constants.
+    fits = (values >= 0.5 / 256) & (values < 65535.5 / 256)
+    ok = fits & (encoded > 0)
+    # Nearest multiple of 1/256, ties up: v - 1/512 < decoded <= v + 1/512 (1e-12: float rounding).
+    assert np.all(decoded[ok] - values[ok] <= 0.5 / 256 + 1e-12)
+    assert np.all(decoded[ok] - values[ok] > -0.5 / 256 - 1e-12)
+    # What does not fit is 0 (never wrapped) and counted exactly once; NaN is "no reference".
+    assert np.all(encoded[~fits] == 0)
+    # A value within 1e-12 of a bound may land either side of it (float rounding of v * 256 + 0.5).
+    edge = (np.abs(values - 0.5 / 256) < 1e-12) | (np.abs(values - 65535.5 / 256) < 1e-9)
+    assert np.all(ok | ~fits | edge)
+    finite_or_inf = ~np.isnan(values)
+    assert counts.total == np.count_nonzero(finite_or_inf & (encoded == 0))
+    assert counts.negative == np.count_nonzero(values < 0)
+    assert counts.too_large == np.count_nonzero(encoded[values >= 65535.5 / 256] == 0)
+
+
+@given(st.integers(0, 65534))
+def test_encode_property_ties_go_up(k):
+    # (k + 1/2) / 256 is exact in float64: half up stores k + 1 (round-to-even would give k for even k).
+    encoded, counts = pngio.encode_subpixel(np.array([(k + 0.5) / 256]))
+    assert encoded[0] == k + 1 and counts.total == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(hnp.arrays(np.uint16, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=40)))
+def test_uint16_png_round_trip_property(tmp_path_factory, array):
+    path = tmp_path_factory.mktemp("png") / "map.png"
+    pngio.write_uint16(path, array)
+    back = pngio.read_uint16(path)
+    assert back.dtype == np.uint16 and np.array_equal(back, array)
+    assert pngio.png_size(path) == (array.shape[1], array.shape[0])
+    # Decoding the stored integers is exact: uint16 / 256, NaN only where 0.
+    decoded = pngio.decode_subpixel(back)
+    assert np.array_equal(np.isnan(decoded), array == 0)
+    assert np.array_equal(pngio.encode_subpixel(decoded)[0], array)
 
 
 # -- round trip ------------------------------------------------------------
