@@ -52,12 +52,13 @@ def refuse_overlap(path, inputs=()) -> Path:
         if source is None:
             continue
         src = Path(os.path.realpath(source))
+        kind = "folder" if src.is_dir() else "file"
         if resolved == src:
-            problem = f"output is the input {source} (outputs never replace inputs, even with --force)"
+            problem = f"output would replace the input {kind} {source} (inputs are never written, even with --force)"
         elif src in resolved.parents:
-            problem = f"output lies inside the input {source} (outputs never go inside inputs)"
+            problem = f"output would go inside the input folder {source} (inputs are never written into)"
         elif resolved in src.parents:
-            problem = f"output contains the input {source} (replacing it would destroy that input)"
+            problem = f"output would replace a folder holding the input {kind} {source} (that would destroy it)"
         else:
             continue
         raise InputError(path, problem)

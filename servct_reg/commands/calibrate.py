@@ -4,18 +4,14 @@ from __future__ import annotations
 
 import argparse
 import re
-from pathlib import Path
-
-import cv2
-
-from ..calibration import CalibrationOptions, calibrate_stereo, find_image_pairs, iter_views
-from ..errors import InputError
-from ..outputs import refuse_existing
+from types import SimpleNamespace
 
 NAME = "calibrate"
 HELP = "calibrate and rectify a stereo rig from chessboard image pairs (left*/right* files or left/ right/ folders)"
 
-_DEFAULTS = CalibrationOptions(board=(9, 6), square_mm=1.0)
+#: Literal copies of CalibrationOptions' defaults, so that --help does not import OpenCV;
+#: tests/test_cli.py checks that they agree.
+DEFAULTS = SimpleNamespace(alpha=0.0, min_views=6, outlier_factor=3.0, outlier_floor_px=0.3, k3="auto")
 
 
 def parse_board(text: str):
@@ -34,20 +30,20 @@ def add_arguments(parser) -> None:
                         help="inner corners of the chessboard, columns x rows (e.g. 9x6)")
     parser.add_argument("--square", required=True, type=float, metavar="MM", help="square size in mm")
     parser.add_argument("--out", required=True, help="calibration file to write (OpenCV FileStorage JSON)")
-    parser.add_argument("--alpha", type=float, default=_DEFAULTS.alpha,
+    parser.add_argument("--alpha", type=float, default=DEFAULTS.alpha,
                         help="rectification free scaling: 0 only valid pixels (default), 1 all raw pixels, "
                              "-1 OpenCV's default")
     parser.add_argument("--no-zero-disparity", action="store_true",
                         help="do not force cx1 == cx2 in the rectified rig (CALIB_ZERO_DISPARITY is the default)")
-    parser.add_argument("--min-views", type=int, default=_DEFAULTS.min_views,
+    parser.add_argument("--min-views", type=int, default=DEFAULTS.min_views,
                         help="fewest usable views per camera and pairs for the stereo fit (default %(default)s)")
-    parser.add_argument("--outlier-factor", type=float, default=_DEFAULTS.outlier_factor,
+    parser.add_argument("--outlier-factor", type=float, default=DEFAULTS.outlier_factor,
                         help="reject a view whose RMS exceeds this times the median ... (default %(default)s)")
-    parser.add_argument("--outlier-floor", type=float, default=_DEFAULTS.outlier_floor_px, metavar="PX",
+    parser.add_argument("--outlier-floor", type=float, default=DEFAULTS.outlier_floor_px, metavar="PX",
                         help="... and this many pixels (default %(default)s)")
     parser.add_argument("--fix-intrinsic", action="store_true",
                         help="keep the per-camera intrinsics in the stereo fit (default: refine them jointly)")
-    parser.add_argument("--k3", choices=("auto", "free", "fixed"), default=_DEFAULTS.k3,
+    parser.add_argument("--k3", choices=("auto", "free", "fixed"), default=DEFAULTS.k3,
                         help="radial k3 term: auto (default) frees it only when the data need it (BIC)")
     parser.add_argument("--rational", action="store_true",
                         help="8-coefficient rational distortion model (wide-angle lenses)")
@@ -55,7 +51,11 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    refuse_existing(args.out, args.force)  # before the (long) detection, not after
+    import cv2
+
+    from ..calibration import CalibrationOptions, calibrate_stereo, find_image_pairs, iter_views
+    from ..outputs import prepare_output
+
     flags = cv2.CALIB_RATIONAL_MODEL if args.rational else 0
     options = CalibrationOptions(
         board=args.board, square_mm=args.square, flags=flags, k3=args.k3, refine_intrinsics=not args.fix_intrinsic,
@@ -63,9 +63,9 @@ def run(args) -> int:
         outlier_factor=args.outlier_factor, outlier_floor_px=args.outlier_floor,
     )
     pairs = find_image_pairs(args.images)
-    inputs = {p.resolve() for pair in pairs for p in (pair.left, pair.right)}
-    if Path(args.out).resolve() in inputs:
-        raise InputError(args.out, "--out would overwrite one of the chessboard images")
+    # Before the (long) detection, not after; never over, inside or around the images.
+    prepare_output(args.out, inputs=(args.images, *(p for pair in pairs for p in (pair.left, pair.right))),
+                         force=args.force)
     calibration = calibrate_stereo(iter_views(pairs), options)
     calibration.write_json(args.out, force=args.force)
     print(calibration.report())

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import logging
 
-from ..evaluate import DEPTH, DISPARITY, evaluate_dataset
-from ..outputs import refuse_existing
-
 NAME = "evaluate"
 HELP = "score disparity or depth estimates against a SERV-CT dataset (servcttk metrics, paper tables)"
 
@@ -19,13 +16,18 @@ def add_arguments(parser) -> None:
                                           "uint16 = value * 256, 0 = no estimate")
     parser.add_argument("--depth", action="store_true",
                         help="estimates are depth maps in mm (scored against DepthL), not disparities")
-    parser.add_argument("--out", help="write per-sample CSVs, a summary CSV and table.md to this folder")
+    parser.add_argument("--out", help="write per-sample CSVs, a summary CSV and table.md to this folder "
+                                      "(never one of the inputs, inside one or around one)")
     parser.add_argument("--force", action="store_true", help="replace an existing --out folder")
 
 
 def run(args) -> int:
+    from ..evaluate import DEPTH, DISPARITY, evaluate_dataset
+    from ..outputs import prepare_output
+
+    # Checked before the (long) scoring, not after; the output never touches an input.
     if args.out:
-        refuse_existing(args.out, args.force)  # before the (long) scoring, not after
+        prepare_output(args.out, inputs=(args.dataset, args.estimates), force=args.force)
     evaluation = evaluate_dataset(args.dataset, args.estimates, DEPTH if args.depth else DISPARITY)
     print(evaluation.text_table(), end="")
     if args.out:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from ..phantom.generate import PRESETS, PhantomOptions, generate_phantom
-
 NAME = "phantom"
 HELP = "generate a digital-twin phantom: a case folder (CT, images, marks, edits) and its truth"
+
+# Literal copy of sorted(servct_reg.phantom.generate.PRESETS), so that --help imports no
+# rendering library; tests/test_cli.py checks that they agree.
+PRESETS = ("full", "small")
 
 
 def add_arguments(p):
@@ -14,7 +16,7 @@ def add_arguments(p):
                    help="1: first animal, 30 degree scope; 2: second animal, 0 degree scope (default 1)")
     p.add_argument("--frames", type=int, help="number of frames (default: 8 for full, 1 for small)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0); same seed, same bytes")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="full",
+    p.add_argument("--preset", choices=PRESETS, default="full",
                    help="small: ~1 mm CT voxels, for tests; full: O-arm-like 0.42 x 0.42 x 0.78 mm (default)")
     p.add_argument("--calibration-pairs", type=int, help="chessboard pairs (default 18 for Expt. 1, 14 for Expt. 2)")
     p.add_argument("--axis-aligned", action="store_true", help="CT direction = identity (default: oblique)")
@@ -22,6 +24,10 @@ def add_arguments(p):
 
 
 def run(args) -> int:
+    from ..outputs import prepare_output
+    from ..phantom.generate import PhantomOptions, generate_phantom
+
+    prepare_output(args.out, force=args.force)  # no inputs; place checked before any rendering
     options = PhantomOptions(
         experiment=args.experiment, frames=args.frames, seed=args.seed, preset=args.preset,
         calibration_pairs=args.calibration_pairs, oblique=not args.axis_aligned,

@@ -5,13 +5,6 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import cv2
-
-from ..calibration import StereoCalibration, find_image_pairs, read_image
-from ..errors import InputError
-from ..outputs import atomic_dir
-from ..rectify import rectify_pair
-
 NAME = "rectify"
 HELP = "rectify every stereo pair of a folder (left*/right* files or left/ right/ folders), keeping the names"
 
@@ -32,11 +25,18 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    out, images = Path(args.out).resolve(), Path(args.images).resolve()
-    if out == images or out in images.parents:
-        raise InputError(args.out, "--out would replace the input folder")
-    calibration = StereoCalibration.read_json(args.calibration)
+    import cv2
+
+    from ..calibration import StereoCalibration, find_image_pairs, read_image
+    from ..errors import InputError
+    from ..outputs import atomic_dir, prepare_output
+    from ..rectify import rectify_pair
+
     pairs = find_image_pairs(args.images)
+    # Checked before any work: never over, inside or around the images (links resolved) or the calibration.
+    inputs = (args.images, args.calibration, *(p for pair in pairs for p in (pair.left, pair.right)))
+    prepare_output(args.out, inputs=inputs, force=args.force)
+    calibration = StereoCalibration.read_json(args.calibration)
     flags = cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH  # keep grey/colour and 16-bit as they are
     with atomic_dir(args.out, force=args.force) as tmp:
         for k, pair in enumerate(pairs):
