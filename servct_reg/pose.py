@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import frames
+from . import optioncheck as check
 from .errors import InputError
 
 
@@ -26,8 +27,8 @@ class PoseBounds:
     shift_mm: float = 10.0
 
     def __post_init__(self):
-        if not (self.rotation_deg > 0 and self.shift_mm >= 0):
-            raise InputError("bounds", "rotation bound must be positive and shift bound non-negative")
+        check.number("rotation_deg", self.rotation_deg, 0, 180, strict=True)
+        check.number("shift_mm", self.shift_mm, 0)
 
 
 @dataclass(frozen=True, eq=False)

@@ -139,8 +139,9 @@ class ReferenceOptions:
     def __post_init__(self):
         if self.visibility not in ("exact", "depth"):
             raise InputError("visibility", f"must be 'exact' or 'depth', got {self.visibility!r}")
-        if not self.ray_tolerance_mm > 0 or not self.depth_tolerance_mm > 0:
-            raise InputError("tolerance", "tolerances must be positive")
+        for name in ("ray_tolerance_mm", "depth_tolerance_mm"):
+            if not 0 < getattr(self, name) < float("inf"):
+                raise InputError(name, f"must be a positive number, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import frames
+from .. import optioncheck as check
 from ..errors import InputError
 from ..pose import mean_pose
 from ..reference import near_depth_edges
@@ -55,6 +56,14 @@ class ConsensusOptions:
     max_spread_px: float = 0.5
     min_texture_fraction: float = 0.25
     min_inliers: int = 2
+
+    def __post_init__(self):
+        # Refused here, when the options are made, not frames later.
+        check.number("bad3_outlier_pct", self.bad3_outlier_pct, 0, 100)
+        check.number("cost_margin", self.cost_margin, 0)
+        check.number("max_spread_px", self.max_spread_px, 0)
+        check.number("min_texture_fraction", self.min_texture_fraction, 0, 1)
+        check.integer("min_inliers", self.min_inliers, 1)
 
 
 @dataclass(frozen=True, eq=False)

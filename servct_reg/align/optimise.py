@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
+from .. import optioncheck as check
 from ..errors import InputError
 from ..pose import ConstrainedPose
 from ..render import SurfaceScene
@@ -70,9 +71,21 @@ class AlignOptions:
 
     def __post_init__(self):
         if not (len(self.levels) == len(self.steps) == len(self.max_evals)) or not (self.levels or self.refine_levels):
-            raise InputError("alignment options", "levels, steps and max_evals must have the same non-zero length")
-        if self.n_starts < 1:
-            raise InputError("alignment options", "n_starts must be at least 1")
+            raise InputError("levels", "levels, steps and max_evals must have the same length, not all empty")
+        for level in self.levels:
+            check.integer("levels", level, 0)
+        for level in self.refine_levels:
+            check.integer("refine_levels", level, 0)
+        for step in self.steps:
+            check.number("steps", step, 0, strict=True)
+        for evals in self.max_evals:
+            check.integer("max_evals", evals, 1)
+        check.integer("n_starts", self.n_starts, 1)
+        check.number("start_spread_deg", self.start_spread_deg, 0)
+        check.number("start_spread_mm", self.start_spread_mm, 0)
+        check.integer("seed", self.seed, 0)  # NumPy refuses negative seeds, but only when the starts are drawn
+        check.instance("refine", self.refine, RefineOptions)
+        check.instance("photo", self.photo, PhotoOptions)
 
 
 @dataclass(frozen=True, eq=False)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .. import optioncheck as check
 from ..errors import InputError
 from ..render import SurfaceScene, pinhole_directions
 from ..stereo import RectifiedStereo
@@ -54,8 +55,13 @@ class PhotoOptions:
     min_texture: float = 1.5
 
     def __post_init__(self):
-        if self.window < 3 or self.window % 2 == 0:
+        check.integer("window", self.window, 3)
+        if self.window % 2 == 0:
             raise InputError("window", f"must be an odd number >= 3, got {self.window}")
+        check.integer("saturation", self.saturation, 1)
+        check.number("saturation", self.saturation, maximum=255)
+        check.number("whiteness", self.whiteness, 0, 1)
+        check.number("min_texture", self.min_texture, 0)
 
 
 @dataclass(frozen=True, eq=False)

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .. import optioncheck as check
 from ..pose import ConstrainedPose
 from ..render import SurfaceScene
 from .photo import PhotoOptions, PyramidLevel, visible_in_right
@@ -53,6 +54,12 @@ class RefineOptions:
     huber: float = 0.5
     derivative_px: float = 0.3
     tolerance_px: float = 0.005
+
+    def __post_init__(self):
+        check.integer("iterations", self.iterations, 0)
+        check.number("huber", self.huber, 0, strict=True)
+        check.number("derivative_px", self.derivative_px, 0, strict=True)
+        check.number("tolerance_px", self.tolerance_px, 0)
 
 
 def _normalise(image, window, min_std):

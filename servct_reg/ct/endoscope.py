@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from .. import optioncheck as check
 from ..errors import InputError
 from ..jsonio import read_json, to_jsonable
 from ..outputs import atomic_file
@@ -69,6 +70,21 @@ class EndoscopeOptions:
     scope_angle_deg: float | None = None
     tissue_search_mm: float = 30.0
     shaft_diameter_mm: float | None = None
+
+    def __post_init__(self):
+        if self.surface_level_hu is not None:
+            check.number("surface_level_hu", self.surface_level_hu)
+        if self.tip_near_mm is not None:
+            if len(self.tip_near_mm) != 3:
+                raise InputError("tip_near_mm", f"must be an LPS point (x, y, z), got {self.tip_near_mm!r}")
+            for x in self.tip_near_mm:
+                check.number("tip_near_mm", x)
+        if self.scope_angle_deg is not None:
+            check.number("scope_angle_deg", self.scope_angle_deg, 0)
+            check.number("scope_angle_deg", self.scope_angle_deg, maximum=89)
+        check.number("tissue_search_mm", self.tissue_search_mm, 0, strict=True)
+        if self.shaft_diameter_mm is not None:
+            check.number("shaft_diameter_mm", self.shaft_diameter_mm, 0, strict=True)
 
 
 @dataclass(frozen=True, eq=False)

@@ -67,6 +67,9 @@ class SegmentationOptions:
     fill_cavities: bool = True
     require_endoscope: bool = True
 
+    def __post_init__(self):
+        self.validate()  # refused when made, before any CT is read
+
     def validate(self) -> "SegmentationOptions":
         for name in ("tissue_threshold_hu", "endoscope_threshold_hu", "endoscope_margin_mm"):
             if not np.isfinite(getattr(self, name)):
