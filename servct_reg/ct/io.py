@@ -24,6 +24,7 @@ import SimpleITK as sitk
 
 from ..errors import InputError
 from ..outputs import atomic_file
+from .completeness import check_dicom_series, check_volume_file
 
 log = logging.getLogger(__name__)
 
@@ -214,6 +215,7 @@ def _read_dicom_series(folder: Path) -> sitk.Image:
         )
     if len(series[sid]) < 2:
         raise InputError(folder, "the DICOM series has a single slice; a CT volume needs several")
+    check_dicom_series(folder, series[sid], [f for files in series.values() for f in files])
     reader.SetFileNames(series[sid])
     return reader.Execute()
 
@@ -234,14 +236,18 @@ def read_ct(path) -> CTVolume:
     Raises
     ------
     InputError
-        When the file is missing or unreadable, not a 3D scalar volume, has NaN
-        voxels, or has degenerate geometry (spacing <= 0 or NaN; singular or
-        non-orthonormal direction).
+        When the file is missing, unreadable or incomplete (a cut gzip stream, a
+        NIfTI file shorter than its header implies, an unparsable or missing
+        DICOM slice: :mod:`servct_reg.ct.completeness`), not a 3D scalar volume,
+        has NaN voxels, or has degenerate geometry (spacing <= 0 or NaN;
+        singular or non-orthonormal direction).
     """
     path = Path(path)
     source = os.fspath(path)
     if not path.exists():
         raise InputError(source, "no such file or folder")
+    if not path.is_dir():
+        check_volume_file(path, source)
     try:
         image = _read_dicom_series(path) if path.is_dir() else sitk.ReadImage(source)
     except RuntimeError as exc:
@@ -277,11 +283,15 @@ def check_same_geometry(image: sitk.Image, ct: CTVolume, source) -> None:
 
 
 def read_like(path, ct: CTVolume) -> np.ndarray:
-    """Read an image that must share ``ct``'s grid (a label map, a mask); return its array (z, y, x)."""
+    """Read an image that must share ``ct``'s grid (a label map, a mask); return its array (z, y, x).
+
+    The file is checked complete first, as in :func:`read_ct`.
+    """
     path = Path(path)
     source = os.fspath(path)
     if not path.is_file():
         raise InputError(source, "no such file")
+    check_volume_file(path, source)
     try:
         image = sitk.ReadImage(source)
     except RuntimeError:

@@ -1,0 +1,245 @@
+"""Refusing truncated volume files before SimpleITK reads them (paper section 2.3).
+
+SimpleITK (ITK's NIfTI reader) fills whatever a cut ``.nii`` or ``.nii.gz`` lacks with
+zeros and reports success, and GDCM's series scan silently leaves out a DICOM slice it
+cannot parse, so a CT cut short in a copy would read as a plausible volume with a slab
+of 0 HU or a missing slice. These checks read the file's own promises instead:
+
+* gzip: the whole stream is decompressed, in chunks (no second copy of the volume in
+  memory), so that Python's gzip verifies the end-of-stream marker, the CRC-32 and the
+  length trailer;
+* NIfTI-1 and NIfTI-2 (``.nii``, ``.nii.gz``, ``.hdr``/``.img`` pairs): the data must hold
+  at least ``vox_offset + prod(dim) * bitpix / 8`` bytes, from the header's own fields in
+  either byte order;
+* DICOM: every DICOM file in the folder must belong to a readable series, and the chosen
+  series' slice positions must be evenly spaced (no slice missing).
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+
+from ..errors import InputError
+
+#: Decompression chunk: large enough to be fast, small enough not to matter in memory.
+CHUNK_BYTES = 1 << 22
+
+#: Largest tolerated spread of DICOM slice gaps, as a fraction of the median gap.
+#: Scanner positions are stored to ~1e-3 mm; one missing slice doubles a gap.
+SLICE_GAP_TOLERANCE = 0.1
+
+_GZIP_MAGIC = b"\x1f\x8b"
+
+
+def _is_gzip(path: Path) -> bool:
+    with open(path, "rb") as fh:
+        return fh.read(2) == _GZIP_MAGIC
+
+
+def _head_and_length(path: Path, source, n_head: int = 540) -> tuple[bytes, int]:
+    """The first ``n_head`` bytes of the (decompressed) content and its full length.
+
+    A gzip file is decompressed to its end, which makes :mod:`gzip` check the
+    end-of-stream marker, the CRC-32 and the stored length; a plain file's length
+    is its size on disk.
+    """
+    if not _is_gzip(path):
+        with open(path, "rb") as fh:
+            return fh.read(n_head), os.fstat(fh.fileno()).st_size
+    try:
+        with gzip.open(path, "rb") as fh:
+            head = fh.read(n_head)
+            length = len(head)
+            while chunk := fh.read(CHUNK_BYTES):
+                length += len(chunk)
+    except EOFError:
+        raise InputError(source, "truncated: the gzip stream ends before its end marker (the file is incomplete)") from None
+    except (gzip.BadGzipFile, zlib.error) as exc:
+        raise InputError(source, f"corrupt gzip stream ({exc}); the file is damaged or incomplete") from None
+    return head, length
+
+
+def nifti_data_extent(header: bytes) -> tuple[int, int, bool] | None:
+    """Where a NIfTI header says its voxels are: (vox_offset, data bytes, single file).
+
+    Parameters
+    ----------
+    header : bytes
+        The first 540 bytes (or more) of a NIfTI-1 (348-byte header) or NIfTI-2
+        (540-byte header) file, in either byte order.
+
+    Returns
+    -------
+    (int, int, bool) or None
+        Offset of the first voxel, number of voxel bytes, and whether the voxels are
+        in the same file (``n+1``/``n+2``) rather than a separate ``.img``; None when
+        the bytes are not a NIfTI header with usable dimensions.
+    """
+    if len(header) < 348:
+        return None
+    for order in "<>":
+        (sizeof_hdr,) = struct.unpack_from(order + "i", header, 0)
+        if sizeof_hdr == 348:
+            dims = struct.unpack_from(order + "8h", header, 40)
+            (bitpix,) = struct.unpack_from(order + "h", header, 72)
+            (vox_offset,) = struct.unpack_from(order + "f", header, 108)
+            single = header[344:347] == b"n+1"
+            break
+        if sizeof_hdr == 540 and len(header) >= 540:
+            (bitpix,) = struct.unpack_from(order + "h", header, 14)
+            dims = struct.unpack_from(order + "8q", header, 16)
+            (vox_offset,) = struct.unpack_from(order + "q", header, 168)
+            single = header[4:7] == b"n+2"
+            break
+    else:
+        return None
+    ndim = dims[0]
+    if not 1 <= ndim <= 7 or any(d < 1 for d in dims[1 : ndim + 1]) or bitpix < 1 or not math.isfinite(vox_offset):
+        return None  # not a header we can size; SimpleITK will judge it
+    n_voxels = math.prod(int(d) for d in dims[1 : ndim + 1])
+    return int(vox_offset), (n_voxels * int(bitpix) + 7) // 8, single
+
+
+def _is_nifti_name(path: Path) -> bool:
+    name = path.name.lower()
+    return name.endswith((".nii", ".nii.gz", ".hdr", ".hdr.gz"))
+
+
+def check_volume_file(path, source=None) -> None:
+    """Raise :class:`InputError` when a volume file is visibly incomplete.
+
+    Any gzip-compressed file is decompressed to its end (stream marker, CRC and
+    length checked); a NIfTI file (or a ``.hdr``/``.img`` pair) must hold the
+    data size its header implies. Other formats (NRRD, MHA) are left to
+    SimpleITK, which already refuses them when short.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The volume file.
+    source : str, optional
+        Name used in the message (default: the path).
+    """
+    path = Path(path)
+    source = os.fspath(path) if source is None else source
+    if not (_is_nifti_name(path) or path.name.lower().endswith(".gz")):
+        return
+    head, length = _head_and_length(path, source)
+    if not _is_nifti_name(path):
+        return
+    extent = nifti_data_extent(head)
+    if extent is None:
+        return
+    offset, nbytes, single = extent
+    if single:
+        data, data_source, data_length = path, source, length
+    else:
+        data = _pair_image(path)
+        if data is None:
+            raise InputError(source, "the NIfTI header names a separate .img file, which is missing")
+        data_source = os.fspath(data)
+        _, data_length = _head_and_length(data, data_source, 0)
+    need = offset + nbytes
+    if data_length < need:
+        raise InputError(
+            data_source,
+            f"truncated: {data_length} bytes of data where the NIfTI header implies {need} "
+            f"({nbytes} voxel bytes from offset {offset}); the file is incomplete",
+        )
+
+
+def _pair_image(header_path: Path) -> Path | None:
+    stem = header_path.name[: -len(".hdr.gz")] if header_path.name.lower().endswith(".gz") else header_path.stem
+    for suffix in (".img", ".img.gz", ".IMG"):
+        candidate = header_path.with_name(stem + suffix)
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _looks_like_dicom(path: Path) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(128)
+            return fh.read(4) == b"DICM"
+    except OSError:
+        return False
+
+
+def check_dicom_series(folder, series_files, all_series_files) -> None:
+    """Raise :class:`InputError` when a DICOM series folder is visibly incomplete.
+
+    Parameters
+    ----------
+    folder : path
+        The series folder.
+    series_files : sequence of str
+        The chosen series' files, in GDCM's slice order.
+    all_series_files : iterable of str
+        Every file GDCM assigned to any series in the folder. A DICOM file (one
+        with the ``DICM`` preamble) that is in none of them could not be parsed:
+        a truncated slice, which GDCM would otherwise silently leave out.
+    """
+    folder = Path(folder)
+    known = {os.path.realpath(f) for f in all_series_files}
+    orphans = sorted(
+        p.name
+        for p in folder.iterdir()
+        if p.is_file() and not p.name.startswith(".") and os.path.realpath(p) not in known and _looks_like_dicom(p)
+    )
+    if orphans:
+        more = f" and {len(orphans) - 3} more" if len(orphans) > 3 else ""
+        raise InputError(
+            folder / orphans[0],
+            f"unreadable DICOM file (truncated or damaged); {len(orphans)} such file(s) in the folder: "
+            f"{', '.join(orphans[:3])}{more}",
+        )
+    _check_slice_spacing(folder, series_files)
+
+
+def _slice_position(path: str) -> tuple[np.ndarray, np.ndarray] | None:
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(path)
+    try:
+        reader.ReadImageInformation()
+    except RuntimeError:
+        raise InputError(path, "unreadable DICOM file (truncated or damaged)") from None
+    keys = set(reader.GetMetaDataKeys())
+    if not {"0020|0032", "0020|0037"} <= keys:
+        return None
+    try:
+        position = np.array([float(v) for v in reader.GetMetaData("0020|0032").split("\\")])
+        cosines = np.array([float(v) for v in reader.GetMetaData("0020|0037").split("\\")])
+    except ValueError:
+        return None
+    if position.shape != (3,) or cosines.shape != (6,):
+        return None
+    return position, cosines
+
+
+def _check_slice_spacing(folder: Path, series_files) -> None:
+    found = [_slice_position(f) for f in series_files]
+    if len(series_files) < 3 or any(f is None for f in found):
+        return  # no positions to compare (SimpleITK then uses the slice order as is)
+    normal = np.cross(found[0][1][:3], found[0][1][3:])
+    depth = np.array([p @ normal for p, _ in found])
+    gaps = np.abs(np.diff(depth))
+    typical = float(np.median(gaps))
+    if typical <= 0:
+        return
+    worst = int(np.argmax(np.abs(gaps - typical)))
+    if abs(gaps[worst] - typical) > SLICE_GAP_TOLERANCE * typical:
+        a, b = Path(series_files[worst]).name, Path(series_files[worst + 1]).name
+        raise InputError(
+            folder,
+            f"uneven DICOM slice spacing: {gaps[worst]:.4g} mm between {a} and {b}, {typical:.4g} mm elsewhere "
+            "(a missing or truncated slice?)",
+        )

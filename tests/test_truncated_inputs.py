@@ -1,0 +1,202 @@
+"""Truncated or damaged volume files are refused, naming the file (paper 2.3 inputs).
+
+Ground truth: files written by SimpleITK (or a hand-packed NIfTI header) and then cut
+with plain byte slicing; SimpleITK itself reads every cut NIfTI below as complete.
+"""
+
+import gzip
+import struct
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+import ct_synthetic as S
+from servct_reg.ct.completeness import check_volume_file, nifti_data_extent
+from servct_reg.ct.io import read_ct, read_like
+from servct_reg.ct.segment import read_edits
+from servct_reg.errors import InputError
+
+
+def _volume(shape=(12, 20, 24), seed=0):
+    # Random HU so that gzip cannot squeeze the voxels into a few bytes: cutting the
+    # file in half then cuts voxel data, as it does for a real CT.
+    arr = np.random.default_rng(seed).integers(-1000, 1500, shape).astype(np.int16)
+    img = sitk.GetImageFromArray(arr)
+    img.SetSpacing(tuple(S.SPACING))
+    img.SetDirection(tuple(S.DIRECTION.ravel()))
+    img.SetOrigin(tuple(S.ORIGIN))
+    return arr, img
+
+
+def _cut(path, keep):
+    data = path.read_bytes()
+    out = path.with_name("cut_" + path.name)
+    out.write_bytes(data[:keep] if keep >= 0 else data[:keep])
+    return out, len(data)
+
+
+@pytest.mark.parametrize("suffix", [".nii.gz", ".nii"])
+@pytest.mark.parametrize("how", ["half", "minus8"])
+def test_cut_nifti_is_refused_naming_the_file(tmp_path, suffix, how):
+    arr, img = _volume()
+    path = tmp_path / f"ct{suffix}"
+    sitk.WriteImage(img, str(path))
+    size = path.stat().st_size
+    cut, _ = _cut(path, size // 2 if how == "half" else size - 8)
+    # The defect being fixed: SimpleITK reads the cut file without complaint.
+    sitk.ReadImage(str(cut))
+    with pytest.raises(InputError) as err:
+        read_ct(cut)
+    message = str(err.value)
+    assert message.startswith(str(cut) + ":") and "truncated" in message and "\n" not in message
+    # The intact file still reads, voxel for voxel.
+    assert np.array_equal(read_ct(path).array, arr)
+
+
+def test_gzip_crc_and_length_trailer_are_checked(tmp_path):
+    arr, img = _volume()
+    path = tmp_path / "ct.nii.gz"
+    sitk.WriteImage(img, str(path))
+    data = bytearray(path.read_bytes())
+    data[-8] ^= 0xFF  # first CRC-32 byte of the trailer
+    bad = tmp_path / "crc.nii.gz"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=r"crc\.nii\.gz: corrupt gzip stream"):
+        read_ct(bad)
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0x01  # stored length (ISIZE) off by 2**24
+    bad.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="corrupt gzip stream"):
+        read_ct(bad)
+
+
+def test_recompressed_short_nifti_is_refused_by_its_header(tmp_path):
+    # An intact gzip stream around a cut .nii: only the header's size tells.
+    _, img = _volume()
+    raw = tmp_path / "ct.nii"
+    sitk.WriteImage(img, str(raw))
+    data = raw.read_bytes()
+    short = tmp_path / "short.nii.gz"
+    short.write_bytes(gzip.compress(data[:-100]))
+    with pytest.raises(InputError, match=rf"short\.nii\.gz: truncated: {len(data) - 100} bytes .* implies {len(data)}"):
+        read_ct(short)
+
+
+def _nifti_header(nx, ny, nz, order, version):
+    """A minimal NIfTI header (int16, unit spacing) packed by hand, in either byte order."""
+    if version == 1:
+        h = bytearray(352)
+        struct.pack_into(order + "i", h, 0, 348)
+        struct.pack_into(order + "8h", h, 40, 3, nx, ny, nz, 1, 1, 1, 1)
+        struct.pack_into(order + "hh", h, 70, 4, 16)
+        struct.pack_into(order + "8f", h, 76, 1, 1, 1, 1, 1, 1, 1, 1)
+        struct.pack_into(order + "ff", h, 108, 352.0, 1.0)
+        h[344:348] = b"n+1\0"
+    else:
+        h = bytearray(544)
+        struct.pack_into(order + "i", h, 0, 540)
+        h[4:12] = b"n+2\0\r\n\x1a\n"
+        struct.pack_into(order + "hh", h, 12, 4, 16)
+        struct.pack_into(order + "8q", h, 16, 3, nx, ny, nz, 1, 1, 1, 1)
+        struct.pack_into(order + "q", h, 168, 544)
+    return bytes(h)
+
+
+@pytest.mark.parametrize("version, offset", [(1, 352), (2, 544)])
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_nifti_header_extent_in_both_byte_orders(order, version, offset):
+    assert nifti_data_extent(_nifti_header(6, 5, 4, order, version)) == (offset, 6 * 5 * 4 * 2, True)
+    assert nifti_data_extent(b"\0" * 540) is None  # not a NIfTI header: left to SimpleITK
+
+
+def test_big_endian_nifti_cut_by_one_voxel_is_refused(tmp_path):
+    arr = (np.arange(4 * 5 * 6).reshape(4, 5, 6) - 50).astype(np.int16)
+    data = _nifti_header(6, 5, 4, ">", 1) + arr.astype(">i2").tobytes()
+    whole = tmp_path / "be.nii"
+    whole.write_bytes(data)
+    assert np.array_equal(read_ct(whole).array, arr)
+    cut = tmp_path / "be_cut.nii"
+    cut.write_bytes(data[:-2])
+    with pytest.raises(InputError, match=r"be_cut\.nii: truncated: 590 bytes .* implies 592"):
+        read_ct(cut)
+
+
+def test_cut_edits_label_map_is_refused(tmp_path):
+    arr, img = _volume()
+    ct = read_ct(_write(tmp_path / "ct.nii.gz", img))
+    labels = np.zeros(arr.shape, np.uint8)
+    labels[3:9, 4:15, 5:20] = 1
+    labels[1:3, :, :] = 2
+    path = tmp_path / "edits.nii.gz"
+    sitk.WriteImage(ct.to_sitk(labels), str(path), useCompression=True)
+    np.testing.assert_array_equal(read_edits(path, ct), labels)
+    cut, size = _cut(path, path.stat().st_size // 2)
+    with pytest.raises(InputError, match=rf"^{cut}: truncated"):
+        read_edits(cut, ct)
+    with pytest.raises(InputError, match="truncated"):
+        read_like(cut, ct)
+
+
+def _write(path, img):
+    sitk.WriteImage(img, str(path))
+    return path
+
+
+def _dicom_series(folder, arr):
+    img = sitk.GetImageFromArray(arr)
+    img.SetSpacing(tuple(S.SPACING))
+    img.SetDirection(tuple(S.DIRECTION.ravel()))
+    img.SetOrigin(tuple(S.ORIGIN))
+    series = "1.2.826.0.1.3680043.2.1125.1.434343"
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    D = S.DIRECTION
+    for k in range(img.GetDepth()):
+        sl = img[:, :, k]
+        tags = {
+            "0008|0060": "CT",
+            "0020|000e": series,
+            "0020|000d": series + ".1",
+            "0008|0018": f"{series}.2.{k}",
+            "0020|0037": "\\".join(f"{v:.10f}" for v in (*D[:, 0], *D[:, 1])),
+            "0020|0032": "\\".join(f"{v:.10f}" for v in img.TransformIndexToPhysicalPoint((0, 0, k))),
+            "0020|0013": str(k + 1),
+            "0018|0050": f"{S.SPACING[2]:.6f}",
+        }
+        for tag, value in tags.items():
+            sl.SetMetaData(tag, value)
+        writer.SetFileName(str(folder / f"{k:03d}.dcm"))
+        writer.Execute(sl)
+
+
+@pytest.mark.parametrize("how", ["half", "minus8"])
+def test_cut_dicom_slice_is_refused_naming_it(tmp_path, how):
+    arr, _ = _volume((6, 32, 32))
+    _dicom_series(tmp_path, arr)
+    assert np.array_equal(read_ct(tmp_path).array, arr)
+    victim = tmp_path / "003.dcm"
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2] if how == "half" else data[:-8])
+    # The defect being fixed: GDCM's series scan leaves the cut slice out and reads five.
+    reader = sitk.ImageSeriesReader()
+    assert len(reader.GetGDCMSeriesFileNames(str(tmp_path))) == 5
+    with pytest.raises(InputError, match=rf"^{victim}: unreadable DICOM file \(truncated or damaged\); 1 such"):
+        read_ct(tmp_path)
+
+
+def test_missing_dicom_slice_is_refused(tmp_path):
+    arr, _ = _volume((6, 16, 16))
+    _dicom_series(tmp_path, arr)
+    (tmp_path / "002.dcm").unlink()
+    with pytest.raises(InputError, match=r"uneven DICOM slice spacing: .* between 001\.dcm and 003\.dcm"):
+        read_ct(tmp_path)
+
+
+def test_other_formats_pass_the_check_untouched(tmp_path):
+    _, img = _volume()
+    path = _write(tmp_path / "ct.mha", img)
+    check_volume_file(path)  # not NIfTI, not gzip: nothing to verify here
+    cut, _ = _cut(path, path.stat().st_size // 2)
+    with pytest.raises(InputError, match="cannot read"):  # SimpleITK refuses a short MHA itself
+        read_ct(cut)
