@@ -151,6 +151,25 @@ def test_consensus_cost_rule_and_low_confidence(textured):
     assert any("inlier" in r for r in c.low_confidence_reasons)
 
 
+def test_consensus_unconfirmed_by_every_estimate_is_low_confidence(textured):
+    # Both independent estimates are 5 px off everywhere: every alignment fails the
+    # Bad3 rule alike. The rule is then not applied (all kept), and the frame is
+    # low-confidence for that reason alone (the alignments agree, the texture is good).
+    scene, rig, truth, *_ = textured
+    tilted = frames.rigid(Rotation.from_rotvec([0.0, 0.0005, 0.0]), np.zeros(3)) @ truth
+    true_disp = rig.depth_to_disparity(scene.render_view(truth, rig.K1, rig.image_size).depth)
+    estimates = {"a": true_disp + 5.0, "b": true_disp - 5.0}
+    c = consensus(scene, rig, [truth, tilted], costs=[0.1, 0.1], texture_fraction=0.8, estimates=estimates)
+    assert c.inliers.all() and min(c.bad3_pct["a"].min(), c.bad3_pct["b"].min()) > 90
+    assert c.confidence == "low"
+    assert len(c.low_confidence_reasons) == 1 and "independent estimate" in c.low_confidence_reasons[0]
+    assert c.summary()["confidence"] == "low"
+    # One estimate confirming the alignments is enough for the rule (and the confidence).
+    c = consensus(scene, rig, [truth, tilted], costs=[0.1, 0.1], texture_fraction=0.8,
+                  estimates={"a": true_disp + 5.0, "b": true_disp})
+    assert c.confidence == "high" and c.inliers.all(), c.low_confidence_reasons
+
+
 def test_manual_alignments_in_both_forms(tmp_path, textured):
     scene, rig, truth, *_ = textured
     pose = ConstrainedPose(truth, [0, 0, 1.0])

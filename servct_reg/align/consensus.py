@@ -49,6 +49,12 @@ class ConsensusOptions:
         (its alignment is biased by up to 1 px): 0.25 tells them apart.
     min_inliers : int
         The frame is low-confidence with fewer inliers than this.
+
+    Notes
+    -----
+    When the Bad3 rule would reject every alignment it is not applied (it cannot
+    tell outliers then) and the frame is low-confidence: no independent estimate
+    confirms any alignment.
     """
 
     bad3_outlier_pct: float = 20.0
@@ -224,11 +230,13 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
         table = np.vstack(list(bad3.values()))
         failing = np.all(table > options.bad3_outlier_pct, axis=0)
         if failing.all():
-            # The estimates disagree with every alignment alike: it is the matchers
-            # that fail on this view (the phantom's are 25-30 % Bad3 against the
-            # truth), so the rule cannot tell outliers and is not applied.
-            notes.append(f"every alignment has Bad3 above {options.bad3_outlier_pct:g} % against every "
-                         "independent estimate: the outlier rule was not applied")
+            # The estimates disagree with every alignment alike, so the rule cannot
+            # tell outliers and is not applied. Usually the matchers fail on the view,
+            # but nothing independent confirms the alignment either: the frame is
+            # low-confidence, for a person to check its overlays.
+            low.append(f"no alignment is confirmed by an independent estimate (every one has Bad3 above "
+                       f"{options.bad3_outlier_pct:g} % against every estimate)")
+            notes.append("the Bad3 outlier rule was not applied: it would reject every alignment")
         else:
             for i in np.flatnonzero(failing):
                 reasons[i] = f"Bad3 above {options.bad3_outlier_pct:g} % against every estimate"
