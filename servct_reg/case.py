@@ -5,11 +5,20 @@ to calibrate from), an optional textured scan, and a list of frames, each with
 its own CT volume (the endoscope moves between scans), its image pair, the
 marks clicked in the CT, and optional hand-edited segmentation and manual
 alignments. Paths are relative to the case file. Everything is checked here, at
-the boundary, so that a missing file is reported before any work starts.
+the boundary, so that a missing file, an unknown (misspelled) key or a value
+outside the documented set is reported before any work starts.
+
+tomllib keeps no line numbers, so an unknown key's line is found in the text:
+the file is scanned once, line by line, tracking the current ``[table]`` /
+``[[frames]]`` header, and each ``key =`` (or dotted ``key.sub =``) is recorded
+under its table; a key written inside an inline table falls back to the first
+``key =`` anywhere in the file.
 """
 
 from __future__ import annotations
 
+import difflib
+import math
 import re
 import tomllib
 from dataclasses import dataclass
@@ -56,12 +65,105 @@ class Case:
         return self.path.parent
 
 
-def parse_board(text, source) -> tuple:
-    """``"9x6"`` -> (9, 6) inner corners (columns, rows)."""
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
-    if not m or min(int(m.group(1)), int(m.group(2))) < 2:
-        raise InputError(source, f"board must be COLSxROWS inner corners (e.g. 9x6), got {text!r}")
+#: The keys each table of ``case.toml`` may hold (docs/case-format.md).
+TOP_KEYS = ("name", "experiment", "scope_angle_deg", "endoscope_diameter_mm", "calibration", "scan", "frames")
+CALIBRATION_KEYS = ("file", "chessboard_dir", "board", "square_mm")
+SCAN_KEYS = ("mesh",)
+FRAME_KEYS = ("id", "ct", "left", "right", "images", "marks", "segmentation_edits", "manual_alignments")
+
+#: Forward-viewing (0) up to side-viewing scopes; the tip face normal makes this angle with
+#: the shaft (ct/endoscope.py: 0 forces the normal onto the axis, others only check the bevel).
+SCOPE_ANGLE_RANGE_DEG = (0.0, 89.0)
+
+
+def parse_board(text, source="board") -> tuple:
+    """``"9x6"`` -> (9, 6): a chessboard's inner corners (columns, rows).
+
+    The one parser of a board size, for the case file and the command line.
+
+    Parameters
+    ----------
+    text : str
+        ``COLSxROWS``, each at least 3 (what the calibration can use).
+    source : str
+        Named in the error.
+
+    Returns
+    -------
+    (int, int)
+
+    Raises
+    ------
+    InputError
+        When ``text`` is not ``COLSxROWS`` with both counts >= 3.
+    """
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text)) if isinstance(text, str) else None
+    if not m or min(int(m.group(1)), int(m.group(2))) < 3:
+        raise InputError(source, f"board must be COLSxROWS inner corners, each >= 3 (e.g. 9x6), got {text!r}")
     return int(m.group(1)), int(m.group(2))
+
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([^\[\]]+?)\s*\]\]?\s*(#.*)?$")
+_KEY = re.compile(r"""^\s*("[^"]*"|'[^']*'|[A-Za-z0-9_-]+)\s*[.=]""")
+
+
+def _key_lines(text: str) -> dict:
+    """Line (1-based) of each key's first appearance, by table.
+
+    Tables are ``()`` for the top level, ``("calibration",)``, ``("scan",)`` and
+    ``("frames", i)`` for the i-th ``[[frames]]`` (0-based). A table header also
+    records its first name as a key of the top level.
+    """
+    lines, table, counts = {(): {}}, (), {}
+    for n, line in enumerate(text.splitlines(), 1):
+        header = _HEADER.match(line)
+        if header:
+            name = tuple(part.strip().strip("\"'") for part in header.group(2).split("."))
+            lines[()].setdefault(name[0], n)
+            if header.group(1) == "[[":
+                counts[name] = counts.get(name, -1) + 1
+                table = name + (counts[name],)
+            else:
+                table = name
+            lines.setdefault(table, {})
+            continue
+        key = _KEY.match(line)
+        if key:
+            lines.setdefault(table, {}).setdefault(key.group(1).strip("\"'"), n)
+    return lines
+
+
+def _line_of(text: str, lines: dict, table: tuple, key: str) -> int | None:
+    found = lines.get(table, {}).get(key)
+    if found is None:  # inline table or an odd layout: the first "key =" anywhere
+        m = re.search(rf"""(^|[\s{{,])["']?{re.escape(key)}["']?\s*=""", text, re.MULTILINE)
+        found = text.count("\n", 0, m.start()) + 1 if m else None
+    return found
+
+
+def _refuse_unknown_keys(doc: dict, text: str, src: str) -> None:
+    """Raise :class:`InputError` for the first key no table of ``case.toml`` knows."""
+    lines = _key_lines(text)
+    checks = [((), "the top level", doc, TOP_KEYS)]
+    for name, known in (("calibration", CALIBRATION_KEYS), ("scan", SCAN_KEYS)):
+        if isinstance(doc.get(name), dict):
+            checks.append(((name,), f"[{name}]", doc[name], known))
+    if isinstance(doc.get("frames"), list):
+        for i, frame in enumerate(doc["frames"]):
+            if isinstance(frame, dict):
+                checks.append((("frames", i), f"[[frames]] #{i + 1}", frame, FRAME_KEYS))
+    for table, where, values, known in checks:
+        for key in values:
+            if key in known:
+                continue
+            line = _line_of(text, lines, table, key)
+            close = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+            hint = f"; did you mean {close[0]}?" if close else f"; known keys: {', '.join(known)}"
+            raise InputError(f"{src}:{line}" if line else src, f"unknown key {key!r} in {where}{hint}")
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _path(base: Path, value, source, what, must_exist=True) -> Path:
@@ -76,16 +178,28 @@ def _path(base: Path, value, source, what, must_exist=True) -> Path:
 def read_case(path) -> Case:
     """Read and check ``case.toml``.
 
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The case file (docs/case-format.md).
+
+    Returns
+    -------
+    Case
+        Paths resolved against the case file's folder; frames sorted by id.
+
     Raises
     ------
     InputError
-        Unreadable TOML, missing keys, duplicate frame ids, or a named file that
-        does not exist.
+        Unreadable TOML; an unknown key (named with its table, its line and the
+        closest known key); a missing key; a value outside the documented set;
+        duplicate frame ids; or a named file that does not exist.
     """
     path = Path(path).resolve()
     src = str(path)
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        doc = tomllib.loads(text)
     except FileNotFoundError:
         raise InputError(src, "case file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -93,39 +207,49 @@ def read_case(path) -> Case:
     except tomllib.TOMLDecodeError as exc:
         raise InputError(src, f"not valid TOML ({exc})") from None
     base = path.parent
+    _refuse_unknown_keys(doc, text, src)
 
     name = doc.get("name")
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
         raise InputError(src, "name must be a folder-safe string such as Experiment_1")
     experiment = doc.get("experiment", 1)
-    if not isinstance(experiment, int) or experiment < 1:
-        raise InputError(src, "experiment must be a positive integer")
+    if isinstance(experiment, bool) or not isinstance(experiment, int) or experiment < 1:
+        raise InputError(src, f"experiment must be a positive integer, got {experiment!r}")
     angle = doc.get("scope_angle_deg")
-    if angle is not None and not isinstance(angle, (int, float)):
-        raise InputError(src, "scope_angle_deg must be a number")
+    lo, hi = SCOPE_ANGLE_RANGE_DEG
+    if angle is not None and not (_number(angle) and lo <= angle <= hi):
+        raise InputError(src, f"scope_angle_deg must be a number from {lo:g} to {hi:g} degrees, got {angle!r}")
     diameter = doc.get("endoscope_diameter_mm")
-    if diameter is not None and not (isinstance(diameter, (int, float)) and diameter > 0):
-        raise InputError(src, "endoscope_diameter_mm must be a positive number")
+    if diameter is not None and not (_number(diameter) and diameter > 0):
+        raise InputError(src, f"endoscope_diameter_mm must be a positive number, got {diameter!r}")
 
     cal = doc.get("calibration")
     if not isinstance(cal, dict):
         raise InputError(src, "missing [calibration] table")
+    if "file" in cal and "chessboard_dir" in cal:
+        raise InputError(src, "[calibration] takes file or chessboard_dir, not both")
     if "file" in cal:
+        extra = [k for k in ("board", "square_mm") if k in cal]
+        if extra:
+            raise InputError(src, f"[calibration] {' and '.join(extra)} apply only with chessboard_dir, not file")
         calibration = CalibrationSource(file=_path(base, cal["file"], src, "calibration file"))
     elif "chessboard_dir" in cal:
         if "square_mm" not in cal or "board" not in cal:
             raise InputError(src, "[calibration] with chessboard_dir needs board and square_mm")
         square = cal["square_mm"]
-        if not isinstance(square, (int, float)) or not square > 0:
-            raise InputError(src, "square_mm must be a positive number")
+        if not (_number(square) and square > 0):
+            raise InputError(src, f"square_mm must be a positive number, got {square!r}")
         calibration = CalibrationSource(
             chessboard_dir=_path(base, cal["chessboard_dir"], src, "chessboard_dir"),
             board=parse_board(cal["board"], src), square_mm=float(square))
     else:
         raise InputError(src, "[calibration] needs file or chessboard_dir")
 
+    # [scan] is read by the scan module (textured scan registration); checked here with the rest.
     scan = None
-    if isinstance(doc.get("scan"), dict) and "mesh" in doc["scan"]:
+    if "scan" in doc:
+        if not isinstance(doc["scan"], dict) or "mesh" not in doc["scan"]:
+            raise InputError(src, "[scan] must be a table with mesh = \"path\"")
         scan = _path(base, doc["scan"]["mesh"], src, "scan mesh")
 
     raw_frames = doc.get("frames")
@@ -137,7 +261,7 @@ def read_case(path) -> Case:
         if not isinstance(f, dict):
             raise InputError(where, "must be a table")
         fid = f.get("id")
-        if not isinstance(fid, int) or fid < 1:
+        if isinstance(fid, bool) or not isinstance(fid, int) or fid < 1:
             raise InputError(where, "id must be a positive integer")
         if fid in seen:
             raise InputError(where, f"duplicate frame id {fid}")
