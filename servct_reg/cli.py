@@ -91,12 +91,15 @@ def _signals_as_exceptions():
     """Within the block, SIGINT raises KeyboardInterrupt and SIGTERM/SIGHUP raise Terminated.
 
     Previous handlers come back afterwards (``main`` may be called in-process,
-    e.g. by tests). Outside the main thread signals cannot be handled; nothing changes.
+    e.g. by tests). A signal ignored when we start (``nohup``) stays ignored.
+    Outside the main thread signals cannot be handled; nothing changes.
     """
     handlers = {signal.SIGINT: _on_interrupt, **{s: _on_terminate for s in TERMINATING_SIGNALS}}
     previous = {}
     try:
         for signum, handler in handlers.items():
+            if signal.getsignal(signum) is signal.SIG_IGN:
+                continue  # ignored by whoever started us (nohup, a background job): keep it so
             previous[signum] = signal.signal(signum, handler)
     except ValueError:  # not the main thread
         pass

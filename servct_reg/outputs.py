@@ -166,9 +166,9 @@ def prepare_output(path, inputs=(), force: bool = False) -> Path:
     warning line), so they do not accumulate.
     """
     resolved = refuse_overlap(path, inputs)
-    refuse_existing(path, force)
     check_writable(resolved.parent, source=path)
-    remove_stale_temporaries(resolved)
+    remove_stale_temporaries(resolved)  # first: it may put back a previous output left aside
+    refuse_existing(path, force)
     return resolved
 
 
@@ -176,7 +176,6 @@ def _check_place(path, force: bool, inputs, create_parents: bool) -> Path:
     """The checks shared by :func:`atomic_file` and :func:`atomic_dir`."""
     path = Path(path)
     refuse_overlap(path, inputs)
-    refuse_existing(path, force)
     if create_parents:
         # Library convenience: missing parents are made, but the nearest existing
         # ancestor must be writable, checked before any content is produced.
@@ -188,6 +187,7 @@ def _check_place(path, force: bool, inputs, create_parents: bool) -> Path:
     else:
         check_writable(path.parent, source=path)
     remove_stale_temporaries(path)
+    refuse_existing(path, force)
     return path
 
 
