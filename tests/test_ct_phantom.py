@@ -14,7 +14,8 @@ import ct_synthetic as S
 from servct_reg.ct.endoscope import EndoscopeOptions, locate_endoscope
 from servct_reg.ct.io import read_ct
 from servct_reg.ct.segment import read_edits, segment
-from servct_reg.ct.surface import _distances, surface_from_segmentation
+from servct_reg.ct.surface import surface_from_segmentation
+from servct_reg.ct.surface_accuracy import mesh_distances
 from servct_reg.initial_pose import cam_from_marks, initial_pose, propose_marks
 from servct_reg.markups import read_marks
 from servct_reg.phantom.materials import Material
@@ -46,7 +47,7 @@ class Measured:
 
     def truth_to(self, surface):
         """Distance (voxels) from the true surface's points to ``surface``."""
-        return _distances(self.points, surface.vertices, surface.triangles) / self.voxel
+        return mesh_distances(self.points, surface.vertices, surface.triangles) / self.voxel
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +74,7 @@ def test_surface_within_half_a_voxel_of_the_truth_away_from_hand_edits(measured)
         # And the other way: nothing extra (the endoscope and its streaks are not tissue).
         rng = np.random.default_rng(1)
         sample = surface.vertices[rng.choice(len(surface.vertices), 20000, replace=False)]
-        back = _distances(sample, m.true_vertices, m.true_triangles) / m.voxel
+        back = mesh_distances(sample, m.true_vertices, m.true_triangles) / m.voxel
         zyx = np.clip(np.rint(m.ct.physical_to_zyx(sample)).astype(int), 0, np.asarray(m.ct.shape) - 1)
         away = ~ndimage.binary_dilation(m.edits > 0, iterations=3)[tuple(zyx.T)] & m.ct.contains(sample, -2)
         assert back[away].mean() <= 0.5

@@ -122,7 +122,7 @@ class Segmentation:
         return out
 
 
-def _bbox(mask: np.ndarray, pad: int, shape) -> tuple[slice, ...] | None:
+def bounding_box(mask: np.ndarray, pad: int, shape) -> tuple[slice, ...] | None:
     """Bounding box of ``mask`` grown by ``pad`` voxels, clipped to ``shape``."""
     slices = []
     for axis in range(mask.ndim):
@@ -167,7 +167,7 @@ def _keep_components(mask, seeds, name):
 
 def _endoscope_mask(ct: CTVolume, options: SegmentationOptions):
     metal = ct.array >= options.endoscope_threshold_hu
-    box = _bbox(metal, 1, ct.shape)
+    box = bounding_box(metal, 1, ct.shape)
     if box is None:
         if options.require_endoscope:
             raise InputError(
@@ -195,7 +195,7 @@ def _grown(mask: np.ndarray, ct: CTVolume, margin_mm: float) -> np.ndarray:
         return mask.copy()
     spacing_zyx = ct.spacing[::-1]
     pad = int(np.ceil(margin_mm / spacing_zyx.min())) + 1
-    box = _bbox(mask, pad, ct.shape)
+    box = bounding_box(mask, pad, ct.shape)
     dist = ndimage.distance_transform_edt(~mask[box], sampling=spacing_zyx)
     out = np.zeros(ct.shape, bool)
     out[box] = dist <= margin_mm
