@@ -3,17 +3,22 @@
 Renders the phantom's chessboard pairs through a known raw rig, calibrates them
 with :func:`servct_reg.calibration.calibrate_stereo` and with the textbook
 OpenCV pipeline, and prints the errors against the truth; draws the detected
-corners and a rectified pair with epipolar lines.
+corners and a rectified pair with epipolar lines. Compares the corner detectors
+against the true corner pixels.
 
-    python examples/calibration_figures.py docs/figures            # figure + rig 1/0
-    python examples/calibration_figures.py docs/figures --rigs 6   # + a table over 6 rigs
+    python examples/calibration_figures.py [--out docs/figures] [--docs docs]        # rig (1, 0)
+    python examples/calibration_figures.py --preset full [--docs docs]               # + six rigs
+
+Tables (docs/calibration.md): ``calibration_rig`` (rig (1, 0), every pipeline),
+``calibration_targets`` (against the project's targets), ``calibration_detectors``
+(corner detectors) and, on the full preset or with ``--rigs N``, ``calibration_rigs``
+(means over N rigs). No phantom case is generated: the chessboards are rendered
+through the phantom's rig directly.
 """
 
 from __future__ import annotations
 
-import argparse
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -23,6 +28,8 @@ from servct_reg.calibration import (CalibrationOptions, StereoView, calibrate_st
 from servct_reg.phantom.chessboard import render_chessboard_pairs
 from servct_reg.phantom.optics import da_vinci_rig
 from servct_reg.rectify import rectify_pair
+
+import _common
 
 BOARD, SQUARE_MM = (9, 6), 2.5
 _UNDISTORT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
@@ -108,11 +115,11 @@ COLUMNS = [("rms", "RMS px", 3), ("f_pct", "f err %", 3), ("pp_px", "pp err px",
            ("row_all", "row err (whole image) px", 3)]
 
 
-def markdown(rows, first="pipeline"):
-    lines = ["| " + " | ".join([first] + [c[1] for c in COLUMNS]) + " |",
-             "|" + "---|" * (len(COLUMNS) + 1)]
+def markdown(rows, first="pipeline", columns=COLUMNS):
+    lines = ["| " + " | ".join([first] + [c[1] for c in columns]) + " |",
+             "|" + "---|" * (len(columns) + 1)]
     for label, r in rows.items():
-        lines.append("| " + " | ".join([label] + [f"{r[k]:.{d}f}" for k, _, d in COLUMNS]) + " |")
+        lines.append("| " + " | ".join([label] + [f"{r[k]:.{d}f}" for k, _, d in columns]) + " |")
     return "\n".join(lines)
 
 
@@ -152,35 +159,97 @@ def figure(calib, pairs, k=5, scale=0.42):
     return (grid // 4) * 4 + 2  # 64 levels a channel: a small PNG despite the sensor noise
 
 
+DETECTORS = {
+    "SB + `cornerSubPix` (default)": lambda im: detect_chessboard(im, BOARD).corners,
+    "`findChessboardCorners` + `cornerSubPix` 11x11": lambda im: classic_corners(im),
+    "SB with `CALIB_CB_ACCURACY`": lambda im: detect_chessboard(im, BOARD,
+                                                                detector_flags=cv2.CALIB_CB_ACCURACY).corners,
+    "SB alone": lambda im: detect_chessboard(im, BOARD, subpixel=False).corners,
+}
+
+
+def classic_corners(image):
+    """The OpenCV tutorial's detector (as in :func:`plain_opencv`)."""
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    found, corners = cv2.findChessboardCorners(gray, BOARD)
+    if not found:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001)
+    return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), crit).reshape(-1, 2)
+
+
+def compare_detectors(pairs) -> str:
+    """Each detector on every image of ``pairs`` against the true corner pixels (Markdown)."""
+    lines = ["| detector | RMS px | max px | found | time / image |", "|---|---|---|---|---|"]
+    images = [(p.left_bgr, p.corners_left) for p in pairs] + [(p.right_bgr, p.corners_right) for p in pairs]
+    for label, detect in DETECTORS.items():
+        errors, found, t0 = [], 0, time.perf_counter()
+        for image, true in images:
+            corners = detect(image)
+            if corners is None:
+                continue
+            found += 1
+            # Detectors may number the symmetric board from another corner: order as the truth.
+            corners, _ = match_corner_order(np.asarray(true, np.float64), np.asarray(corners, np.float64), BOARD)
+            errors.append(np.linalg.norm(corners - true, axis=1))
+        seconds = (time.perf_counter() - t0) / len(images)
+        e = np.concatenate(errors)
+        lines.append(f"| {label} | {np.sqrt(np.mean(e ** 2)):.3f} | {e.max():.2f} | {found}/{len(images)} | "
+                     f"{seconds:.3f} s |")
+    return "\n".join(lines)
+
+
+def targets(calib, row) -> str:
+    """The default pipeline against the project's accuracy targets (Markdown)."""
+    lines = ["| requirement | bound | measured |", "|---|---|---|",
+             f"| reprojection RMS | 0.3 px | {row['rms']:.3f} px |",
+             f"| f | 0.5 % | {row['f_pct']:.3f} % |",
+             f"| baseline | 1 % | {row['baseline_pct']:.3f} % |",
+             f"| principal point | 2 px | {row['pp_px']:.2f} px |",
+             f"| rectified row error (detected corners, RMS) | 0.2 px | {calib.row_error_rms:.3f} px, "
+             f"max {calib.row_error_max:.2f} px |"]
+    return "\n".join(lines)
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("out", type=Path, help="folder for calibration_pair.png")
-    parser.add_argument("--rigs", type=int, default=0, help="also tabulate this many phantom rigs (2 experiments)")
+    parser = _common.parser(__doc__, preset_help="small: rig (1, 0); full: also the means over six rigs")
+    parser.add_argument("--rigs", type=int, help="tabulate the means over this many phantom rigs "
+                                                  "(default 0 on the small preset, 6 on the full one)")
     args = parser.parse_args(argv)
+    rigs = args.rigs if args.rigs is not None else (6 if args.preset == "full" else 0)
     args.out.mkdir(parents=True, exist_ok=True)
+    regenerate = _common.command("calibration_figures.py", args)
 
     rig, pairs, calib, rows, seconds = measure(1, 0)
     print(calib.report())
     print(f"\ncalibration of 16 pairs took {seconds:.1f} s\n")
     print("Rig da_vinci_rig(1, 0), 16 pairs, seed 0:\n")
     print(markdown(rows))
+    _common.publish_table(args, "calibration.md", "calibration_rig", markdown(rows), regenerate)
+    _common.publish_table(args, "calibration.md", "calibration_targets", targets(calib, rows["servct-reg (default)"]),
+                          regenerate)
+    detectors = compare_detectors(pairs)
+    print(f"\nCorner detectors on the {2 * len(pairs)} images of rig (1, 0):\n\n{detectors}")
+    _common.publish_table(args, "calibration.md", "calibration_detectors", detectors, regenerate)
     path = args.out / "calibration_pair.png"
     cv2.imwrite(str(path), figure(calib, pairs), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     print(f"\nwrote {path} ({path.stat().st_size // 1024} KB)")
 
-    if args.rigs:
+    if rigs:
         table = {}
-        for i in range(args.rigs):
+        for i in range(rigs):
             experiment, seed = 1 + i % 2, i // 2
             _, _, _, r, _ = measure(experiment, seed, variants=False)
             for label, values in r.items():
                 table[f"rig ({experiment}, {seed}), {label}"] = values
-        print(f"\nOver {args.rigs} rigs:\n")
+        print(f"\nOver {rigs} rigs:\n")
         print(markdown(table, "rig, pipeline"))
-        for label in ("servct-reg (default)", "plain OpenCV"):
-            sel = [v for k, v in table.items() if k.endswith(label)]
-            print(f"\nmean {label}: " + ", ".join(f"{name} {np.mean([s[key] for s in sel]):.{d}f}"
-                                                 for key, name, d in COLUMNS))
+        means = {label: {key: float(np.mean([v[key] for k, v in table.items() if k.endswith(label)]))
+                         for key, _, _ in COLUMNS}
+                 for label in ("servct-reg (default)", "plain OpenCV")}
+        columns = [c for c in COLUMNS if c[0] != "P1_f_pct"]
+        _common.publish_table(args, "calibration.md", "calibration_rigs", markdown(means, "pipeline", columns),
+                              _common.command("calibration_figures.py", args, "--rigs", str(rigs)))
 
 
 if __name__ == "__main__":
