@@ -15,12 +15,11 @@ truth, and writes:
   green) and the initial camera axes from them (x red, y green, z blue);
 - ``ct_initial_view.png``: the surface seen from the initial pose of the marks.
 
-    python examples/ct_figures.py docs/figures [--case CASE.toml]
+    python examples/ct_figures.py [--out docs/figures] [--phantom DIR | --case CASE.toml] [--preset small]
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import tempfile
 import time
@@ -40,6 +39,8 @@ from servct_reg.ct.surface import SurfaceOptions, extract_surface, surface_from_
 from servct_reg.initial_pose import initial_pose, marks_on_tip
 from servct_reg.markups import read_marks
 from servct_reg.render import SurfaceScene
+
+import _common
 
 
 def save(path, img):
@@ -124,9 +125,8 @@ def project(points, cam_from_ct, K):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("out", nargs="?", default="docs/figures")
-    parser.add_argument("--case", help="a case.toml (default: generate a small Experiment 1 phantom)")
+    parser = _common.parser(__doc__, phantom=True)
+    parser.add_argument("--case", help="a case.toml of one's own (no truth to compare with)")
     args = parser.parse_args(argv)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -134,12 +134,18 @@ def main(argv=None) -> int:
         truth = None
         if args.case:
             case = read_case(args.case)
+        elif args.phantom:
+            from servct_reg.phantom.truth import load_truth
+
+            result = _common.reuse_phantom(args.phantom[-1])
+            case, truth = read_case(result.case_path), load_truth(result.truth_dir)
         else:
             from servct_reg.phantom.generate import PhantomOptions, generate_phantom
             from servct_reg.phantom.truth import load_truth
 
             t0 = time.perf_counter()
-            result = generate_phantom(Path(tmp) / "phantom", PhantomOptions(experiment=1, frames=1, preset="small"))
+            result = generate_phantom(Path(tmp) / "phantom", PhantomOptions(experiment=1, frames=1,
+                                                                                  preset=args.preset))
             case, truth = read_case(result.case_path), load_truth(result.truth_dir)
             print(f"phantom generated in {time.perf_counter() - t0:.0f} s")
         frame = case.frames[0]
@@ -153,7 +159,8 @@ def main(argv=None) -> int:
     scope_mesh = extract_surface(ct, seg.endoscope, g.level_hu, SurfaceOptions(target_triangles=20_000))
     print(f"tissue {seg.tissue_voxels} voxels (edits +{seg.edit_added} -{seg.edit_removed}); surface "
           f"{surface.n_triangles} triangles, {surface.route} route, {surface.seconds['total']:.1f} s")  # fmt: skip
-    print(f"endoscope: radius {g.radius_mm:.2f} mm, bevel {g.bevel_deg:.1f} deg; marks vs tip: {marks_on_tip(marks, g)}")
+    print(f"endoscope: radius {g.radius_mm:.2f} mm, bevel {g.bevel_deg:.1f} deg; "
+          f"marks vs tip: {marks_on_tip(marks, g)}")
     if truth is not None:
         ft = truth.frame(frame.id)
         print(f"vs truth: axis {np.degrees(np.arccos(min(1.0, g.axis @ ft.shaft_direction))):.2f} deg, tip face "

@@ -9,12 +9,11 @@ Generates a one-frame small phantom (or reads an existing one) and draws
 * ``phantom_truth_maps.png``: the true rectified left image, disparity and
   left occlusion map, in the SERV-CT layout of ``truth/reference``.
 
-    python examples/phantom_figures.py docs/figures [--phantom DIR] [--seed S] [--experiment E]
+    python examples/phantom_figures.py [--out docs/figures] [--phantom DIR] [--preset small] [--seed S] [--experiment E]
 """
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -28,6 +27,8 @@ from servct_reg.dataset import read_dataset
 from servct_reg.phantom.anatomy import make_anatomy
 from servct_reg.phantom.generate import PhantomOptions, generate_phantom
 from servct_reg.phantom.truth import load_truth
+
+import _common
 
 
 def _window(hu, lo=-1000.0, hi=400.0):
@@ -146,21 +147,19 @@ def truth_figure(phantom_dir: Path, out: Path) -> None:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("out", type=Path, help="folder for the PNGs")
-    parser.add_argument("--phantom", type=Path, help="an existing phantom folder (default: generate a small one)")
+    parser = _common.parser(__doc__, phantom=True)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--experiment", type=int, default=1)
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        phantom_dir = args.phantom
+        phantom_dir = _common.reuse_phantom(args.phantom[-1]).root if args.phantom else None
         if phantom_dir is None:
             phantom_dir = Path(tmp) / "phantom"
             start = time.perf_counter()
             result = generate_phantom(phantom_dir, PhantomOptions(experiment=args.experiment, frames=1,
-                                                                  seed=args.seed, preset="small"))
-            print(f"generated a one-frame small phantom in {time.perf_counter() - start:.1f} s: "
+                                                                  seed=args.seed, preset=args.preset))
+            print(f"generated a one-frame {args.preset} phantom in {time.perf_counter() - start:.1f} s: "
                   + ", ".join(f"{k} {v:.1f} s" for k, v in result.timings.items()))
         ct_figure(phantom_dir, args.out)
         pair_figure(phantom_dir, args.out)

@@ -4,12 +4,13 @@ The scene is built here from trimesh primitives (a bumpy cavity wall, a kidney,
 a liver lobe, bowel loops, fat lobules, a membrane), not from the phantom's
 anatomy, so the figure shows the optics and imaging alone.
 
-    python examples/phantom_imaging_figures.py docs/figures
+    python examples/phantom_imaging_figures.py [--out docs/figures]
+
+No phantom case is generated, so ``--preset`` changes nothing here.
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -23,6 +24,8 @@ from servct_reg.phantom.materials import Material
 from servct_reg.phantom.optics import da_vinci_rig
 from servct_reg.phantom.texture import surface_albedo
 from servct_reg.render import SurfaceScene
+
+import _common
 
 
 def _ellipsoid(centre, radii, subdivisions=5):
@@ -77,8 +80,9 @@ def texture_swatches(size_mm=30.0, n=180):
     return np.concatenate(tiles, 1)
 
 
-def main(out_dir):
-    out = Path(out_dir)
+def main(argv=None):
+    args = _common.parser(__doc__, preset_help="accepted for uniformity; no phantom is generated").parse_args(argv)
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rig = da_vinci_rig(1, 0)
     vertices, faces, materials = demo_scene()
@@ -92,7 +96,8 @@ def main(out_dir):
     pair = render_raw_pair(scene, materials, rig, left_raw_from_ct, seed=1, texture_seed=7)
     print(f"raw pair ({scene.n_triangles} triangles): {time.time() - t:.2f} s")
     half = dict(fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
-    cv2.imwrite(str(out / "phantom_raw_pair.png"), cv2.resize(np.concatenate([pair.left_bgr, pair.right_bgr], 1), None, **half))
+    raw_pair = np.concatenate([pair.left_bgr, pair.right_bgr], 1)
+    cv2.imwrite(str(out / "phantom_raw_pair.png"), cv2.resize(raw_pair, None, **half))
     cv2.imwrite(str(out / "phantom_textures.png"), texture_swatches())
     t = time.time()
     boards = render_chessboard_pairs(rig, n_poses=4, seed=0, options=ImagingOptions())
@@ -104,4 +109,4 @@ def main(out_dir):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "docs/figures")
+    main()
