@@ -269,10 +269,12 @@ class RectifiedStereo:
         Raises
         ------
         InputError
-            Unreadable file, missing or malformed matrices, or an inconsistent rig.
+            Unreadable file, a NaN or infinity (OpenCV's ``.Nan``, ``.Inf``;
+            named with its key), missing or malformed matrices, or an
+            inconsistent rig.
         """
         path = Path(path)
-        doc = read_json(path)
+        doc = read_json(path, finite=True)
         mats = {}
         for name, shape in (("P1", (3, 4)), ("P2", (3, 4)), ("Q", (4, 4))):
             node = doc.get(name) if isinstance(doc, dict) else None
@@ -284,5 +286,8 @@ class RectifiedStereo:
             data = node["data"]
             if not isinstance(data, list) or len(data) != shape[0] * shape[1]:
                 raise InputError(path, f"{name} must hold {shape[0] * shape[1]} numbers")
-            mats[name] = np.asarray(data, dtype=np.float64).reshape(shape)
+            try:
+                mats[name] = np.asarray(data, dtype=np.float64).reshape(shape)
+            except (TypeError, ValueError):
+                raise InputError(path, f"{name} is not numeric") from None
         return cls.from_matrices(mats["P1"], mats["P2"], image_size, Q=mats["Q"], source=str(path))

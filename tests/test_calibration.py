@@ -27,6 +27,7 @@ from servct_reg.calibration import (
     calibrate_stereo,
     detect_chessboard,
     find_image_pairs,
+    iter_views,
     match_corner_order,
 )
 from servct_reg.cli import main as cli_main
@@ -355,14 +356,36 @@ def test_too_few_usable_views_lists_the_failures(phantom, fast_detection):
     with pytest.raises(InputError) as err:
         calibrate_stereo(views, OPTIONS)
     message = str(err.value)
-    assert "only 5 usable chessboard views for the right camera, at least 6 needed" in message
-    for k in (1, 3, 5):
-        assert f"right_{k:02d}.png: chessboard not found" in message
-    assert "\n" not in message
+    assert message == ("only 5 usable chessboard views for the right camera, at least 6 needed "
+                       "(board 9x6 inner corners); chessboard not found in 3 of 16 images: "
+                       "right_01.png, right_03.png, right_05.png")
     # With a lower threshold the same views calibrate, and report the failures.
     c = calibrate_stereo(views, CalibrationOptions(board=BOARD, square_mm=SQUARE_MM, min_views=5))
     assert [str(r) for r in c.rejected] == [f"right_{k:02d}.png: chessboard not found" for k in (1, 3, 5)]
     assert len(c.used_views) == 5 and c.views[1].method == "sb/-"
+
+
+def test_blank_chessboard_folder_is_one_short_line_naming_the_folder(tmp_path):
+    # A folder of 16 blank pairs: the line names the folder, counts the 32 failures and
+    # lists only the first three (it used to list all 32, about 1,400 characters, and no folder).
+    folder = tmp_path / "calibration"
+    for side in ("left", "right"):
+        (folder / side).mkdir(parents=True)
+        for k in range(1, 17):
+            cv2.imwrite(str(folder / side / f"{k:02d}.png"), np.full((120, 160), 90 + k, np.uint8))
+    pairs = find_image_pairs(folder)
+    with pytest.raises(InputError) as err:
+        calibrate_stereo(iter_views(pairs), OPTIONS, source=folder)
+    expected = (f"{folder}: only 0 usable chessboard views for the left camera, at least 6 needed "
+                "(board 9x6 inner corners); chessboard not found in 32 of 32 images: "
+                "left/01.png, right/01.png, left/02.png and 29 more")
+    assert str(err.value) == expected and len(expected) < 300
+    # Without a source the folder common to the failed files is named.
+    views = [StereoView(p.name, cv2.imread(str(p.left), 0), cv2.imread(str(p.right), 0), str(p.left), str(p.right))
+             for p in pairs]
+    with pytest.raises(InputError) as err:
+        calibrate_stereo(views, OPTIONS)
+    assert str(err.value) == expected
 
 
 def test_bad_images_are_input_errors(phantom):
@@ -439,6 +462,45 @@ def test_calibration_file_is_validated(tmp_path, calibration, edit, match):
     with pytest.raises(InputError, match=match) as err:
         StereoCalibration.read_json(path)
     assert str(err.value).startswith(str(path))
+
+
+@pytest.mark.parametrize("spelling, key, words", [
+    (".Nan", "P1", "NaN (.Nan) at P1.data[0]"),
+    (".Inf", "K2", "infinity (.Inf) at K2.data[0]"),
+    ("-.Inf", "rms_left", "-infinity (-.Inf) at rms_left"),
+])
+def test_opencv_nonfinite_spelling_is_a_nonfinite_value(tmp_path, calibration, spelling, key, words):
+    # OpenCV's FileStorage writes NaN and infinities as .Nan / .Inf / -.Inf, which is not JSON:
+    # the file is refused for its value, with the key, not as a parse error.
+    path = tmp_path / "calib.json"
+    calibration.write_json(path, force=True)
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    if key == "rms_left":
+        doc[key] = 12345.5
+    else:
+        doc[key]["data"][0] = 12345.5
+    text = json.dumps(doc, indent=4).replace("12345.5", spelling)
+    assert spelling in text and '"name": "00"' in text  # the .Nan sits among strings and numbers
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(InputError) as err:
+        StereoCalibration.read_json(path)
+    assert str(err.value) == f"{path}: non-finite value {words}; every number here must be finite"
+
+
+def test_opencv_written_nan_is_reported_by_key(tmp_path, calibration):
+    # The same through cv2.FileStorage itself: a calibration whose P2 went NaN.
+    path = tmp_path / "calib.json"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_JSON)
+    for name in ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q"):
+        value = np.array(getattr(calibration, name), dtype=np.float64)
+        if name == "P2":
+            value[1, 1] = np.nan
+        fs.write(name, value)
+    fs.write("image_size", np.array([[720, 576]], dtype=np.int32))
+    fs.release()
+    assert ".Nan" in path.read_text(encoding="utf-8")
+    with pytest.raises(InputError, match=r"calib\.json: non-finite value NaN \(\.Nan\) at P2\.data\[5\]"):
+        StereoCalibration.read_json(path)
 
 
 def test_unreadable_calibration_file(tmp_path):
@@ -566,7 +628,7 @@ def test_cli_calibrate_and_rectify_end_to_end(tmp_path, phantom, capsys):
     assert cli_main(["rectify", str(tmp_path / "a.json"), str(a), "--out", str(a), "--force"]) == 2
     assert "would replace the input folder" in capsys.readouterr().err
     assert cli_main(["calibrate", str(a), *args, "--out", str(a / "left_00.png"), "--force"]) == 2
-    assert "would overwrite one of the chessboard images" in capsys.readouterr().err
+    assert f"output would go inside the input folder {a}" in capsys.readouterr().err
     assert sorted(p.read_bytes() for p in a.iterdir()) == before
 
 
@@ -595,7 +657,7 @@ def test_cli_calibrate_bad_input(tmp_path, phantom, capsys, fast_detection):
     assert cli_main(args) == 2
     err = capsys.readouterr().err
     assert "only 5 usable chessboard views for the right camera, at least 6 needed" in err
-    assert "right_02.png: chessboard not found" in err and err.count("\n") == 1
+    assert "chessboard not found in 1 of 12 images: right_02.png" in err and err.count("\n") == 1
     assert not (tmp_path / "c.json").exists()
     with pytest.raises(SystemExit):
         cli_main(["calibrate", str(folder), "--board", "9by6", "--square", "2.5", "--out", "x.json"])

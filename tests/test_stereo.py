@@ -104,8 +104,20 @@ def test_bad_matrices_are_refused(mutate, message):
 
 
 def test_q_is_accepted_up_to_scale():
+    # Q is homogeneous: a scaled Q is the same rig (same points), a zero or distorted one is not.
     P1, P2 = _good()
-    RectifiedStereo.from_matrices(P1, P2, (720, 576), Q=-3.0 * q_from_projections(P1, P2))
+    Q = q_from_projections(P1, P2)
+    plain = RectifiedStereo.from_matrices(P1, P2, (720, 576))
+    scaled = RectifiedStereo.from_matrices(P1, P2, (720, 576), Q=-3.0 * Q)
+    assert np.array_equal(scaled.Q, -3.0 * Q)
+    disparity = np.array([[55.0, 110.0], [220.0, 300.0]])
+    np.testing.assert_allclose(scaled.disparity_to_points(disparity), plain.disparity_to_points(disparity),
+                               rtol=1e-12)
+    assert plain.disparity_to_points(disparity)[0, 0, 2] == pytest.approx(1000.0 * 5.5 / 55.0)
+    with pytest.raises(InputError, match="Q is inconsistent"):
+        RectifiedStereo.from_matrices(P1, P2, (720, 576), Q=0.0 * Q)
+    with pytest.raises(InputError, match="Q is inconsistent"):
+        RectifiedStereo.from_matrices(P1, P2, (720, 576), Q=Q * np.r_[1.0, 1.0, 1.0, 2.0][:, None])
 
 
 def test_bad_json_names_the_file(tmp_path):
@@ -121,6 +133,20 @@ def test_bad_json_names_the_file(tmp_path):
     path.write_text("{ not json", encoding="utf-8")
     with pytest.raises(InputError, match=r"003\.json: not valid JSON"):
         RectifiedStereo.read_json(path, (720, 576))
+
+
+@pytest.mark.parametrize("spelling, words", [(".Nan", "NaN (.Nan)"), ("-.Inf", "-infinity (-.Inf)")])
+def test_opencv_nonfinite_spelling_is_reported_as_a_value(tmp_path, spelling, words):
+    P1, P2 = _good()
+    path = tmp_path / "004.json"
+    RectifiedStereo.from_matrices(P1, P2, (720, 576)).write_json(path)
+    text = path.read_text(encoding="utf-8")
+    fs_value = "-5500.0"
+    assert fs_value in text  # P2[0, 3], as cv2.FileStorage writes it
+    path.write_text(text.replace(fs_value, spelling, 1), encoding="utf-8")
+    with pytest.raises(InputError) as err:
+        RectifiedStereo.read_json(path, (720, 576))
+    assert str(err.value) == f"{path}: non-finite value {words} at P2.data[3]; every number here must be finite"
 
 
 def test_image_size_check():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 from dataclasses import dataclass
 from typing import Iterable, Optional
 
@@ -15,7 +16,7 @@ from ..errors import InputError
 from ..rectify import rectify_points
 from ..stereo import RectifiedStereo
 from .corners import SB_FLAGS, to_gray, detect_chessboard, match_corner_order
-from .result import RejectedView, StereoCalibration, ViewResult, _fmt_vec
+from .result import RejectedView, StereoCalibration, ViewResult, format_vector
 
 log = logging.getLogger(__name__)
 
@@ -160,12 +161,57 @@ def _worst_outlier(errors, options) -> Optional[int]:
     return worst if errors[worst] > limit else None
 
 
-def _too_few(what, n_usable, options, failures) -> InputError:
-    detail = "; ".join(str(r) for r in failures) or "no views given"
+#: Failed images (or rejected views) named in the error when too few views remain; the rest are counted.
+MAX_LISTED = 3
+
+NOT_FOUND = "chessboard not found"
+
+
+def _listed(names) -> str:
+    names = list(names)
+    more = len(names) - MAX_LISTED
+    return ", ".join(names[:MAX_LISTED]) + (f" and {more} more" if more > 0 else "")
+
+
+def _folder_of(failures) -> str | None:
+    """The folder all failed images are in, when their names are paths with a folder."""
+    paths = [p for r in failures for p in r.source.split(" + ")]
+    folders = [os.path.dirname(p) for p in paths]
+    if not paths or not all(folders):
+        return None
+    try:
+        return os.path.commonpath(folders) or None
+    except ValueError:  # absolute and relative names mixed
+        return None
+
+
+def _too_few(what, n_usable, options, failures, n_images, source=None) -> InputError:
+    """One line: what fell short, how many images had no chessboard (the first few named), other rejections."""
+    folder = os.fspath(source) if source is not None else _folder_of(failures)
+
+    def name(r):
+        # Names are shown relative to the folder; a relative name given with an explicit
+        # source is already relative to it (iter_views names files by their place in the folder).
+        def short(p):
+            if folder and (source is None or os.path.isabs(p)) and os.path.isabs(p) == os.path.isabs(folder):
+                rel = os.path.relpath(p, folder)
+                return p if rel.startswith("..") else rel
+            return p
+        return " + ".join(short(p) for p in r.source.split(" + "))
+
+    missing = [name(r) for r in failures if r.reason == NOT_FOUND]
+    other = [f"{name(r)}: {r.reason}" for r in failures if r.reason != NOT_FOUND]
+    parts = []
+    if missing:
+        parts.append(f"chessboard not found in {len(missing)} of {n_images} images: {_listed(missing)}")
+    if other:
+        parts.append(f"{len(other)} other rejection{'s' if len(other) > 1 else ''}: {_listed(other)}")
+    if not parts:
+        parts.append(f"{n_images // 2} image pairs given" if n_images else "no views given")
     return InputError(
-        None,
+        folder,
         f"only {n_usable} usable chessboard views for {what}, at least {options.min_views} needed "
-        f"(board {options.board[0]}x{options.board[1]} inner corners): {detail}",
+        f"(board {options.board[0]}x{options.board[1]} inner corners); " + "; ".join(parts),
     )
 
 
@@ -202,12 +248,12 @@ def _fit_camera(obj, kept, side, image_size, flags) -> _Camera:
     return _Camera(rms, K, D, {r.name: float(e) for r, e in zip(kept, errors)}, kept)
 
 
-def _camera_stage(side, records, obj, image_size, flags, options, rejected) -> _Camera:
+def _camera_stage(side, records, obj, image_size, flags, options, rejected, source=None) -> _Camera:
     """Calibrate one camera on all its views, dropping outliers worst first."""
     keep = [r for r in records if r.corners[side] is not None]
     while True:
         if len(keep) < options.min_views:
-            raise _too_few(f"the {side} camera", len(keep), options, rejected)
+            raise _too_few(f"the {side} camera", len(keep), options, rejected, 2 * len(records), source)
         cam = _fit_camera(obj, keep, side, image_size, flags)
         errors = np.array([cam.per_view[r.name] for r in keep])
         worst = _worst_outlier(errors, options)
@@ -250,14 +296,15 @@ def _choose_k3(cams, obj, image_size, flags, options):
             f"k3 fixed at 0 (freeing it lowers the residual by only {gain:.1f} <= BIC penalty {penalty:.1f})")
 
 
-def _stereo_stage(records, obj, image_size, cams, flags, options, rejected):
+def _stereo_stage(records, obj, image_size, cams, flags, options, rejected, source=None):
     """R, T (and refined intrinsics) from the pairs seen by both cameras, dropping outliers."""
     keep = [r for r in records if r.grids_match and r.corners["left"] is not None
             and r.corners["right"] is not None]
     flags = _stereo_flags(options, flags)
     while True:
         if len(keep) < options.min_views:
-            raise _too_few("the stereo fit (pairs found in both images)", len(keep), options, rejected)
+            raise _too_few("the stereo fit (pairs found in both images)", len(keep), options, rejected,
+                           2 * len(records), source)
         # Each round starts from the per-camera intrinsics, so the result does
         # not depend on the order in which outliers were removed.
         K1, D1, K2, D2 = cams["left"].K, cams["left"].D, cams["right"].K, cams["right"].D
@@ -281,7 +328,7 @@ def _stereo_stage(records, obj, image_size, cams, flags, options, rejected):
 def _rectify(K1, D1, K2, D2, image_size, R, T, options):
     t = T.ravel()
     if abs(t[1]) > abs(t[0]) or abs(t[2]) > abs(t[0]):
-        raise InputError(None, f"the cameras are not side by side (T = {_fmt_vec(t)} mm): "
+        raise InputError(None, f"the cameras are not side by side (T = {format_vector(t)} mm): "
                                "only horizontal stereo rigs are supported")
     if t[0] > 0:
         raise InputError(None, f"the right camera is left of the left camera (T_x = {t[0]:+.3f} mm): "
@@ -293,7 +340,7 @@ def _rectify(K1, D1, K2, D2, image_size, R, T, options):
     return R1, R2, P1, P2, Q
 
 
-def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions) -> StereoCalibration:
+def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions, source=None) -> StereoCalibration:
     """Calibrate and rectify a stereo rig from chessboard image pairs (paper 2.2).
 
     Steps: corners in every image (:func:`detect_chessboard`); right corner
@@ -311,6 +358,10 @@ def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions) -
         Image pairs (consumed once, so a generator that reads files lazily
         keeps memory flat). All images must have the same size.
     options : CalibrationOptions
+    source : str or os.PathLike, optional
+        The folder the views come from, named in the error when too few views
+        are usable (default: the folder common to the failed images' names,
+        when they are paths).
 
     Returns
     -------
@@ -320,8 +371,10 @@ def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions) -
     ------
     InputError
         Images of different sizes or not 8-bit; fewer than ``min_views``
-        usable views for a camera or for the stereo fit (the message lists
-        every failed image or view and why); a rig that is not horizontal.
+        usable views for a camera or for the stereo fit (one line naming the
+        folder, counting the images without a chessboard and the other
+        rejections, and naming the first :data:`MAX_LISTED` of each); a rig
+        that is not horizontal.
     """
     if not isinstance(options, CalibrationOptions):
         raise TypeError("options must be a CalibrationOptions")
@@ -347,7 +400,7 @@ def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions) -
             detections[side] = detect_chessboard(gray, options.board, options.detector_flags,
                                                  options.fallback, options.subpixel, sources[side])
             if not detections[side].found:
-                rejected.append(RejectedView(sources[side], "chessboard not found"))
+                rejected.append(RejectedView(sources[side], NOT_FOUND))
         record = _Record(view.name, sources, {s: d.corners for s, d in detections.items()},
                          "/".join(d.method or "-" for d in detections.values()))
         if record.corners["left"] is not None and record.corners["right"] is not None:
@@ -365,18 +418,18 @@ def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions) -
         records.append(record)
         log.debug("%s: detectors %s", view.name, record.methods)
     if image_size is None:
-        raise InputError(None, "no chessboard image pairs given")
+        raise InputError(source, "no chessboard image pairs given")
     log.info("chessboard found in %d of %d left and %d of %d right images",
              sum(r.corners["left"] is not None for r in records), len(records),
              sum(r.corners["right"] is not None for r in records), len(records))
 
     flags = int(options.flags) | (cv2.CALIB_FIX_K3 if options.k3 == "fixed" else 0)
-    cams = {side: _camera_stage(side, records, obj, image_size, flags, options, rejected)
+    cams = {side: _camera_stage(side, records, obj, image_size, flags, options, rejected, source)
             for side in ("left", "right")}
     flags, cams, distortion_note = _choose_k3(cams, obj, image_size, flags, options)
     log.info("distortion model: %s", distortion_note)
     rms_stereo, K1, D1, K2, D2, R, T, E, F, used, stereo_errors = _stereo_stage(
-        records, obj, image_size, cams, flags, options, rejected)
+        records, obj, image_size, cams, flags, options, rejected, source)
     R1, R2, P1, P2, Q = _rectify(K1, D1, K2, D2, image_size, R, T, options)
     rectified = RectifiedStereo.from_matrices(P1, P2, image_size, Q=Q, source="stereo calibration")
 

@@ -156,12 +156,12 @@ class StereoCalibration:
             f"  reprojection RMS: left {self.rms_left:.4f} px, right {self.rms_right:.4f} px, "
             f"stereo {self.rms_stereo:.4f} px",
             f"  left  camera: fx {self.K1[0, 0]:.3f} fy {self.K1[1, 1]:.3f} cx {self.K1[0, 2]:.3f} "
-            f"cy {self.K1[1, 2]:.3f} px; D {_fmt_vec(self.D1)}",
+            f"cy {self.K1[1, 2]:.3f} px; D {format_vector(self.D1)}",
             f"  right camera: fx {self.K2[0, 0]:.3f} fy {self.K2[1, 1]:.3f} cx {self.K2[0, 2]:.3f} "
-            f"cy {self.K2[1, 2]:.3f} px; D {_fmt_vec(self.D2)}",
+            f"cy {self.K2[1, 2]:.3f} px; D {format_vector(self.D2)}",
             f"  distortion model: {self.distortion_note or 'unknown'}; stereo fit: intrinsics "
             f"{'fixed' if self.stereo_flags & cv2.CALIB_FIX_INTRINSIC else 'refined jointly'}",
-            f"  baseline {self.baseline:.4f} mm; T {_fmt_vec(self.T)} mm; "
+            f"  baseline {self.baseline:.4f} mm; T {format_vector(self.T)} mm; "
             f"rotation {math.degrees(np.linalg.norm(cv2.Rodrigues(self.R)[0])):.3f} deg",
             f"  rectified (alpha {self.alpha:g}, zero disparity {'on' if self.zero_disparity else 'off'}): "
             f"f {rect.f:.3f} px, cx1 {rect.cx1:.3f}, cx2 {rect.cx2:.3f}, cy {rect.cy:.3f} px, "
@@ -247,12 +247,13 @@ class StereoCalibration:
         Raises
         ------
         InputError
-            Unreadable file, missing or malformed matrices, R/R1/R2 not
-            rotations, or rectification (R1, R2, P1, P2, Q) inconsistent with
-            R and T.
+            Unreadable file, a NaN or infinity anywhere (OpenCV's ``.Nan``,
+            ``.Inf``; named with its key), missing or malformed matrices,
+            R/R1/R2 not rotations, or rectification (R1, R2, P1, P2, Q)
+            inconsistent with R and T.
         """
         path = Path(path)
-        doc = read_json(path)
+        doc = read_json(path, finite=True)
         if not isinstance(doc, dict):
             raise InputError(path, "not a calibration file (expected a JSON object)")
         m = {}
@@ -326,7 +327,8 @@ def _fmt(value, width) -> str:
     return f"{value:>{width}.4f}" if math.isfinite(value) else f"{'-':>{width}}"
 
 
-def _fmt_vec(values) -> str:
+def format_vector(values) -> str:
+    """A vector (or matrix, flattened) as ``[a, b, c]`` with 6 significant digits, for reports and messages."""
     return "[" + ", ".join(f"{x:.6g}" for x in np.asarray(values).ravel()) + "]"
 
 
