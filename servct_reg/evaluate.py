@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +50,8 @@ from .reference import Occlusion
 from .render import pinhole_directions
 from .stereo import RectifiedStereo
 
+log = logging.getLogger(__name__)
+
 DISPARITY = "disparity"
 DEPTH = "depth"
 BAD_THRESHOLDS = (0.5, 1, 2, 3, 4, 5)
@@ -56,6 +59,9 @@ BAD_THRESHOLDS = (0.5, 1, 2, 3, 4, 5)
 IGNORED_DISPARITIES = (0.0, 255.0)
 
 _STATS = ("Mean", "Median", "Std", "Max", "Min", "Q1", "Q3")
+
+#: File names shown in a warning or error line; the rest are counted.
+LISTED_NAMES = 3
 
 
 def metric_names(domain: str = DISPARITY) -> list:
@@ -364,11 +370,18 @@ def _cell(mean, std) -> str:
     return f"{mean:.2f} (±{std:.2f})" if math.isfinite(std) else f"{mean:.2f}"  # as the paper prints
 
 
+def _listed(names) -> str:
+    names = list(names)
+    more = len(names) - LISTED_NAMES
+    return ", ".join(names[:LISTED_NAMES]) + (f" and {more} more" if more > 0 else "")
+
+
 def decode_estimate(raw) -> np.ndarray:
     """Float64 values of an estimate PNG as servcttk reads them.
 
-    16-bit: ``value / 256``; 8-bit: the stored integers, unscaled. Zeros stay
-    0 (ignored when scoring).
+    16-bit: ``value / 256``; 8-bit: the stored integers, unscaled (whole
+    pixels, or whole millimetres for depth; :func:`evaluate_dataset` warns).
+    Zeros stay 0 (ignored when scoring).
     """
     raw = np.asarray(raw)
     out = raw.astype(np.float64)
@@ -404,6 +417,26 @@ def find_estimates(estimates_root, frames) -> dict:
     return found
 
 
+def unused_estimate_files(estimates_root, used) -> list:
+    """Files under ``estimates_root`` that are not among ``used`` (hidden files and folders aside).
+
+    Returns
+    -------
+    list of str
+        Paths relative to the root, naturally sorted.
+    """
+    root = Path(estimates_root)
+    used = {Path(p).resolve() for p in used}
+    extra = []
+    for path in root.rglob("*"):
+        rel = path.relative_to(root)
+        if any(part.startswith(".") for part in rel.parts) or not path.is_file():
+            continue
+        if path.resolve() not in used:
+            extra.append(rel.as_posix())
+    return sorted(extra, key=natural_key)
+
+
 def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> Evaluation:
     """Score every frame of a dataset that has a reference (paper section 3).
 
@@ -421,19 +454,32 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
     Returns
     -------
     Evaluation
+
+    Notes
+    -----
+    Two things are scored but reported, each with one warning line (count and
+    the first few names): files in the estimates folder that no frame with a
+    reference reads (a misnamed estimate would otherwise pass unnoticed), and
+    8-bit estimates, read unscaled as servcttk does (whole pixels or mm).
     """
     _check_domain(domain)
     frames = [f for _, fs in index_dataset(dataset_root) for f in fs if f.references]
     if not frames:
         raise InputError(dataset_root, "no frame has reference maps")
     paths = find_estimates(estimates_root, frames)
+    extra = unused_estimate_files(estimates_root, paths.values())
+    if extra:
+        log.warning("%s: %d file(s) match no frame with a reference and are not scored: %s",
+                    estimates_root, len(extra), _listed(extra))
     ref_kind = "Disparity" if domain == DISPARITY else "DepthL"
-    rows = []
+    rows, eight_bit = [], []
     for f in frames:
         stereo = f.read_stereo()
         est_path = paths[f.id]
         raw = pngio.read_gray(est_path)
         stereo.check_image_size(raw.shape, est_path)
+        if raw.dtype == np.uint8:
+            eight_bit.append(Path(est_path).relative_to(estimates_root).as_posix())
         estimate = decode_estimate(raw)
         points = estimate_points(estimate, stereo, domain)
         for modality in f.references:
@@ -444,6 +490,10 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
             for include in (True, False):
                 metrics = _score(estimate, values, dist3d, occ, include, domain)
                 rows.append(SampleResult(f.experiment, modality, f.name, include, metrics))
+    if eight_bit:
+        unit = "px" if domain == DISPARITY else "mm"
+        log.warning("%s: %d estimate(s) are 8-bit PNGs, scored as whole %s unscaled (as servcttk), "
+                    "not as 16-bit value/256: %s", estimates_root, len(eight_bit), unit, _listed(eight_bit))
     rows.sort(key=lambda s: (natural_key(s.experiment), s.modality, not s.include_occlusions, s.sample))
     return Evaluation(domain=domain, samples=rows)
 
@@ -452,5 +502,5 @@ __all__ = [
     "BAD_THRESHOLDS", "DEPTH", "DISPARITY", "Evaluation", "IGNORED_DISPARITIES", "SampleResult",
     "SummaryRow", "decode_estimate", "error_metrics", "evaluate_dataset", "evaluate_sample",
     "error_3d", "estimate_points", "find_estimates", "ignored_estimates", "metric_names", "reference_points",
-    "valid_mask",
+    "unused_estimate_files", "valid_mask",
 ]

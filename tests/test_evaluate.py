@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import math
 
 import cv2
@@ -193,12 +194,42 @@ def test_missing_and_wrong_size_estimates(tmp_path, dataset):
         evaluate_dataset(dataset, tmp_path / "est")
 
 
-def test_8bit_estimates_read_unscaled_like_servcttk(tmp_path, dataset):
+def _warnings(caplog):
+    return [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and r.name == "servct_reg.evaluate"]
+
+
+def test_extra_estimate_files_are_reported_in_one_warning_line(tmp_path, dataset, caplog):
+    est = tmp_path / "est"
+    _write_offset_estimates(est, dataset, {1: 1.0, 2: 1.0, 3: 1.0})
+    with caplog.at_level(logging.WARNING):
+        reference = evaluate_dataset(dataset, est)
+    assert _warnings(caplog) == []  # exactly the frames' files: nothing to say
+    caplog.clear()
+    # A misnamed estimate (frame 9 does not exist), one for an unknown experiment, a note,
+    # a flat copy under another id; hidden files are not estimates.
+    pngio.write_uint16(est / "Experiment_1/009.png", np.zeros((24, 32), np.uint16))
+    pngio.write_uint16(est / "Experiment_3/001.png", np.zeros((24, 32), np.uint16))
+    pngio.write_uint16(est / "004.png", np.zeros((24, 32), np.uint16))
+    (est / "notes.txt").write_text("run 2", encoding="utf-8")
+    (est / ".DS_Store").write_bytes(b"")
+    with caplog.at_level(logging.WARNING):
+        ev = evaluate_dataset(dataset, est)
+    assert _warnings(caplog) == [f"{est}: 4 file(s) match no frame with a reference and are not scored: "
+                                 "004.png, Experiment_1/009.png, Experiment_3/001.png and 1 more"]
+    assert [s.metrics for s in ev.samples] == [s.metrics for s in reference.samples]  # still scored the same
+
+
+def test_8bit_estimates_read_unscaled_like_servcttk(tmp_path, dataset, caplog):
     for exp, frames in index_dataset(dataset):
         for f in frames:
             (tmp_path / "est" / exp).mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(tmp_path / "est" / exp / f"{f.name}.png"), np.full((24, 32), 100, np.uint8))
-    ev = evaluate_dataset(dataset, tmp_path / "est")
+    with caplog.at_level(logging.WARNING):
+        ev = evaluate_dataset(dataset, tmp_path / "est")
+    # Scored, but not silently: one line with the count and the names.
+    assert _warnings(caplog) == [
+        f"{tmp_path / 'est'}: 3 estimate(s) are 8-bit PNGs, scored as whole px unscaled (as servcttk), "
+        "not as 16-bit value/256: Experiment_1/001.png, Experiment_1/002.png, Experiment_2/003.png"]
     ref = pngio.decode_subpixel(pngio.read_uint16(dataset / "Experiment_1/Reference_CT/Disparity/001.png"))
     occ = occlusion_from_bgr(pngio.read_bgr8(dataset / "Experiment_1/Reference_CT/OcclusionL/001.png"), "left")
     keep = (occ != B) & np.isfinite(ref)
