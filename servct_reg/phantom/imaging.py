@@ -34,7 +34,7 @@ from .. import frames
 from ..errors import InputError
 from ..render import SurfaceScene
 from .materials import Material
-from .optics import RawStereoRig, _side_index
+from .optics import RawStereoRig, side_index
 from .texture import material_boundary_jitter, surface_albedo, surface_relief, surface_specularity
 
 
@@ -143,7 +143,7 @@ def light_position(rig: RawStereoRig, side: str, options: ImagingOptions) -> np.
         in_left = 0.5 * frames.camera_centre(rig.right_from_left)
     else:
         in_left = np.asarray(options.light_offset_mm, dtype=np.float64)
-    if _side_index(side) == 0:
+    if side_index(side) == 0:
         return in_left
     return frames.apply(rig.right_from_left, in_left)
 
@@ -190,6 +190,7 @@ def shade(points, normals, albedo, specular, shininess, light, options: ImagingO
 
 
 # -- adaptive supersampling -----------------------------------------------------
+# Independent of servct_reg.reference on purpose: the phantom's images must not share code with what reads them.
 def edge_pixels(labels, depth, rel_jump: float = 0.03) -> np.ndarray:
     """Pixels whose label differs from an 8-neighbour's or whose depth jumps.
 
@@ -267,7 +268,7 @@ def render_radiance(rig: RawStereoRig, side: str, sample, supersampling: int):
 def vignette(rig: RawStereoRig, side: str, strength: float) -> np.ndarray:
     """(H, W) relative illumination, 1 at the principal point, 1 - strength at the
     farthest image corner, with the cos^4-like shape 1 / (1 + a r^2)^2 (cached, read-only)."""
-    key = ("vignette", _side_index(side), float(strength))
+    key = ("vignette", side_index(side), float(strength))
     if key not in rig._cache:
         K, _ = rig.camera(side)
         v, u = np.mgrid[0 : rig.height, 0 : rig.width].astype(np.float64)
@@ -309,7 +310,7 @@ def sensor_image(radiance, rig: RawStereoRig, side: str, exposure: float, option
     signal = np.clip(signal, 0.0, None)
     noise = rng.standard_normal(signal.shape)
     signal = signal + noise * np.sqrt(signal / options.full_well + options.read_noise**2)
-    signal = signal * np.asarray(options.eye_gains_rgb[_side_index(side)], dtype=np.float64)
+    signal = signal * np.asarray(options.eye_gains_rgb[side_index(side)], dtype=np.float64)
     encoded = np.clip(signal, 0.0, 1.0) ** (1.0 / options.gamma)
     rgb = np.rint(encoded * 255.0).astype(np.uint8)
     return np.ascontiguousarray(rgb[..., ::-1])
@@ -317,7 +318,7 @@ def sensor_image(radiance, rig: RawStereoRig, side: str, exposure: float, option
 
 def eye_rng(seed: int, side: str, stream: int = 0) -> np.random.Generator:
     """The noise generator of one eye of one rendering (independent streams)."""
-    return np.random.default_rng([int(seed), _side_index(side), int(stream)])
+    return np.random.default_rng([int(seed), side_index(side), int(stream)])
 
 
 # -- the anatomy ------------------------------------------------------------------

@@ -28,6 +28,7 @@ from ..errors import InputError
 from ..stereo import RectifiedStereo
 
 _SIDES = ("left", "right")
+# Independent of servct_reg.rectify on purpose: the phantom's truth must not share code with what it checks.
 # Tight criteria for the iterative inverse of the distortion model: OpenCV's
 # default runs 5 fixed iterations, which leaves visible errors in the corners.
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
@@ -35,7 +36,8 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-
 _ROUND_TRIP_TOL_PX = 1e-4
 
 
-def _side_index(side: str) -> int:
+def side_index(side: str) -> int:
+    """0 for the left camera, 1 for the right; anything else is refused."""
     if side not in _SIDES:
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")
     return _SIDES.index(side)
@@ -85,7 +87,7 @@ class Rectification:
 
     def rectify_image(self, side: str, image, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
         """Resample one raw image (any channels) into its rectified image."""
-        map_x, map_y = self.maps[_side_index(side)]
+        map_x, map_y = self.maps[side_index(side)]
         image = np.asarray(image)
         self.stereo.check_image_size(image.shape, f"{side} raw image")
         return cv2.remap(image, map_x, map_y, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -170,7 +172,7 @@ class RawStereoRig:
 
     def camera(self, side: str):
         """(K, D) of the ``'left'`` or ``'right'`` raw camera."""
-        return (self.K1, self.D1) if _side_index(side) == 0 else (self.K2, self.D2)
+        return (self.K1, self.D1) if side_index(side) == 0 else (self.K2, self.D2)
 
     @property
     def right_from_left(self) -> np.ndarray:
@@ -185,7 +187,7 @@ class RawStereoRig:
     def cam_from_ct(self, side: str, left_raw_from_ct) -> np.ndarray:
         """The raw ``side`` camera's pose given the raw left camera's pose."""
         left_raw_from_ct = frames.validate_rigid(left_raw_from_ct, "left_raw_from_ct")
-        return left_raw_from_ct if _side_index(side) == 0 else self.right_from_left @ left_raw_from_ct
+        return left_raw_from_ct if side_index(side) == 0 else self.right_from_left @ left_raw_from_ct
 
     def project(self, side: str, points_cam) -> np.ndarray:
         """Pixel positions (N, 2) of camera-frame points (N, 3) through the lens model."""
@@ -232,7 +234,7 @@ class RawStereoRig:
             When the distortion model cannot be inverted over the image (a
             distortion so strong that projection is not one-to-one).
         """
-        key = ("grid", _side_index(side))
+        key = ("grid", side_index(side))
         if key not in self._cache:
             v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
             uv = np.stack([u, v], axis=-1)

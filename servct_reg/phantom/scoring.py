@@ -26,9 +26,9 @@ import cv2
 import numpy as np
 
 from .. import frames
+from ..rectify import rectify_points
 from ..reference import Occlusion, near_depth_edges
 from ..render import SurfaceScene, pinhole_directions
-from .optics import _UNDISTORT_CRITERIA
 from .truth import FrameTruth, Truth
 
 
@@ -83,8 +83,7 @@ def true_maps(truth: Truth, frame: FrameTruth, calibration, scene: SurfaceScene 
     row = np.full(len(x_raw), np.nan)
     if ok.any():
         q, _ = cv2.projectPoints(x_right[ok], np.zeros(3), np.zeros(3), rig.K2, rig.D2)
-        rect_r = cv2.undistortPoints(q, calibration.K2, calibration.D2, R=calibration.R2, P=calibration.P2,
-                                     criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+        rect_r = rectify_points(calibration, q.reshape(-1, 2), "right")  # what the pipeline's rectification does
         v, u = np.divmod(np.flatnonzero(ok), w)
         disparity[ok] = u - rect_r[:, 0]
         row[ok] = rect_r[:, 1] - v
