@@ -38,6 +38,7 @@ from . import pngio
 from .errors import InputError
 from .outputs import atomic_dir
 from .reference import Occlusion, StereoReference, occlusion_from_bgr, occlusion_to_bgr
+from .sorting import natural_key
 from .stereo import RectifiedStereo
 
 log = logging.getLogger(__name__)
@@ -420,11 +421,6 @@ class _LazyFrames(Sequence):
         if isinstance(index, slice):
             return [f.load() for f in self.files[index]]
         return self.files[index].load()
-
-
-def natural_key(name: str):
-    """Sort key that orders "Experiment_2" before "Experiment_10"."""
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
 def _frame_ids(folder: Path) -> dict:

@@ -108,12 +108,7 @@ def rectify_image(calibration, image, side, source=None, maps=None) -> np.ndarra
     image = np.asarray(image)
     if image.ndim not in (2, 3) or image.size == 0:
         raise InputError(source or f"{side} image", f"expected an image array, got shape {image.shape}")
-    h, w = image.shape[:2]
-    width, height = (int(s) for s in calibration.image_size)
-    if (w, h) != (width, height):
-        raise InputError(
-            source or f"{side} image", f"image is {w}x{h} but the calibration is for {width}x{height}"
-        )
+    calibration.rectified.check_image_size(image.shape, source or f"{side} image")  # raw and rectified: one size
     maps = _maps(calibration, maps)
     mx, my = (maps.left_x, maps.left_y) if side == "left" else (maps.right_x, maps.right_y)
     return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)

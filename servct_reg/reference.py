@@ -53,8 +53,24 @@ _COLOURS = {
 
 
 def depth_edges(depth, relative_jump: float = 0.02) -> np.ndarray:
-    """Pixels next to a depth jump of more than ``relative_jump`` of the depth, or to
-    the edge of the surface (reference / no reference)."""
+    """Pixels next to a depth jump of more than ``relative_jump`` of the nearer
+    depth, or to the edge of the surface (reference / no reference).
+
+    The project's one depth-edge rule: the "disc" band of the consensus and of
+    the phantom's scoring, and the lines of the alignment overlays. Both pixels
+    of a jump are marked (4-neighbours), so an edge is two pixels wide.
+
+    Parameters
+    ----------
+    depth : (H, W) array_like
+        z-depth, NaN (or inf) where there is no surface.
+    relative_jump : float
+        Depth change between 4-neighbours, as a fraction of the nearer one.
+
+    Returns
+    -------
+    (H, W) ndarray of bool
+    """
     z = np.asarray(depth, dtype=np.float64)
     hit = np.isfinite(z)
     out = np.zeros(z.shape, bool)

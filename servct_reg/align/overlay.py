@@ -5,9 +5,9 @@ cross-eyed fusion).
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
+from ..reference import depth_edges
 from ..render import SurfaceScene
 from ..stereo import RectifiedStereo
 
@@ -19,23 +19,6 @@ def _surface_shading(view) -> np.ndarray:
         shade = np.abs(np.einsum("hwk,hwk->hw", np.nan_to_num(view.normals), d))
     shade[~view.hit] = 0.0
     return shade
-
-
-def _surface_edges(depth) -> np.ndarray:
-    """Silhouettes and depth discontinuities (more than 3 % of the depth) of a render."""
-    z = np.nan_to_num(depth, nan=0.0)
-    hit = np.isfinite(depth)
-    edges = np.zeros(depth.shape, bool)
-    for axis in (0, 1):
-        a = np.take(z, range(1, z.shape[axis]), axis=axis)
-        b = np.take(z, range(0, z.shape[axis] - 1), axis=axis)
-        ha = np.take(hit, range(1, z.shape[axis]), axis=axis)
-        hb = np.take(hit, range(0, z.shape[axis] - 1), axis=axis)
-        jump = (ha != hb) | (ha & hb & (np.abs(a - b) > 0.03 * np.maximum(a, b)))
-        sl = [slice(None), slice(None)]
-        sl[axis] = slice(1, None)
-        edges[tuple(sl)] |= jump
-    return cv2.dilate(edges.astype(np.uint8), np.ones((2, 2), np.uint8)) > 0
 
 
 def overlay_pair(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo, left_bgr, right_bgr,
@@ -72,7 +55,7 @@ def overlay_pair(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo, left
         mix = np.where(view.hit[..., None], (1 - alpha) * img + alpha * shade, img)
         blended[side] = np.clip(mix, 0, 255).astype(np.uint8)
         e = images[side].copy()
-        e[_surface_edges(view.depth)] = (0, 255, 0)
+        e[depth_edges(view.depth)] = (0, 255, 0)  # both pixels of a jump: a two-pixel line
         edged[side] = e
     cross = lambda d: np.hstack([d["right"], d["left"]])  # noqa: E731 - cross-eyed order
     return cross(blended), cross(edged)

@@ -190,28 +190,53 @@ class PhotoScore:
     seconds: float = 0.0
 
 
+def window_moments(image, window: int, weight=None):
+    """Mean and variance of an image over square box windows.
+
+    Parameters
+    ----------
+    image : (H, W) ndarray of float32
+    window : int
+        Side of the window, pixels.
+    weight : (H, W) ndarray of float32, optional
+        Per-pixel weights: the moments are then weighted, and pixels beyond the
+        image's border weigh 0 (NaN where a window holds no weight). Without
+        weights every pixel counts and the border is reflected.
+
+    Returns
+    -------
+    mean, variance : (H, W) ndarrays of float32
+        The variance is clipped at 0 (the one-pass formula can dip below it).
+    """
+    k = (window, window)
+    if weight is None:
+        mean = cv2.boxFilter(image, cv2.CV_32F, k)
+        return mean, np.maximum(cv2.boxFilter(image * image, cv2.CV_32F, k) - mean * mean, 0.0)
+    wsum = _box_sum(weight, window)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = _box_sum(weight * image, window) / wsum
+        return mean, np.maximum(_box_sum(weight * image * image, window) / wsum - mean * mean, 0.0)
+
+
+def _box_sum(x, window):
+    return cv2.boxFilter(x, cv2.CV_32F, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+
 def zncc_map(a, b, weight, window: int):
     """Windowed ZNCC of two images with per-pixel weights (box windows).
 
     Returns the ZNCC map, the per-window weight sum and the windowed standard
     deviations of ``a`` and ``b``.
     """
-    k = (window, window)
-
-    def box(x):
-        return cv2.boxFilter(x, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
-
     # float32 is ample: window sums of at most 31x31 values of 0-255 squared.
     a = a.astype(np.float32)
     b = b.astype(np.float32)
     weight = weight.astype(np.float32)
-    wsum = box(weight)
+    wsum = _box_sum(weight, window)
+    ma, va = window_moments(a, window, weight)
+    mb, vb = window_moments(b, window, weight)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ma = box(weight * a) / wsum
-        mb = box(weight * b) / wsum
-        va = np.maximum(box(weight * a * a) / wsum - ma * ma, 0.0)
-        vb = np.maximum(box(weight * b * b) / wsum - mb * mb, 0.0)
-        cov = box(weight * a * b) / wsum - ma * mb
+        cov = _box_sum(weight * a * b, window) / wsum - ma * mb
         rho = cov / np.sqrt(va * vb)
     return rho, wsum, np.sqrt(va), np.sqrt(vb)
 
@@ -273,9 +298,7 @@ def texture_fraction(left_bgr, has_reference, options: PhotoOptions = PhotoOptio
     """
     half = cv2.pyrDown(left_bgr)
     grey = _grey(half)
-    k = (options.window, options.window)
-    mean = cv2.boxFilter(grey, cv2.CV_32F, k)
-    std = np.sqrt(np.maximum(cv2.boxFilter(grey * grey, cv2.CV_32F, k) - mean * mean, 0))
+    std = np.sqrt(window_moments(grey, options.window)[1])
     textured = (std >= min_std) & _unsaturated(half, options.saturation, options.whiteness)
     ref = cv2.resize(np.asarray(has_reference, np.uint8), (half.shape[1], half.shape[0]),
                      interpolation=cv2.INTER_NEAREST) > 0

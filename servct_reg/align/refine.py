@@ -30,7 +30,7 @@ import numpy as np
 from .. import optioncheck as check
 from ..pose import ConstrainedPose
 from ..render import SurfaceScene
-from .photo import PhotoOptions, PyramidLevel, visible_in_right
+from .photo import PhotoOptions, PyramidLevel, visible_in_right, window_moments
 
 
 @dataclass(frozen=True)
@@ -63,9 +63,8 @@ class RefineOptions:
 
 
 def _normalise(image, window, min_std):
-    k = (window, window)
-    mean = cv2.boxFilter(image, cv2.CV_32F, k)
-    std = np.sqrt(np.maximum(cv2.boxFilter(image * image, cv2.CV_32F, k) - mean * mean, 0.0))
+    mean, var = window_moments(image, window)
+    std = np.sqrt(var)
     return (image - mean) / np.maximum(std, min_std), std
 
 

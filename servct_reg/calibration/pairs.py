@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -11,6 +10,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..sorting import natural_key
 from .calibrate import CalibrationOptions, StereoView, calibrate_stereo
 from .result import StereoCalibration
 
@@ -32,15 +32,11 @@ class ImagePair:
     relative_right: Path
 
 
-def _natural_key(text: str):
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", text)]
-
-
 def _images_in(folder: Path):
     return sorted(
         (p for p in folder.iterdir()
          if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES),
-        key=lambda p: _natural_key(p.name),
+        key=lambda p: natural_key(p.name),
     )
 
 
@@ -87,7 +83,7 @@ def find_image_pairs(folder) -> list:
         for name, path in right.items():
             if name not in left:
                 raise InputError(path, f"no image of the same name in {subdirs['left'].name}/")
-        for name in sorted(left, key=_natural_key):
+        for name in sorted(left, key=natural_key):
             pairs.append(ImagePair(name, left[name], right[name],
                                    left[name].relative_to(folder), right[name].relative_to(folder)))
     else:
@@ -104,7 +100,7 @@ def find_image_pairs(folder) -> list:
             for suffix, path in by_suffix[side].items():
                 if suffix not in by_suffix[other]:
                     raise InputError(path, f"no matching {other}* image (expected {other}{suffix})")
-        for suffix in sorted(by_suffix["left"], key=_natural_key):
+        for suffix in sorted(by_suffix["left"], key=natural_key):
             lp, rp = by_suffix["left"][suffix], by_suffix["right"][suffix]
             name = suffix.lstrip("_-. ") or lp.name
             pairs.append(ImagePair(name, lp, rp, lp.relative_to(folder), rp.relative_to(folder)))
