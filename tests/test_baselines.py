@@ -74,11 +74,20 @@ def test_quasidense_sign_and_offset_on_integer_disparity(fronto):
     assert coverage > 0.6 and np.mean(err == 0) > 0.95
 
 
-def test_quasidense_row_offset_filter(slanted):
-    strict = quasidense_disparity(slanted.left_bgr, slanted.right_bgr, QuasiDenseOptions(max_row_offset=0))
-    loose = quasidense_disparity(slanted.left_bgr, slanted.right_bgr, QuasiDenseOptions(max_row_offset=100))
-    assert np.isfinite(strict).sum() <= np.isfinite(loose).sum()
-    assert np.all(np.isfinite(loose)[np.isfinite(strict)])
+def test_quasidense_row_offset_filter(fronto):
+    # Ground truth: analytic (the 28 px plane). The right image is moved down by 2 rows, so
+    # every true match is 2 rows off: a filter at 1 row must drop nearly all of them, one at
+    # 3 rows must keep them; ignoring max_row_offset would keep them in both.
+    shifted = np.zeros_like(fronto.right_bgr)
+    shifted[2:] = fronto.right_bgr[:-2]
+    strict = quasidense_disparity(fronto.left_bgr, shifted, QuasiDenseOptions(max_row_offset=1))
+    loose = quasidense_disparity(fronto.left_bgr, shifted, QuasiDenseOptions(max_row_offset=3))
+    _, coverage_loose = _errors(loose, fronto)
+    _, coverage_strict = _errors(strict, fronto)
+    assert coverage_loose > 0.5 and coverage_strict < 0.05 * coverage_loose
+    assert np.all(np.isfinite(loose)[np.isfinite(strict)])  # the strict set is a subset
+    err, _ = _errors(loose, fronto)
+    assert np.mean(err == 0) > 0.9  # the kept matches are the true ones, 28 px along the row
 
 
 def test_bad_options_and_images():

@@ -20,10 +20,12 @@ import numpy as np
 import open3d as o3d
 import pytest
 import SimpleITK as sitk
+import trimesh
 from scipy.ndimage import binary_dilation, map_coordinates
 from scipy.spatial.transform import Rotation
 from skimage.measure import marching_cubes
 
+import analytic
 from servct_reg import frames, markups
 from servct_reg.cli import main
 from servct_reg.dataset import read_dataset
@@ -34,7 +36,9 @@ from servct_reg.phantom.generate import PhantomOptions, generate_phantom
 from servct_reg.phantom.materials import Material
 from servct_reg.phantom.optics import da_vinci_rig
 from servct_reg.phantom.truth import load_truth
+from servct_reg.reference import Occlusion, render_reference
 from servct_reg.render import SurfaceScene, pinhole_directions
+from servct_reg.stereo import RectifiedStereo
 
 SEED = 0
 
@@ -338,7 +342,8 @@ def test_truth_geometry_is_consistent(phantom):
     assert np.linalg.norm(np.cross(ray / np.linalg.norm(ray), frames.invert(frame.left_raw_from_ct)[:3, 2])) < 1e-9
     surface = frame.surface()
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(surface.vertices.astype(np.float32)), o3d.core.Tensor(surface.triangles.astype(np.uint32)))
+    scene.add_triangles(o3d.core.Tensor(surface.vertices.astype(np.float32)),
+                        o3d.core.Tensor(surface.triangles.astype(np.uint32)))
     gap = scene.compute_distance(o3d.core.Tensor(frame.marks_true.target[None].astype(np.float32))).numpy()[0]
     assert gap < 0.01
     # The rectified rig in the truth is OpenCV's rectification of the true raw rig.
@@ -362,7 +367,10 @@ def test_reference_maps_are_the_true_surface_rendered_in_the_true_rectified_rig(
     stereo = files.read_stereo()
     assert np.allclose(stereo.P1, truth.P1) and np.allclose(stereo.P2, truth.P2)
     maps = files.read_reference("CT", stereo)
-    # Independent rays through the rectified left camera's pixel centres.
+    # Read back: the stored maps are the true surface cast at the rectified left camera's
+    # pixel centres. This uses the caster that made the truth, so it checks the rig, the
+    # pose and the writing; the caster itself is checked against closed form in
+    # test_truth_renderer_matches_a_closed_form_scene.
     surface = SurfaceScene(frame.surface().vertices, frame.surface().triangles)
     rng = np.random.default_rng(1)
     u, v = rng.integers(0, 720, 400), rng.integers(0, 576, 400)
@@ -385,6 +393,43 @@ def test_reference_maps_are_the_true_surface_rendered_in_the_true_rectified_rig(
     rectified = cv2.remap(raw, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     stored = cv2.imread(str(files.left))
     assert np.abs(rectified.astype(int) - stored.astype(int)).max() <= 1
+
+
+def test_truth_renderer_matches_a_closed_form_scene(phantom):
+    # Ground truth: analytic. The truth maps are render_reference's output in the true
+    # rectified rig and pose (phantom.generate). Here the same call renders, in that rig and
+    # pose, a sphere in front of a plane that ends below the view, and every pixel centre of
+    # both views is checked against the ray-sphere and ray-plane intersections and the
+    # segment-sphere visibility test in closed form (tests/analytic.py: NumPy only, no
+    # SurfaceScene or Open3D).
+    truth, frame = phantom.truth, phantom.frame
+    stereo = RectifiedStereo.from_matrices(truth.P1, truth.P2, (720, 576))
+    centre, radius, plane_z = np.array([4.0, -6.0, 60.0]), 12.0, 100.0
+    y_max = 0.6 * (575 - stereo.cy) / stereo.f * plane_z  # the bottom rows see past the plane: blue
+    quad = [[-600, -600, plane_z], [600, -600, plane_z], [600, y_max, plane_z], [-600, y_max, plane_z]]
+    sphere = analytic.sphere_mesh(centre, radius)
+    mesh = trimesh.util.concatenate([trimesh.Trimesh(quad, [[0, 2, 1], [0, 3, 2]], process=False), sphere])
+    scene = SurfaceScene(*analytic.to_ct(mesh, frames.invert(frame.cam_from_ct)))
+    ref = render_reference(scene, frame.cam_from_ct, stereo)
+    oracle = analytic.sphere_plane_truth(stereo, centre, radius, plane_z, y_max)
+    sagitta = analytic.sphere_sagitta(sphere, centre, radius)  # faces lie this far inside the sphere
+    assert sagitta < 1e-3
+    for side in ("left", "right"):
+        ambiguous = oracle[f"ambiguous_{side}"]
+        assert ambiguous.mean() < 0.01
+        expected, rendered = oracle[f"occlusion_{side}"], getattr(ref, f"occlusion_{side}")
+        assert set(np.unique(expected[~ambiguous])) == {0, 1, 2, 3}  # every class is in the test
+        assert np.array_equal(rendered[~ambiguous], expected[~ambiguous]), side
+        z, z_ref = oracle[f"depth_{side}"], getattr(ref, f"depth_{side}")
+        assert np.array_equal(np.isfinite(z)[~ambiguous], np.isfinite(z_ref)[~ambiguous])
+        ok = ~ambiguous & np.isfinite(z) & (oracle[f"cos_{side}"] > 0.2)
+        assert ok.mean() > 0.7  # the rows past the plane (blue) have no depth
+        bound = sagitta / oracle[f"cos_{side}"][ok] + 2e-4  # facets, plus float32 ray casting
+        assert np.all(np.abs(z_ref[ok] - z[ok]) <= bound), side
+    ok = ~oracle["ambiguous_left"] & np.isfinite(oracle["depth_left"]) & (oracle["cos_left"] > 0.2)
+    d_bound = stereo.f * stereo.baseline * (sagitta / oracle["cos_left"][ok] + 2e-4) / oracle["depth_left"][ok] ** 2
+    assert np.all(np.abs(ref.disparity[ok] - oracle["disparity"][ok]) <= d_bound + 1e-9)
+    assert np.count_nonzero(ref.occlusion_left == Occlusion.OCCLUDED) > 2000  # a real band beside the sphere
 
 
 def test_depths_span_the_papers_range(phantom):

@@ -37,14 +37,24 @@ def test_plane_depth_and_disparity(plane_ref):
 
 
 def test_plane_has_no_occlusion_and_yellow_exactly_where_the_match_leaves(plane_ref):
+    # Ground truth: analytic. Each pixel centre's plane point, projected into the other
+    # camera by its own intrinsics (not through the disparity formula the code uses).
     ref = plane_ref
-    d = F * B / 80 + CX1 - CX2  # 76.75 px
-    u = np.arange(W)
-    left_yellow = u - d < -0.5
-    right_yellow = u + d >= W - 0.5
-    assert np.array_equal(ref.occlusion_left, np.broadcast_to(np.where(left_yellow, Occlusion.OUTSIDE, Occlusion.VALID), ref.occlusion_left.shape))
-    assert np.array_equal(ref.occlusion_right, np.broadcast_to(np.where(right_yellow, Occlusion.OUTSIDE, Occlusion.VALID), ref.occlusion_right.shape))
-    assert left_yellow.sum() == 77 and right_yellow.sum() == 77  # u < 76.25; u >= 642.75
+    z, u = 80.0, np.arange(W, dtype=float)
+    x = (u - CX1) * z / F  # left pixel centre -> plane point (left frame)
+    u_in_right = CX2 + F * (x - B) / z  # the right camera sits at (B, 0, 0)
+    left_yellow = (u_in_right < -0.5) | (u_in_right >= W - 0.5)
+    x_r = (u - CX2) * z / F + B  # right pixel centre -> plane point (left frame)
+    u_in_left = CX1 + F * x_r / z
+    right_yellow = (u_in_left < -0.5) | (u_in_left >= W - 0.5)
+    # The yellow strips are as wide as the disparity (76.75 px here), at the left edge of the
+    # left image and the right edge of the right one.
+    assert 76 <= left_yellow.sum() <= 77 and left_yellow[0] and not left_yellow[-1]
+    assert 76 <= right_yellow.sum() <= 77 and right_yellow[-1] and not right_yellow[0]
+    for side, yellow in (("left", left_yellow), ("right", right_yellow)):
+        expected = np.where(yellow, Occlusion.OUTSIDE, Occlusion.VALID)
+        codes = getattr(ref, f"occlusion_{side}")
+        assert np.array_equal(codes, np.broadcast_to(expected, codes.shape)), side
 
 
 # A box (x in [-5, 5], z in [60, 70], tall in y) in front of a plane at z = 100.
@@ -86,8 +96,15 @@ def test_box_occlusion_bands_are_analytic(box_refs):
         assert abs(lo - red_lo) <= 1 and abs(hi - red_hi) <= 1
         lo, hi = _band(exact.occlusion_right[v] == Occlusion.OCCLUDED)
         assert abs(lo - green_lo) <= 1 and abs(hi - green_hi) <= 1
-    # The band is 36.7 px wide: a sign error in the baseline would put it on the other side.
-    assert red_hi - red_lo == pytest.approx(36.67, abs=0.01)
+    # Measured on the map, against the disparity jump across the occluding edge (the band is
+    # what the right camera cannot see between the box's front and the plane):
+    # f b (1/z_front - 1/z_plane) = 36.7 px. A sign error in the baseline puts it on the other
+    # side of the box, a wrong depth in either view changes its width.
+    width = F * B * (1 / zf - 1 / 100)
+    box_left_column = CX1 + F * x0 / zf  # where the box's front-left edge appears in the left image
+    for v in (0, 288, 575):
+        red = np.flatnonzero(exact.occlusion_left[v] == Occlusion.OCCLUDED)
+        assert abs(red.size - width) <= 1 and abs(red.max() + 0.5 - box_left_column) <= 1
 
 
 def test_depth_test_agrees_with_exact_test_except_at_edges(box_refs):
