@@ -18,18 +18,21 @@ is published. This package does that with the checks a user needs to trust it:
 - :mod:`.result`: :class:`StereoCalibration` with per-view RMS (left, right,
   stereo), the rejected views and why, the row error of the detected corners
   after rectification, a text report, and OpenCV FileStorage JSON I/O;
-- :mod:`.pairs`: image pairs found by name in a folder.
+- :mod:`.pairs`: image pairs found by name in a folder;
+- :func:`parse_board` (from :mod:`servct_reg.case`, which needs no OpenCV): ``"9x6"`` to
+  (9, 6), the one parser of a board size for the case file and the command line.
 
 Rectifying images and points with a calibration is :mod:`servct_reg.rectify`.
 """
 
+from ..case import parse_board
 from .calibrate import CalibrationOptions, StereoView, calibrate_stereo
 from .corners import ChessboardDetection, detect_chessboard, match_corner_order, refine_corners
 from .pairs import IMAGE_SUFFIXES, ImagePair, calibrate_stereo_folder, find_image_pairs, iter_views, read_image
 from .result import RejectedView, StereoCalibration, ViewResult
 
 __all__ = [
-    "CalibrationOptions", "StereoView", "calibrate_stereo",
+    "CalibrationOptions", "StereoView", "calibrate_stereo", "parse_board",
     "ChessboardDetection", "detect_chessboard", "match_corner_order", "refine_corners",
     "IMAGE_SUFFIXES", "ImagePair", "calibrate_stereo_folder", "find_image_pairs", "iter_views", "read_image",
     "RejectedView", "StereoCalibration", "ViewResult",
