@@ -272,7 +272,8 @@ def read_case(path) -> Case:
         images = f.get("images", "raw")
         if images not in ("raw", "rectified"):
             raise InputError(where, f"images must be 'raw' or 'rectified', got {images!r}")
-        optional = {k: _path(base, f[k], where, k) for k in ("marks", "segmentation_edits", "manual_alignments") if k in f}
+        optional = {k: _path(base, f[k], where, k)
+                    for k in ("marks", "segmentation_edits", "manual_alignments") if k in f}
         frames.append(FrameInputs(
             id=fid, ct=_path(base, f["ct"], where, "ct"), left=_path(base, f["left"], where, "left"),
             right=_path(base, f["right"], where, "right"), images=images, **optional))

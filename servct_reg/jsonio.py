@@ -63,7 +63,7 @@ def read_json(path, finite: bool = False):
     """
     path = Path(path)
     try:
-        with open(path, "r", encoding="utf-8") as fh:
+        with open(path, encoding="utf-8") as fh:
             text = fh.read()
         doc = json.loads(_OPENCV_NONFINITE.sub(_opencv_to_python, text))
     except OSError as exc:

@@ -76,7 +76,7 @@ class Marks:
     def points(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in LABELS}
 
-    def check_inside(self, ct) -> "Marks":
+    def check_inside(self, ct) -> Marks:
         """Raise :class:`InputError` when a mark lies outside ``ct`` (a :class:`~servct_reg.ct.io.CTVolume`)."""
         for name, p in self.points().items():
             if not ct.contains(p):
@@ -269,4 +269,5 @@ def write_mrk_json(path, points: dict, coordinate_system: str = "LPS", force: bo
 
 def write_marks(path, marks: Marks, coordinate_system: str = "LPS", force: bool = False):
     """Write a frame's marks as a Slicer ``.mrk.json`` with the three labels."""
-    return write_mrk_json(path, marks.points(), coordinate_system, force, name="proposed" if marks.proposed else "marks")
+    name = "proposed" if marks.proposed else "marks"
+    return write_mrk_json(path, marks.points(), coordinate_system, force, name=name)

@@ -84,7 +84,7 @@ class RectifiedStereo:
     image_size: tuple
 
     @classmethod
-    def from_matrices(cls, P1, P2, image_size, Q=None, source=None) -> "RectifiedStereo":
+    def from_matrices(cls, P1, P2, image_size, Q=None, source=None) -> RectifiedStereo:
         """Validate P1, P2 (and Q when given) and build the rig.
 
         Parameters
@@ -261,7 +261,7 @@ class RectifiedStereo:
             fs.release()
 
     @classmethod
-    def read_json(cls, path, image_size) -> "RectifiedStereo":
+    def read_json(cls, path, image_size) -> RectifiedStereo:
         """Read a SERV-CT ``Rectified_calibration/NNN.json``.
 
         The file holds only P1, P2 and Q; the image size comes from the images.

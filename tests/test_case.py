@@ -64,7 +64,7 @@ def test_a_valid_case_reads(tmp_path):
 
 
 def test_misspelled_frame_key_is_refused_with_line_table_and_hint(tmp_path):
-    # Today's defect: the edits were silently dropped.
+    # Unchecked, the misspelled key would drop the hand edits without a word.
     path, lines = _case(tmp_path, frame2='segmentation_edit = "edits.nii.gz"')
     message = _refused(path)
     line = _line(lines, "segmentation_edit ")
@@ -104,7 +104,8 @@ def test_unknown_table_and_inline_table_keys_are_found(tmp_path):
     path, lines = _case(tmp_path, top='[scna]\nmesh = "scan.obj"')
     assert _refused(path).startswith(f"{path}:{_line(lines, '[scna]')}: unknown key 'scna' in the top level")
     path, _ = _case(tmp_path)
-    text = path.read_text().replace('[calibration]\nfile = "calib.json"', 'calibration = {file = "calib.json", fiel = 1}')
+    text = path.read_text().replace('[calibration]\nfile = "calib.json"',
+                                    'calibration = {file = "calib.json", fiel = 1}')
     path.write_text(text)
     line = _line(text.splitlines(), "calibration = {")
     assert _refused(path) == f"{path}:{line}: unknown key 'fiel' in [calibration]; did you mean file?"

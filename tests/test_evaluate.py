@@ -25,13 +25,13 @@ from servct_reg.evaluate import (
 )
 from servct_reg.reference import Occlusion, occlusion_from_bgr, occlusion_to_bgr
 
-V, O, Y, B = Occlusion.VALID, Occlusion.OCCLUDED, Occlusion.OUTSIDE, Occlusion.NO_REFERENCE
+V, OC, Y, B = Occlusion.VALID, Occlusion.OCCLUDED, Occlusion.OUTSIDE, Occlusion.NO_REFERENCE
 NAN = np.nan
 
 
 def _hand_example():
     ref = np.array([[10, 10, 10, 10], [20, 20, 20, 20], [30, 30, 30, NAN]], dtype=float)
-    occ = np.array([[V, V, V, V], [O, Y, V, V], [B, V, V, B]], dtype=np.uint8)
+    occ = np.array([[V, V, V, V], [OC, Y, V, V], [B, V, V, B]], dtype=np.uint8)
     est = np.array([[11, 10, 6, 0],          # +1, 0, -4, ignored (0)
                     [20.5, 25, 255, 18],      # red +0.5, yellow +5, ignored (255), -2
                     [99, 31, 30, 7]], dtype=float)  # blue, +1, 0, blue
@@ -73,7 +73,7 @@ def test_metrics_by_hand_occlusions_included():
 
 
 def test_valid_mask_honours_every_colour():
-    codes_l = np.array([[V, O, Y, B]], dtype=np.uint8)
+    codes_l = np.array([[V, OC, Y, B]], dtype=np.uint8)
     left = occlusion_from_bgr(occlusion_to_bgr(codes_l, "left"), "left")  # black, red, yellow, blue
     right = occlusion_from_bgr(np.array([[[0, 0, 0], [0, 255, 0], [0, 255, 255], [255, 0, 0]]], np.uint8),
                                "right")  # black, green, yellow, blue
@@ -249,7 +249,8 @@ def test_cli_evaluate_writes_outputs_and_refuses_existing(tmp_path, dataset, cap
         "Experiment_2/CT/disparity_error_noc.csv", "Experiment_2/CT/disparity_error_occ.csv",
         "Experiment_2/RGB/disparity_error_noc.csv", "Experiment_2/RGB/disparity_error_occ.csv",
         "disparity_error_summary.csv"]
-    rows = list(csv.DictReader(io.StringIO((out / "Experiment_1/CT/disparity_error_noc.csv").read_text(encoding="utf-8"))))
+    noc = (out / "Experiment_1/CT/disparity_error_noc.csv").read_text(encoding="utf-8")
+    rows = list(csv.DictReader(io.StringIO(noc)))
     assert [r["Sample"] for r in rows] == ["001", "002"] and float(rows[1]["RMS"]) == 4.0
     summary = list(csv.DictReader(io.StringIO((out / "disparity_error_summary.csv").read_text(encoding="utf-8"))))
     assert float(next(r for r in summary if r["Experiment"] == "Experiment_1" and r["occ"] == "True")["RMS"]) == 2.5

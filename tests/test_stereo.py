@@ -89,7 +89,8 @@ def _good():
     "mutate, message",
     [
         (lambda P1, P2, Q: (P1[:, :3], P2, Q), "P1 must be 3x4"),
-        (lambda P1, P2, Q: (P1, P2 * np.where(np.arange(12).reshape(3, 4) == 3, -1, 1), Q), "baseline must be positive"),
+        (lambda P1, P2, Q: (P1, P2 * np.where(np.arange(12).reshape(3, 4) == 3, -1, 1), Q),
+         "baseline must be positive"),
         (lambda P1, P2, Q: (P1, np.where(np.arange(12).reshape(3, 4) == 0, np.nan, P2), Q), "P2 has non-finite"),
         (lambda P1, P2, Q: (P1 + np.where(np.arange(12).reshape(3, 4) == 5, 3.0, 0.0), P2, Q), "one focal length"),
         (lambda P1, P2, Q: (P1, P2, Q + np.where(np.arange(16).reshape(4, 4) == 15, 0.1, 0.0)), "Q is inconsistent"),

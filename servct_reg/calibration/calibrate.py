@@ -7,7 +7,7 @@ import logging
 import math
 import os
 from dataclasses import dataclass
-from typing import Iterable, Optional
+from collections.abc import Iterable
 
 import cv2
 import numpy as np
@@ -153,7 +153,7 @@ def _calibrate_camera(obj, points, image_size, flags):
     return float(rms), K, D, per_view.reshape(-1)
 
 
-def _worst_outlier(errors, options) -> Optional[int]:
+def _worst_outlier(errors, options) -> int | None:
     """Index of the worst view if it is an outlier, else None."""
     errors = np.asarray(errors, dtype=np.float64)
     limit = max(options.outlier_factor * float(np.median(errors)), options.outlier_floor_px)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -36,7 +35,7 @@ class ChessboardDetection:
         "sb-exhaustive" (SB with CALIB_CB_EXHAUSTIVE); "" when not found.
     """
 
-    corners: Optional[np.ndarray]
+    corners: np.ndarray | None
     method: str = ""
 
     @property

@@ -241,7 +241,7 @@ class StereoCalibration:
             fs.release()
 
     @classmethod
-    def read_json(cls, path) -> "StereoCalibration":
+    def read_json(cls, path) -> StereoCalibration:
         """Read and validate a calibration file written by :meth:`write_json`.
 
         Raises

@@ -61,7 +61,9 @@ def _head_and_length(path: Path, source, n_head: int = 540) -> tuple[bytes, int]
             while chunk := fh.read(CHUNK_BYTES):
                 length += len(chunk)
     except EOFError:
-        raise InputError(source, "truncated: the gzip stream ends before its end marker (the file is incomplete)") from None
+        raise InputError(
+            source, "truncated: the gzip stream ends before its end marker (the file is incomplete)"
+        ) from None
     except (gzip.BadGzipFile, zlib.error) as exc:
         raise InputError(source, f"corrupt gzip stream ({exc}); the file is damaged or incomplete") from None
     return head, length

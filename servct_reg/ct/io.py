@@ -133,7 +133,7 @@ class CTVolume:
         return np.all((ijk >= -margin_voxels) & (ijk <= n - 1 + margin_voxels), axis=-1)
 
     # -- derived volumes ----------------------------------------------------------------------
-    def with_array(self, array, source: str | None = None) -> "CTVolume":
+    def with_array(self, array, source: str | None = None) -> CTVolume:
         """A volume with the same geometry and another array of the same shape."""
         array = np.asarray(array)
         if array.shape != self.array.shape:
@@ -193,7 +193,9 @@ def from_sitk(image: sitk.Image, source: str = "image") -> CTVolume:
     if image.GetNumberOfComponentsPerPixel() != 1:
         raise InputError(source, f"expected one value per voxel, got {image.GetNumberOfComponentsPerPixel()}")
     # Check the geometry before touching the pixels: a bad header is the likelier fault.
-    origin, spacing, direction = _validated_geometry(image.GetOrigin(), image.GetSpacing(), image.GetDirection(), source)
+    origin, spacing, direction = _validated_geometry(
+        image.GetOrigin(), image.GetSpacing(), image.GetDirection(), source
+    )
     array = sitk.GetArrayFromImage(image)
     if np.issubdtype(array.dtype, np.complexfloating):
         raise InputError(source, "complex voxel values are not supported")
