@@ -32,8 +32,8 @@ def _volume(shape=(12, 20, 24), seed=0):
 def _cut(path, keep):
     data = path.read_bytes()
     out = path.with_name("cut_" + path.name)
-    out.write_bytes(data[:keep] if keep >= 0 else data[:keep])
-    return out, len(data)
+    out.write_bytes(data[:keep])
+    return out
 
 
 @pytest.mark.parametrize("suffix", [".nii.gz", ".nii"])
@@ -43,7 +43,7 @@ def test_cut_nifti_is_refused_naming_the_file(tmp_path, suffix, how):
     path = tmp_path / f"ct{suffix}"
     sitk.WriteImage(img, str(path))
     size = path.stat().st_size
-    cut, _ = _cut(path, size // 2 if how == "half" else size - 8)
+    cut = _cut(path, size // 2 if how == "half" else size - 8)
     # The defect being fixed: SimpleITK reads the cut file without complaint.
     sitk.ReadImage(str(cut))
     with pytest.raises(InputError) as err:
@@ -131,7 +131,7 @@ def test_cut_edits_label_map_is_refused(tmp_path):
     path = tmp_path / "edits.nii.gz"
     sitk.WriteImage(ct.to_sitk(labels), str(path), useCompression=True)
     np.testing.assert_array_equal(read_edits(path, ct), labels)
-    cut, size = _cut(path, path.stat().st_size // 2)
+    cut = _cut(path, path.stat().st_size // 2)
     with pytest.raises(InputError, match=rf"^{cut}: truncated"):
         read_edits(cut, ct)
     with pytest.raises(InputError, match="truncated"):
@@ -181,8 +181,22 @@ def test_cut_dicom_slice_is_refused_naming_it(tmp_path, how):
     # The defect being fixed: GDCM's series scan leaves the cut slice out and reads five.
     reader = sitk.ImageSeriesReader()
     assert len(reader.GetGDCMSeriesFileNames(str(tmp_path))) == 5
-    with pytest.raises(InputError, match=rf"^{victim}: unreadable DICOM file \(truncated or damaged\); 1 such"):
+    words = r"unreadable DICOM file of the series \(truncated or damaged\); 1 such file\(s\) in the folder: 003\.dcm$"
+    with pytest.raises(InputError, match=rf"^{victim}: {words}"):
         read_ct(tmp_path)
+
+
+def test_other_unreadable_dicom_files_are_named_in_a_warning(tmp_path, caplog):
+    # A DICOM file of no series (here: a preamble and a header GDCM cannot use) is not a slice
+    # of the CT: the series reads, and the file is named.
+    arr, _ = _volume((5, 16, 16))
+    _dicom_series(tmp_path, arr)
+    (tmp_path / "DICOMDIR").write_bytes(b"\0" * 128 + b"DICM" + b"\0" * 64)
+    (tmp_path / "sr.dcm").write_bytes(b"\0" * 128 + b"DICM" + b"\2\0\0\0UL\4\0" + b"\0" * 32)
+    with caplog.at_level("WARNING"):
+        assert np.array_equal(read_ct(tmp_path).array, arr)
+    assert [r.getMessage() for r in caplog.records if r.name == "servct_reg.ct.completeness"] == [
+        f"{tmp_path}: 1 DICOM file(s) in no readable series, not read: sr.dcm"]
 
 
 def test_missing_dicom_slice_is_refused(tmp_path):
@@ -197,6 +211,6 @@ def test_other_formats_pass_the_check_untouched(tmp_path):
     _, img = _volume()
     path = _write(tmp_path / "ct.mha", img)
     check_volume_file(path)  # not NIfTI, not gzip: nothing to verify here
-    cut, _ = _cut(path, path.stat().st_size // 2)
+    cut = _cut(path, path.stat().st_size // 2)
     with pytest.raises(InputError, match="cannot read"):  # SimpleITK refuses a short MHA itself
         read_ct(cut)

@@ -18,6 +18,7 @@ of 0 HU or a missing slice. These checks read the file's own promises instead:
 from __future__ import annotations
 
 import gzip
+import logging
 import math
 import os
 import struct
@@ -28,6 +29,8 @@ import numpy as np
 import SimpleITK as sitk
 
 from ..errors import InputError
+
+log = logging.getLogger(__name__)
 
 #: Decompression chunk: large enough to be fast, small enough not to matter in memory.
 CHUNK_BYTES = 1 << 22
@@ -176,34 +179,49 @@ def _looks_like_dicom(path: Path) -> bool:
         return False
 
 
-def check_dicom_series(folder, series_files, all_series_files) -> None:
+def _listed(names) -> str:
+    more = f" and {len(names) - 3} more" if len(names) > 3 else ""
+    return ", ".join(names[:3]) + more
+
+
+def check_dicom_series(folder, series_uid, series_files, all_series_files) -> None:
     """Raise :class:`InputError` when a DICOM series folder is visibly incomplete.
 
     Parameters
     ----------
     folder : path
         The series folder.
+    series_uid : str
+        The chosen series' instance UID (as GDCM lists it).
     series_files : sequence of str
         The chosen series' files, in GDCM's slice order.
     all_series_files : iterable of str
         Every file GDCM assigned to any series in the folder. A DICOM file (one
-        with the ``DICM`` preamble) that is in none of them could not be parsed:
-        a truncated slice, which GDCM would otherwise silently leave out.
+        with the ``DICM`` preamble) in none of them could not be parsed; if its
+        bytes hold the chosen series' UID it is a cut slice of that series, which
+        GDCM would otherwise silently leave out, and is refused. Other such files
+        (a DICOMDIR, a non-image object, a slice cut inside its header) are
+        named in a warning; a slice among them still shows as a gap in the
+        slice positions, which is refused.
     """
     folder = Path(folder)
     known = {os.path.realpath(f) for f in all_series_files}
     orphans = sorted(
-        p.name
-        for p in folder.iterdir()
-        if p.is_file() and not p.name.startswith(".") and os.path.realpath(p) not in known and _looks_like_dicom(p)
+        p for p in folder.iterdir()
+        if p.is_file() and not p.name.startswith(".") and p.name.upper() != "DICOMDIR"
+        and os.path.realpath(p) not in known and _looks_like_dicom(p)
     )
-    if orphans:
-        more = f" and {len(orphans) - 3} more" if len(orphans) > 3 else ""
+    uid = str(series_uid).encode("ascii", "ignore")
+    cut = [p.name for p in orphans if uid and uid in p.read_bytes()]
+    if cut:
         raise InputError(
-            folder / orphans[0],
-            f"unreadable DICOM file (truncated or damaged); {len(orphans)} such file(s) in the folder: "
-            f"{', '.join(orphans[:3])}{more}",
+            folder / cut[0],
+            f"unreadable DICOM file of the series (truncated or damaged); {len(cut)} such file(s) in the folder: "
+            f"{_listed(cut)}",
         )
+    if orphans:
+        log.warning("%s: %d DICOM file(s) in no readable series, not read: %s",
+                    folder, len(orphans), _listed([p.name for p in orphans]))
     _check_slice_spacing(folder, series_files)
 
 

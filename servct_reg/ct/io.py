@@ -217,7 +217,7 @@ def _read_dicom_series(folder: Path) -> sitk.Image:
         )
     if len(series[sid]) < 2:
         raise InputError(folder, "the DICOM series has a single slice; a CT volume needs several")
-    check_dicom_series(folder, series[sid], [f for files in series.values() for f in files])
+    check_dicom_series(folder, sid, series[sid], [f for files in series.values() for f in files])
     reader.SetFileNames(series[sid])
     return reader.Execute()
 
