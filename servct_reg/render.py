@@ -168,7 +168,7 @@ class SurfaceScene:
         )
 
     @classmethod
-    def from_file(cls, path) -> "SurfaceScene":
+    def from_file(cls, path) -> SurfaceScene:
         """Load a mesh file (PLY, STL, OBJ, OFF, GLB) through trimesh."""
         import trimesh
 
@@ -229,7 +229,8 @@ class SurfaceScene:
         if origins.ndim == 1:
             num = self.plane_offsets[tri] - np.einsum("ij,j->i", normal, origins)
         else:
-            num = self.plane_offsets[tri] - np.einsum("ij,ij->i", normal, np.broadcast_to(origins, directions.shape)[hit])
+            starts = np.broadcast_to(origins, directions.shape)[hit]
+            num = self.plane_offsets[tri] - np.einsum("ij,ij->i", normal, starts)
         t = np.full(ids.shape, np.inf)
         t[hit] = num / np.einsum("ij,ij->i", normal, directions[hit])
         return RayHits(t, ids, result["primitive_uvs"].numpy())

@@ -190,8 +190,10 @@ ALLOWED = {
     "servct_reg/commands/phantom.py": "import argparse\nfrom ..phantom.generate import PRESETS\n",
     "servct_reg/commands/build.py": "import logging\nfrom ..pipeline import build_dataset\n"
                                     "def run(args):\n    from .. import markups\n    return markups.read_marks\n",
-    "servct_reg/phantom/imaging.py": "import numpy as np\nfrom .optics import side_index\nfrom ..reference import Occlusion\n",
-    "servct_reg/ct/surface.py": "import numpy as np\nfrom .segment import bounding_box\nfrom . import io\nx = io.read_ct\n",
+    "servct_reg/phantom/imaging.py": "import numpy as np\nfrom .optics import side_index\n"
+                                     "from ..reference import Occlusion\n",
+    "servct_reg/ct/surface.py": "import numpy as np\nfrom .segment import bounding_box\n"
+                                "from . import io\nx = io.read_ct\n",
     "servct_reg/ct/segment.py": "def _private(): pass\ndef bounding_box(): return _private()\n",
     "servct_reg/commands/_common.py": "def _x(): pass\n",
     "servct_reg/commands/segment.py": "from . import _common\nfrom .._version import __version__\n",

@@ -399,7 +399,8 @@ def test_chessboard_calibration_recovers_the_true_rig():
             right.append(corners[1].astype(np.float32))
     assert found >= 0.9 * 2 * len(pairs)
     assert np.median(np.concatenate(errors)) < 0.15  # sub-pixel corners vs the true projections
-    rms, K1, D1, K2, D2, R, T, _, _ = cv2.stereoCalibrate(obj, left, right, None, None, None, None, rig.image_size, flags=0)
+    rms, K1, D1, K2, D2, R, T, _, _ = cv2.stereoCalibrate(obj, left, right, None, None, None, None, rig.image_size,
+                                                          flags=0)
     assert rms < 0.3
     for K, K_true in ((K1, rig.K1), (K2, rig.K2)):
         assert abs(K[0, 0] / K_true[0, 0] - 1) < 0.005 and abs(K[1, 1] / K_true[1, 1] - 1) < 0.005

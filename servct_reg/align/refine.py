@@ -169,7 +169,7 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
     cost = cost_of(r, ok)
     converged = False
     it = 0
-    for it in range(1, options.iterations + 1):
+    for it in range(1, options.iterations + 1):  # noqa: B007 - the count is reported after the loop
         derivs = []
         for k in range(4):
             p = params.copy()

@@ -96,7 +96,7 @@ def coarse_misses(f, level, margin_hu: float = 0.0) -> np.ndarray:
         for axis in range(3):
             n = inside.shape[axis]
 
-            def part(a):
+            def part(a, axis=axis, n=n):
                 sl = [slice(None)] * 3
                 sl[axis] = slice(a, n - 4 + a)
                 return tuple(sl)

@@ -70,7 +70,7 @@ class SurfaceOptions:
     min_piece_diameter_mm: float = 5.0
     measure_accuracy: bool = True
 
-    def validate(self) -> "SurfaceOptions":
+    def validate(self) -> SurfaceOptions:
         if self.step_size not in (1, 2):
             raise InputError("step_size", "must be 1 or 2")
         if self.target_triangles is not None and self.target_triangles < 4:
@@ -344,7 +344,8 @@ def extract_surface(
     )
     log.info(
         "surface at %g HU: %s route, %d marching-cubes triangles -> %d after cleaning/decimation, "
-        "%d triangles of small pieces removed; distance to the full-resolution iso-surface mean %.3f / p99 %.3f / max %.3f mm; "
+        "%d triangles of small pieces removed; distance to the full-resolution iso-surface "
+        "mean %.3f / p99 %.3f / max %.3f mm; "
         "%.1f %% of triangles face the air; %.1f s",
         level, route, mc_triangles, surface.n_triangles, removed, surface.distance_mean_mm,
         surface.distance_p99_mm, surface.distance_max_mm, 100 * outward, times["total"],

@@ -266,7 +266,7 @@ class Anatomy:
                 radial /= np.linalg.norm(radial, axis=1, keepdims=True)
                 sheet_response = along_normals(radial @ self.ct_from_anatomy[:3, :3].T)
 
-                def fraction(x):
+                def fraction(x, sheet_response=sheet_response):
                     return sheet_response.fraction(x)
             else:
                 def fraction(x, sel=sel):
@@ -578,12 +578,12 @@ def make_anatomy(experiment: int, seed: int) -> Anatomy:
 
     # Fat lobules: along the kidney's medial edge and between the loops.
     lobules = []
-    for i in range(5):
+    for _ in range(5):
         z = kz + rng.uniform(-26.0, 26.0)
         x = kx + mirror * (k_radii[0] + rng.uniform(2.0, 9.0))
         radii = _jitter(rng, [8.0, 5.5, 9.0], [2.0, 1.0, 2.0])
         lobules.append((x, z, radii))
-    for i in range(3):
+    for _ in range(3):
         x = mirror * rng.uniform(5.0, 45.0)
         z = rng.uniform(-50.0, -40.0)
         radii = _jitter(rng, [9.0, 6.0, 8.0], [2.0, 1.0, 2.0])
@@ -602,7 +602,8 @@ def make_anatomy(experiment: int, seed: int) -> Anatomy:
     # A peritoneal fold overhanging the bowel from the lateral wall.
     fz = rng.uniform(-30.0, -15.0)
     fy = rng.uniform(8.0, 16.0)
-    wall_x = cavity.centre[0] + mirror * cavity.radii[0] * np.sqrt(max(1 - ((fy - cavity.centre[1]) / cavity.radii[1]) ** 2, 0.1))
+    across = (fy - cavity.centre[1]) / cavity.radii[1]
+    wall_x = cavity.centre[0] + mirror * cavity.radii[0] * np.sqrt(max(1 - across**2, 0.1))
     fold_centre = np.array([wall_x - mirror * 14.0, fy, fz])
     fold = Ellipsoid(fold_centre, _jitter(rng, [24.0, 4.0, 26.0], [2.0, 0.5, 2.0]),
                      _rot([0.0, 0.0, mirror * rng.uniform(10.0, 20.0)]))

@@ -25,7 +25,16 @@ from scipy.spatial.transform import Rotation
 
 from .. import frames
 from ..errors import InputError
-from .imaging import ImagingOptions, auto_exposure, eye_rng, light_position, render_radiance, sensor_image, shade, vignette
+from .imaging import (
+    ImagingOptions,
+    auto_exposure,
+    eye_rng,
+    light_position,
+    render_radiance,
+    sensor_image,
+    shade,
+    vignette,
+)
 from .optics import RawStereoRig
 
 # Printed board: toner on matte paper.
@@ -225,11 +234,13 @@ def render_chessboard_pair(rig: RawStereoRig, left_raw_from_board, board=(9, 6),
     radiance, lit = {}, {}
     for side in ("left", "right"):
         cam_from_board = rig.cam_from_ct(side, left_raw_from_board)
-        sample = _board_sampler(cam_from_board, board, square_mm, margin_mm, light_position(rig, side, options), options)
+        light = light_position(rig, side, options)
+        sample = _board_sampler(cam_from_board, board, square_mm, margin_mm, light, options)
         rad, labels, _, _ = render_radiance(rig, side, sample, options.edge_supersampling)
         radiance[side], lit[side] = rad, labels != _OFF_BOARD
     exposure = auto_exposure(radiance["left"], lit["left"], vignette(rig, "left", options.vignetting), options)
-    images = {side: sensor_image(radiance[side], rig, side, exposure, options, eye_rng(seed, side)) for side in radiance}
+    images = {side: sensor_image(radiance[side], rig, side, exposure, options, eye_rng(seed, side))
+              for side in radiance}
     right_from_board = rig.right_from_left @ left_raw_from_board
     return ChessboardPair(
         images["left"], images["right"], left_raw_from_board, right_from_board, objp,

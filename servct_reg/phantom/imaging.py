@@ -530,7 +530,8 @@ def render_raw_pair(scene: SurfaceScene, triangle_materials, rig: RawStereoRig, 
                          f"got shape {triangle_materials.shape}")
     valid = [int(m) for m in Material]
     if not np.isin(triangle_materials, valid).all():
-        raise InputError("triangle materials", f"unknown material {triangle_materials[~np.isin(triangle_materials, valid)][0]!r}")
+        unknown = triangle_materials[~np.isin(triangle_materials, valid)][0]
+        raise InputError("triangle materials", f"unknown material {unknown!r}")
     triangle_materials = triangle_materials.astype(np.int64)
     left_raw_from_ct = frames.validate_rigid(left_raw_from_ct, "left_raw_from_ct")
     poses = {side: rig.cam_from_ct(side, left_raw_from_ct) for side in ("left", "right")}

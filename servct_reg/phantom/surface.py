@@ -69,7 +69,7 @@ class Grid:
     def extent(self) -> np.ndarray:
         return self.spacing * (np.asarray(self.size) - 1)
 
-    def resampled(self, spacing_mm: float) -> "Grid":
+    def resampled(self, spacing_mm: float) -> Grid:
         """A grid over the same box with isotropic ``spacing_mm``."""
         n = np.ceil(self.extent / spacing_mm).astype(int) + 1
         return Grid(self.origin, self.direction, np.full(3, float(spacing_mm)), tuple(int(v) for v in n))
@@ -122,7 +122,7 @@ class TrueSurface:
                 fh.write(faces.tobytes())
 
     @classmethod
-    def read_ply(cls, path) -> "TrueSurface":
+    def read_ply(cls, path) -> TrueSurface:
         """Read a surface written by :meth:`write_ply` (through trimesh's PLY reader)."""
         import trimesh
 
@@ -145,7 +145,8 @@ def _merge(vertices_index, triangles):
     _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
     triangles = inverse[triangles]
-    ok = (triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2]) & (triangles[:, 0] != triangles[:, 2])
+    a, b, c = triangles.T
+    ok = (a != b) & (b != c) & (a != c)
     return vertices_index[first], triangles[ok]
 
 
@@ -238,7 +239,8 @@ def mesh_distance_field(distance, grid: Grid, block: int = _BLOCK):
     vertices = grid.points(vertices_index)
     # Orient every triangle so that its normal points towards increasing distance.
     centroid = vertices[triangles].mean(axis=1)
-    normal = np.cross(vertices[triangles[:, 1]] - vertices[triangles[:, 0]], vertices[triangles[:, 2]] - vertices[triangles[:, 0]])
+    v0 = vertices[triangles[:, 0]]
+    normal = np.cross(vertices[triangles[:, 1]] - v0, vertices[triangles[:, 2]] - v0)
     step = 0.25 * float(np.min(grid.spacing))
     unit = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
     probe = np.random.default_rng(0).choice(len(triangles), size=min(len(triangles), 2000), replace=False)

@@ -156,7 +156,8 @@ def load_truth(path) -> Truth:
     frames = []
     for f in doc["frames"]:
         def marks(node, source):
-            return Marks(_array(node["left_camera"]), _array(node["right_camera"]), _array(node["target"]), source=source)
+            return Marks(_array(node["left_camera"]), _array(node["right_camera"]), _array(node["target"]),
+                         source=source)
 
         frames.append(FrameTruth(
             id=int(f["id"]), view=f["view"]["name"], fascia=bool(f["fascia"]),

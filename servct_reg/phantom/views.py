@@ -81,8 +81,10 @@ VIEWS = {
                  must_see=("membrane_1",)),
         ViewSpec("liver lobes with an air pocket", "pocket_liver", fascia=False, distance_mm=(60.0, 90.0),
                  must_see=("pocket_liver",)),
-        ViewSpec("fat with an air pocket", "pocket_fat", fascia=False, distance_mm=(50.0, 70.0), must_see=("pocket_fat",)),
-        ViewSpec("bowel under the peritoneal fold", "fold", fascia=False, distance_mm=(60.0, 90.0), tilt_deg=(15.0, 35.0)),
+        ViewSpec("fat with an air pocket", "pocket_fat", fascia=False, distance_mm=(50.0, 70.0),
+                 must_see=("pocket_fat",)),
+        ViewSpec("bowel under the peritoneal fold", "fold", fascia=False, distance_mm=(60.0, 90.0),
+                 tilt_deg=(15.0, 35.0)),
         ViewSpec("overview", "bowel", fascia=False, distance_mm=(85.0, 110.0)),
     ),
 }
