@@ -17,6 +17,7 @@ trees that each rule fails when someone adds such an import.
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from pathlib import Path
 
@@ -31,6 +32,9 @@ PHANTOM = "servct_reg.phantom"
 COMMANDS = "servct_reg.commands"
 FORBIDDEN_FOR_COMMANDS = ("servct_reg.cli",)
 OUTSIDE_PACKAGES = ("calibration_check",)  # built on the library; never imported by it
+
+
+_MODULE_PATH = re.compile(r"\.*[A-Za-z_]\w*(\.\w+)*")
 
 
 def _within(module: str, prefix: str) -> bool:
@@ -69,6 +73,7 @@ class _Imports(ast.NodeVisitor):
         self.bound: dict[str, str] = {}  # local name -> project module it is bound to
         self.attributes: list[tuple[int, str, str]] = []  # (line, local name, attribute)
         self.depth = 0
+        self.seen: set[int] = set()  # string constants already taken as an import_module argument
 
     def _function(self, node):
         self.depth += 1
@@ -108,7 +113,16 @@ class _Imports(ast.NodeVisitor):
                 level = len(target) - len(target.lstrip("."))
                 target = _resolve(str(anchor), True, level, target.lstrip(".") or None)
             self.found.append((node.lineno, target, None, self.depth > 0))
+            self.seen.add(id(args[0]))
         self.generic_visit(node)
+
+    def visit_Constant(self, node):
+        # A module named in a table for lazy imports ({"name": "servct_reg.phantom.truth"}).
+        if isinstance(node.value, str) and id(node) not in self.seen and _MODULE_PATH.fullmatch(node.value):
+            level = len(node.value) - len(node.value.lstrip("."))
+            target = _resolve(self.importer, True, level, node.value.lstrip(".")) if level else node.value
+            if _within(target, PHANTOM) or any(_within(target, o) for o in OUTSIDE_PACKAGES):
+                self.found.append((node.lineno, target, None, self.depth > 0))
 
     def visit_Attribute(self, node):
         if isinstance(node.value, ast.Name):
@@ -217,6 +231,9 @@ def test_checker_accepts_the_allowed_imports(tmp_path):
          "imports the phantom"),
         ("servct_reg/__init__.py", "import importlib\nm = importlib.import_module('.phantom.truth', __name__)\n",
          "imports the phantom"),
+        ("servct_reg/__init__.py", "_LAZY = {'generate_phantom': 'servct_reg.phantom.generate'}\n",
+         "imports the phantom"),
+        ("servct_reg/__init__.py", "_LAZY = {'load_truth': '.phantom.truth'}\n", "imports the phantom"),
         ("servct_reg/commands/demo.py", "from ..phantom.generate import generate_phantom\n", "imports the phantom"),
         # (b) commands: no third-party module, at the top or in a function; not the CLI
         ("servct_reg/commands/rectify.py", "import cv2\n", "a command imports cv2 (at module top)"),
