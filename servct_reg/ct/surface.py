@@ -23,6 +23,11 @@ result carries its measured distance to the full-resolution iso-surface.
 
 Triangles are wound so that their normals point out of the tissue, into the
 air (towards the camera).
+
+The steps live by topic in :mod:`.marching` (marching cubes, the coarse and
+hybrid routes), :mod:`.mesh_weld` (closing the patches' cracks),
+:mod:`.mesh_clean` (cleaning, decimation), :mod:`.surface_accuracy` and
+:mod:`.mesh_io`; this module holds the options, the result and the field.
 """
 
 from __future__ import annotations
