@@ -75,6 +75,9 @@ class SurfaceOptions:
     min_piece_diameter_mm: float = 5.0
     measure_accuracy: bool = True
 
+    def __post_init__(self):
+        self.validate()  # refused when made, before any CT is read
+
     def validate(self) -> SurfaceOptions:
         if self.step_size not in (1, 2):
             raise InputError("step_size", "must be 1 or 2")
