@@ -122,6 +122,19 @@ def test_big_endian_nifti_cut_by_one_voxel_is_refused(tmp_path):
         read_ct(cut)
 
 
+def test_cut_img_of_a_header_pair_is_refused(tmp_path):
+    arr, img = _volume((6, 7, 8))
+    header = _write(tmp_path / "ct.hdr", img)
+    assert np.array_equal(read_ct(header).array, arr)
+    data = tmp_path / "ct.img"
+    data.write_bytes(data.read_bytes()[:-10])
+    with pytest.raises(InputError, match=rf"^{data}: truncated: 662 bytes of data where the NIfTI header implies 672"):
+        read_ct(header)
+    data.unlink()
+    with pytest.raises(InputError, match=rf"^{header}: the header's voxels belong in a \.img file"):
+        read_ct(header)
+
+
 def test_cut_edits_label_map_is_refused(tmp_path):
     arr, img = _volume()
     ct = read_ct(_write(tmp_path / "ct.nii.gz", img))

@@ -144,12 +144,12 @@ def check_volume_file(path, source=None) -> None:
     if extent is None:
         return
     offset, nbytes, single = extent
-    if single:
+    if single or not path.name.lower().endswith((".hdr", ".hdr.gz")):
         data, data_source, data_length = path, source, length
-    else:
+    else:  # a .hdr/.img pair (NIfTI "ni1"/"ni2", or Analyze 7.5)
         data = _pair_image(path)
         if data is None:
-            raise InputError(source, "the NIfTI header names a separate .img file, which is missing")
+            raise InputError(source, "the header's voxels belong in a .img file beside it, which is missing")
         data_source = os.fspath(data)
         _, data_length = _head_and_length(data, data_source, 0)
     need = offset + nbytes
