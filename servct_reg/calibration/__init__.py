@@ -26,14 +26,18 @@ Rectifying images and points with a calibration is :mod:`servct_reg.rectify`.
 """
 
 from ..case import parse_board
-from .calibrate import CalibrationOptions, StereoView, calibrate_stereo
+from .calibrate import RATIONAL_MODEL, CalibrationOptions, StereoView, calibrate_stereo
 from .corners import ChessboardDetection, detect_chessboard, match_corner_order, refine_corners
-from .pairs import IMAGE_SUFFIXES, ImagePair, calibrate_stereo_folder, find_image_pairs, iter_views, read_image
+from .pairs import (
+    IMAGE_SUFFIXES, RECTIFIED_CALIBRATION, ImagePair, calibrate_stereo_folder, find_image_pairs, iter_views, read_image,
+    rectify_folder,
+)
 from .result import RejectedView, StereoCalibration, ViewResult
 
 __all__ = [
-    "CalibrationOptions", "StereoView", "calibrate_stereo", "parse_board",
+    "RATIONAL_MODEL", "CalibrationOptions", "StereoView", "calibrate_stereo", "parse_board",
     "ChessboardDetection", "detect_chessboard", "match_corner_order", "refine_corners",
-    "IMAGE_SUFFIXES", "ImagePair", "calibrate_stereo_folder", "find_image_pairs", "iter_views", "read_image",
+    "IMAGE_SUFFIXES", "RECTIFIED_CALIBRATION", "ImagePair", "calibrate_stereo_folder", "find_image_pairs",
+    "iter_views", "read_image", "rectify_folder",
     "RejectedView", "StereoCalibration", "ViewResult",
 ]

@@ -22,6 +22,9 @@ log = logging.getLogger(__name__)
 
 # Flags that need an initial guess or fix the whole intrinsics: not per-camera options.
 _FORBIDDEN_FLAGS = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_INTRINSIC | cv2.CALIB_ZERO_DISPARITY
+#: ``flags`` for the 8-coefficient rational distortion model (wide-angle lenses).
+RATIONAL_MODEL = cv2.CALIB_RATIONAL_MODEL
+
 _LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 
 

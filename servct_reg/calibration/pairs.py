@@ -6,13 +6,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Iterator
 
+import logging
+
 import cv2
 import numpy as np
 
 from ..errors import InputError
 from ..sorting import natural_key
+from ..outputs import atomic_dir
 from .calibrate import CalibrationOptions, StereoView, calibrate_stereo
 from .result import StereoCalibration
+
+log = logging.getLogger(__name__)
+
+#: Written beside rectified images: the rectified rig (P1, P2, Q) in SERV-CT's layout.
+RECTIFIED_CALIBRATION = "rectified_calibration.json"
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".pnm", ".webp")
 
@@ -137,3 +145,44 @@ def calibrate_stereo_folder(folder, options: CalibrationOptions) -> StereoCalibr
     """:func:`calibrate_stereo` on the image pairs of a folder (:func:`find_image_pairs`)."""
     return calibrate_stereo(iter_views(find_image_pairs(folder)), options)
 
+
+
+def rectify_folder(calibration: StereoCalibration, pairs, out, force: bool = False) -> Path:
+    """Rectify image pairs into ``out``, keeping their names and layout (paper 2.2).
+
+    Grey or colour and 8- or 16-bit images are kept as they are. The rectified
+    rig is written beside them as :data:`RECTIFIED_CALIBRATION`. The folder
+    appears whole or not at all (:func:`servct_reg.outputs.atomic_dir`).
+
+    Parameters
+    ----------
+    calibration : StereoCalibration
+    pairs : sequence of ImagePair
+        From :func:`find_image_pairs`.
+    out : path
+        Output folder (refused if it exists, unless ``force``).
+    force : bool
+
+    Returns
+    -------
+    pathlib.Path
+        ``out``.
+    """
+    from ..rectify import rectify_pair
+
+    out = Path(out)
+    flags = cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH
+    inputs = [p for pair in pairs for p in (pair.left, pair.right)]
+    with atomic_dir(out, force=force, inputs=inputs) as tmp:
+        for k, pair in enumerate(pairs):
+            left = read_image(pair.left, flags)
+            right = read_image(pair.right, flags)
+            rectified = rectify_pair(calibration, left, right, sources=(str(pair.left), str(pair.right)))
+            for rel, image in zip((pair.relative_left, pair.relative_right), rectified):
+                target = tmp / rel
+                target.parent.mkdir(parents=True, exist_ok=True)
+                if not cv2.imwrite(str(target), image):
+                    raise InputError(out / rel, "cannot write image")
+            log.info("rectified %s (%d of %d)", pair.name, k + 1, len(pairs))
+        calibration.rectified.write_json(tmp / RECTIFIED_CALIBRATION)
+    return out

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import re
 from types import SimpleNamespace
+
+from .. import case  # light: the TOML reader and the board parser, no OpenCV
+from ..errors import InputError
 
 NAME = "calibrate"
 HELP = "calibrate and rectify a stereo rig from chessboard image pairs (left*/right* files or left/ right/ folders)"
@@ -15,11 +17,11 @@ DEFAULTS = SimpleNamespace(alpha=0.0, min_views=6, outlier_factor=3.0, outlier_f
 
 
 def parse_board(text: str):
-    """``"9x6"`` -> (9, 6): inner corners (columns, rows)."""
-    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not match:
-        raise argparse.ArgumentTypeError(f"expected COLSxROWS inner corners, e.g. 9x6, got {text!r}")
-    return int(match.group(1)), int(match.group(2))
+    """``"9x6"`` -> (9, 6): inner corners (columns, rows), by the case file's parser."""
+    try:
+        return case.parse_board(text, "--board")
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(exc.problem) from None
 
 
 def add_arguments(parser) -> None:
@@ -51,12 +53,10 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    import cv2
-
-    from ..calibration import CalibrationOptions, calibrate_stereo, find_image_pairs, iter_views
+    from ..calibration import RATIONAL_MODEL, CalibrationOptions, calibrate_stereo, find_image_pairs, iter_views
     from ..outputs import prepare_output
 
-    flags = cv2.CALIB_RATIONAL_MODEL if args.rational else 0
+    flags = RATIONAL_MODEL if args.rational else 0
     options = CalibrationOptions(
         board=args.board, square_mm=args.square, flags=flags, k3=args.k3, refine_intrinsics=not args.fix_intrinsic,
         alpha=args.alpha, zero_disparity=not args.no_zero_disparity, min_views=args.min_views,
