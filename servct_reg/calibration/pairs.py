@@ -143,7 +143,7 @@ def iter_views(pairs) -> Iterator[StereoView]:
 
 def calibrate_stereo_folder(folder, options: CalibrationOptions) -> StereoCalibration:
     """:func:`calibrate_stereo` on the image pairs of a folder (:func:`find_image_pairs`)."""
-    return calibrate_stereo(iter_views(find_image_pairs(folder)), options)
+    return calibrate_stereo(iter_views(find_image_pairs(folder)), options, source=folder)
 
 
 

@@ -66,7 +66,7 @@ def run(args) -> int:
     # Before the (long) detection, not after; never over, inside or around the images.
     prepare_output(args.out, inputs=(args.images, *(p for pair in pairs for p in (pair.left, pair.right))),
                          force=args.force)
-    calibration = calibrate_stereo(iter_views(pairs), options)
+    calibration = calibrate_stereo(iter_views(pairs), options, source=args.images)
     calibration.write_json(args.out, force=args.force)
     print(calibration.report())
     print(f"\nwritten {args.out}")
