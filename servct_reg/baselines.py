@@ -256,10 +256,8 @@ def write_baseline(dataset_root, out_dir, method: str, options=None, force: bool
         raise InputError("method", f"must be one of {', '.join(METHODS)}, got {method!r}")
     out_dir = Path(out_dir)
     index = index_dataset(dataset_root)
-    if out_dir.exists() and not force:
-        raise InputError(out_dir, "output already exists (use --force to replace it)")
     coverage, dropped = {}, pngio.EncodeCounts()
-    with atomic_dir(out_dir, force=force) as tmp:
+    with atomic_dir(out_dir, force=force, inputs=(dataset_root,)) as tmp:
         for experiment, frames in index:
             for f in frames:
                 stereo = f.read_stereo()

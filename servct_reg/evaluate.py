@@ -248,10 +248,14 @@ class Evaluation:
     samples : list of SampleResult
         Ordered by experiment, modality, occlusion setting (included first, as
         servcttk), then frame.
+    inputs : tuple of Path
+        The dataset and estimate folders scored; :meth:`write` never writes
+        over, inside or around them.
     """
 
     domain: str
     samples: list
+    inputs: tuple = ()
 
     @property
     def metric_names(self) -> list:
@@ -351,7 +355,7 @@ class Evaluation:
         """Write the per-sample CSVs, the summary CSV and ``table.md`` (atomic)."""
         out_dir = Path(out_dir)
         stem = "disparity_error" if self.domain == DISPARITY else "depthmap_error"
-        with atomic_dir(out_dir, force=force) as tmp:
+        with atomic_dir(out_dir, force=force, inputs=self.inputs) as tmp:
             for rel, text in self.sample_csvs().items():
                 (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
                 (tmp / rel).write_text(text, encoding="utf-8")
@@ -495,7 +499,7 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
         log.warning("%s: %d estimate(s) are 8-bit PNGs, scored as whole %s unscaled (as servcttk), "
                     "not as 16-bit value/256: %s", estimates_root, len(eight_bit), unit, _listed(eight_bit))
     rows.sort(key=lambda s: (natural_key(s.experiment), s.modality, not s.include_occlusions, s.sample))
-    return Evaluation(domain=domain, samples=rows)
+    return Evaluation(domain=domain, samples=rows, inputs=(Path(dataset_root), Path(estimates_root)))
 
 
 __all__ = [

@@ -68,6 +68,23 @@ def test_evaluate_never_writes_over_its_estimates_or_dataset(ds_est, tmp_path, c
     assert (tmp_path / "scores" / "table.md").is_file()
 
 
+def test_library_writers_never_write_over_their_inputs(ds_est, tmp_path):
+    # The same rule holds for library users, not only for the commands.
+    from servct_reg import InputError
+    from servct_reg.baselines import write_baseline
+    from servct_reg.evaluate import evaluate_dataset
+
+    ds, est = ds_est
+    before = _snapshot(tmp_path)
+    with pytest.raises(InputError, match="input folder"):
+        write_baseline(ds, ds, "sgbm", force=True)
+    evaluation = evaluate_dataset(ds, est)
+    for out in (est, est / "Experiment_1", ds):
+        with pytest.raises(InputError, match="input folder"):
+            evaluation.write(out, force=True)
+    assert _snapshot(tmp_path) == before
+
+
 def _raw_pairs(folder: Path):
     folder.mkdir()
     for name in ("left_01.png", "right_01.png"):
