@@ -53,16 +53,16 @@ def main():
             results.append(generate_phantom(folder, phantom, force=True))
     t_phantom = time.perf_counter() - t0
     options = replace(BuildOptions(), align=replace(AlignOptions(), n_starts=args.starts, seed=args.seed))
-    report = build_dataset([r.case_path for r in results], out / "dataset", options, force=True)
+    built = build_dataset([r.case_path for r in results], out / "dataset", options, force=True)
     rows = []
     for r in results:
         truth = load_truth(r.truth_dir)
-        case_rows = reference_accuracy(read_case(r.case_path), report["_results"], truth)
+        case_rows = reference_accuracy(read_case(r.case_path), built, truth)
         for row in case_rows:
             row["true_offset_mm"] = truth.frame(row["id"]).pinhole_offset_mm
         rows += case_rows
     for row in rows:
-        figures = next(f for c in report["cases"] for f in c["frames"] if f["id"] == row["id"])
+        figures = built.frame(row["id"]).figures
         row["shift_mm"] = figures["final_params"]["shift_mm"]
         row["texture_fraction"] = figures["texture_fraction"]
     summary = {"preset": args.preset, "frames": rows, "phantom_seconds": round(t_phantom),

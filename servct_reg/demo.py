@@ -41,27 +41,35 @@ class DemoOptions:
     seed: int = 0
 
 
-def reference_accuracy(case, results, truth) -> list:
+def reference_accuracy(case, build, truth) -> list:
     """Per-frame error of the built reference against the phantom's truth.
 
-    ``results`` is ``build_dataset(...)["_results"]``: each frame's result holds the
-    calibration and CT spacing it was built with, so nothing is recomputed here.
+    Parameters
+    ----------
+    case : Case
+        One of the built cases.
+    build : BuildResult
+        What :func:`~servct_reg.pipeline.build_dataset` returned: each frame's
+        result holds the calibration and CT spacing it was built with, so
+        nothing is recomputed here.
+    truth : servct_reg.phantom.truth.Truth
+        The case's phantom truth.
     """
     rows = []
     for inputs in case.frames:
-        _, result = results[inputs.id]
-        calibration = result["calibration"]
+        result = build.frame(inputs.id)
+        calibration = result.calibration
         ft = truth.frame(inputs.id)
         tm = true_maps(truth, ft, calibration)
         true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct
-        voxel = max(result["ct_spacing_mm"])
-        mask = scoring_mask(result["scene"], true_pose, calibration.rectified, tm, voxel)
-        ref = result["reference"]
+        voxel = max(result.ct_spacing_mm)
+        mask = scoring_mask(result.scene, true_pose, calibration.rectified, tm, voxel)
+        ref = result.reference
         scored = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm, mask)
         everywhere = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm)
-        init = render_reference(result["scene"], result["initial_pose"].cam_from_ct, calibration.rectified)
+        init = render_reference(result.scene, result.initial_pose.cam_from_ct, calibration.rectified)
         start = reference_error(init.disparity, init.depth_left, init.occlusion_left, tm, mask)
-        cons = result["consensus"]
+        cons = result.consensus
         rows.append({"id": inputs.id, "experiment": case.name, "rms_disparity_px": scored.rms_disparity_px,
                      "rms_depth_mm": scored.rms_depth_mm, "all_rms_disparity_px": everywhere.rms_disparity_px,
                      "scored_fraction": scored.n_pixels / max(everywhere.n_pixels, 1),
@@ -86,11 +94,11 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
             truths.append(result.truth_dir)
         # Experiment 2's ids must follow Experiment 1's (ids are global in SERV-CT).
         build = replace(BuildOptions(), align=replace(AlignOptions(), n_starts=options.starts, seed=options.seed))
-        report = build_dataset(cases, tmp / "dataset", build)
+        built = build_dataset(cases, tmp / "dataset", build)
 
         accuracy = []
         for case_path, truth_dir in zip(cases, truths):
-            accuracy += reference_accuracy(read_case(case_path), report["_results"], load_truth(truth_dir))
+            accuracy += reference_accuracy(read_case(case_path), built, load_truth(truth_dir))
         lines.append("Reference built from the phantom's case folders, against the phantom's truth")
         lines.append("(scored where the CT surface is within a voxel of the true surface, away from depth edges;")
         lines.append(" 'marks px' is the initial pose from the clicked marks, 'all px' every valid pixel):")
@@ -103,7 +111,8 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
                          f"{r['spread_px']:>9.3f}  {r['confidence']}")
         good = [r for r in accuracy if r["confidence"] == "high"]
         if good:
-            lines.append(f"median over high-confidence frames: {np.median([r['rms_disparity_px'] for r in good]):.3f} px, "
+            lines.append(f"median over high-confidence frames: "
+                         f"{np.median([r['rms_disparity_px'] for r in good]):.3f} px, "
                          f"{np.median([r['rms_depth_mm'] for r in good]):.3f} mm")
         lines.append("")
 

@@ -100,9 +100,8 @@ def initial_pose(marks: Marks) -> InitialPose:
     cam_from_ct = cam_from_marks(marks.left_camera, marks.right_camera, marks.target, marks.source)
     to_target = marks.target - marks.left_camera
     baseline = marks.right_camera - marks.left_camera
-    angle = float(
-        np.degrees(np.arccos(np.clip(baseline @ to_target / np.linalg.norm(baseline) / np.linalg.norm(to_target), -1, 1)))
-    )
+    cos_angle = baseline @ to_target / np.linalg.norm(baseline) / np.linalg.norm(to_target)
+    angle = float(np.degrees(np.arccos(np.clip(cos_angle, -1, 1))))
     pose = InitialPose(
         cam_from_ct=cam_from_ct,
         baseline_mm=float(np.linalg.norm(baseline)),

@@ -18,7 +18,8 @@ from servct_reg.align.optimise import AlignOptions, align_once, start_points
 from servct_reg.align.photo import PhotoOptions, build_pyramid, photo_score, visible_in_right
 from servct_reg.errors import InputError
 from servct_reg.phantom.scoring import reference_error, scoring_mask, true_maps
-from servct_reg.pipeline import BuildOptions, build_frame, case_options, load_calibration, read_manual_alignments
+from servct_reg.manual_alignment import read_manual_alignments
+from servct_reg.pipeline import BuildOptions, build_frame, case_options, load_calibration
 from servct_reg.pose import ConstrainedPose
 from servct_reg.reference import render_reference
 from servct_reg.render import SurfaceScene
@@ -34,8 +35,8 @@ def _terrain(n=240):
     Z = 90 + 8 * np.sin(X / 7) * np.cos(Y / 9) + 3 * np.sin(X / 2.1 + Y / 3.3)
     V = np.stack([X, Y, Z], -1).reshape(-1, 3)
     i = np.arange(n - 1)
-    I, J = np.meshgrid(i, i)
-    a = (I * n + J).ravel()
+    rows, cols = np.meshgrid(i, i)
+    a = (rows * n + cols).ravel()
     F = np.concatenate([np.stack([a, a + n, a + 1], 1), np.stack([a + 1, a + n, a + n + 1], 1)])
     return V, F
 
@@ -43,7 +44,8 @@ def _terrain(n=240):
 def _texture(points):
     """A smooth, band-limited procedural texture (grey 0-255) of CT points."""
     p = points / 1.7
-    t = np.sin(p[:, 0]) * np.cos(1.3 * p[:, 1]) + np.sin(0.7 * p[:, 0] + 1.9 * p[:, 2]) + np.cos(2.3 * p[:, 1] - p[:, 2])
+    t = (np.sin(p[:, 0]) * np.cos(1.3 * p[:, 1]) + np.sin(0.7 * p[:, 0] + 1.9 * p[:, 2])
+         + np.cos(2.3 * p[:, 1] - p[:, 2]))
     return 128 + 40 * t
 
 
@@ -198,21 +200,21 @@ def _build_and_score(phantom):
     case = phantom.case
     calibration = load_calibration(case)
     inputs = case.frames[0]
-    frame, result, report = build_frame(inputs, calibration, case_options(case, OPTIONS))
+    result = build_frame(inputs, calibration, case_options(case, OPTIONS))
     ft = phantom.truth.frame(inputs.id)
     tm = true_maps(phantom.truth, ft, calibration)
     true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct
     voxel = max(phantom.truth.doc["ct"]["spacing"])
-    mask = scoring_mask(result["scene"], true_pose, calibration.rectified, tm, voxel)
-    ref = frame.references["CT"]
+    mask = scoring_mask(result.scene, true_pose, calibration.rectified, tm, voxel)
+    ref = result.frame.references["CT"]
 
     def error(cam_from_ct):
-        r = render_reference(result["scene"], cam_from_ct, calibration.rectified)
+        r = render_reference(result.scene, cam_from_ct, calibration.rectified)
         return reference_error(r.disparity, r.depth_left, r.occlusion_left, tm, mask)
 
     final = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm, mask)
-    scores = {"final": final, "marks": error(result["initial_pose"].cam_from_ct), "true pose": error(true_pose)}
-    return scores, result, report, ft
+    scores = {"final": final, "marks": error(result.initial_pose.cam_from_ct), "true_pose": true_pose}
+    return scores, result, ft
 
 
 @pytest.fixture(scope="module")
@@ -220,9 +222,9 @@ def expt1_built(phantom_expt1):
     return _build_and_score(phantom_expt1)
 
 
-def test_alignment_beats_the_marks_and_the_true_pose(expt1_built):
-    scores, result, report, ft = expt1_built
-    final, cons = scores["final"], result["consensus"]
+def test_alignment_is_within_bounds_of_the_truth(expt1_built):
+    scores, result, ft = expt1_built
+    final, cons = scores["final"], result.consensus
     # The noisy marks start several px away; the paper's manual alignment reached
     # about 2 px and 2 mm. The project's targets (0.3 px, 0.3 mm, median over frames) are
     # met on the full preset (0.17 px, 0.18 mm over 16 frames, docs/alignment.md); on
@@ -230,23 +232,31 @@ def test_alignment_beats_the_marks_and_the_true_pose(expt1_built):
     # 0.3 px and 0.36 mm, hence the bounds here.
     assert scores["marks"].rms_disparity_px > 3.0
     assert final.rms_disparity_px <= 0.33 and final.rms_depth_mm <= 0.4
-    # Better than the CT surface rendered from the TRUE pose: the shift absorbs the
-    # surface's outward offset (about 0.3 mm here) that the true pose cannot.
-    assert final.rms_disparity_px < scores["true pose"].rms_disparity_px - 0.1
-    assert final.n_pixels > 0.6 * int(np.count_nonzero(result["reference"].occlusion_left == 0))
-    # Repeated (multi-start) alignments agree: spread at most 0.2 px RMS disparity.
-    assert cons.confidence == "high", cons.low_confidence_reasons
+    # The pose itself against the true pose (measured 0.43 degrees and 0.75 mm: the CT
+    # surface's offset pulls the view a little; a better surface can only shrink both).
+    true_pose = scores["true_pose"]
+    rotation_error = Rotation.from_matrix(cons.cam_from_ct[:3, :3] @ true_pose[:3, :3].T).magnitude()
+    assert np.rad2deg(rotation_error) < 0.6
+    assert np.linalg.norm(frames.camera_centre(cons.cam_from_ct) - frames.camera_centre(true_pose)) < 1.0
+    assert final.n_pixels > 0.6 * int(np.count_nonzero(result.reference.occlusion_left == 0))
+    # Repeated (multi-start) alignments agree: spread at most 0.2 px RMS disparity, and
+    # the frame is not flagged for spread, inliers or texture. On this view the phantom's
+    # SGBM and quasi-dense matchers have Bad3 above 20 % against every alignment, so no
+    # independent estimate confirms it: that (and only that) may flag it.
     assert cons.inliers.all() and cons.spread_px.max() <= 0.2
+    unconfirmed = all((v > OPTIONS.consensus.bad3_outlier_pct).all() for v in cons.bad3_pct.values())
+    other = [r for r in cons.low_confidence_reasons if "independent estimate" not in r]
+    assert not other and (cons.confidence == "low") == unconfirmed, cons.low_confidence_reasons
     # The shift puts the pinhole inside the shaft, as the paper found (2.5); on the small
     # preset it also absorbs that surface offset (0.8 mm here), so it lands within 1 mm
     # of the true offset (within 0.5 mm on the full preset, docs/alignment.md).
-    shift = report.figures["final_params"]["shift_mm"]
+    shift = result.figures["final_params"]["shift_mm"]
     assert abs(shift - ft.pinhole_offset_mm) < 1.0
 
 
 def test_featureless_kidney_is_accurate_or_flagged(phantom_expt2):
-    scores, result, report, ft = _build_and_score(phantom_expt2)
-    final, cons = scores["final"], result["consensus"]
+    scores, result, ft = _build_and_score(phantom_expt2)
+    final, cons = scores["final"], result.consensus
     within = final.rms_disparity_px <= 0.3 and final.rms_depth_mm <= 0.3
     # Outside the bounds it must be flagged, and flagged for what it is: too little texture.
     flagged = cons.confidence == "low" and any("texture" in r for r in cons.low_confidence_reasons)

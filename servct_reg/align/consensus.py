@@ -244,7 +244,8 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
         costs = np.asarray(costs, dtype=np.float64)
         best = np.nanmin(costs)
         for i in np.flatnonzero(costs > best + options.cost_margin):
-            reasons[i] = reasons[i] or f"cost {costs[i]:.4f} exceeds the best {best:.4f} by more than {options.cost_margin:g}"
+            reasons[i] = reasons[i] or (f"cost {costs[i]:.4f} exceeds the best {best:.4f} "
+                                        f"by more than {options.cost_margin:g}")
     inliers = np.array([r == "" for r in reasons])
     if not inliers.any():
         # Nothing passes: keep the best-cost (or the first) alignment rather than none,

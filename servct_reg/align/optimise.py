@@ -198,7 +198,7 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
     for level, step, max_evals in zip(options.levels, options.steps, options.max_evals):
         fn = _Counted(scene, pose, pyramid[level], options.photo, scales)
         simplex = np.vstack([x, x + step * np.eye(4)])
-        res = minimize(lambda z: fn(z).cost, x, method="Nelder-Mead", bounds=bounds,
+        res = minimize(lambda z, fn=fn: fn(z).cost, x, method="Nelder-Mead", bounds=bounds,
                        options=dict(initial_simplex=simplex, maxfev=max_evals, xatol=step / 100, fatol=1e-9))
         x = res.x
         level_costs[level] = float(res.fun)  # the cost at res.x, already evaluated

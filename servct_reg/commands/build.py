@@ -1,16 +1,13 @@
-"""``servct-reg build``: case folder(s) -> SERV-CT dataset (paper section 2 end to end)."""
+"""``servct-reg build``: case folder(s) -> SERV-CT dataset (paper section 2 end to end).
+
+Only argparse at import time: the library (Open3D, OpenCV, SimpleITK) is imported
+when the command runs. Unset arguments keep the library options' defaults.
+"""
 
 from __future__ import annotations
 
-import logging
-from dataclasses import replace
-
-from ..pipeline import BuildOptions, build_dataset
-
 NAME = "build"
 HELP = "build a SERV-CT dataset from case folders: segment, locate, align, average, render"
-
-log = logging.getLogger(__name__)
 
 
 def add_arguments(parser) -> None:
@@ -18,28 +15,53 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, help="dataset folder to create")
     parser.add_argument("--force", action="store_true", help="replace an existing --out folder")
     parser.add_argument("--starts", type=int, default=None,
-                        help="alignments per frame in the multi-start set (default 6)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the multi-start perturbations")
-    parser.add_argument("--naming", choices=("reference", "ground_truth"), default="reference",
-                        help="reference folder naming: Reference_* (public release) or Ground_truth_* (servcttk)")
-    parser.add_argument("--alignment", choices=("auto", "manual", "both"), default="auto",
+                        help="alignments per frame in the multi-start set (default: AlignOptions.n_starts, 6)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the multi-start perturbations (default: AlignOptions.seed, 0)")
+    parser.add_argument("--naming", choices=("reference", "ground_truth"), default=None,
+                        help="reference folder naming: Reference_* (public release, default) or Ground_truth_* "
+                             "(servcttk)")
+    parser.add_argument("--alignment", choices=("auto", "manual", "both"), default=None,
                         help="automatic multi-start alignment (default), the case's manual alignments, or both pooled")
     parser.add_argument("--no-overlays", action="store_true", help="do not write overlay images")
-    parser.add_argument("--visibility", choices=("exact", "depth"), default="exact",
+    parser.add_argument("--visibility", choices=("exact", "depth"), default=None,
                         help="occlusion test: exact ray casting (default) or the paper's depth comparison")
 
 
+def _given(**values) -> dict:
+    """The arguments the user set (None: keep the options' default)."""
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def options_from_args(args):
+    """The :class:`~servct_reg.pipeline.BuildOptions` the arguments ask for."""
+    from dataclasses import replace
+
+    from ..pipeline import BuildOptions
+
+    options = BuildOptions()
+    return replace(
+        options,
+        align=replace(options.align, **_given(n_starts=args.starts, seed=args.seed)),
+        reference=replace(options.reference, **_given(visibility=args.visibility)),
+        **_given(naming=args.naming, alignment=args.alignment, overlays=False if args.no_overlays else None),
+    )
+
+
+def _line(case: str, f: dict) -> str:
+    c = f["consensus"]
+    reasons = f" ({'; '.join(c['low_confidence_reasons'])})" if c["low_confidence_reasons"] else ""
+    return (f"{case} frame {f['id']:03d}: {c['n_inliers']}/{c['n_alignments']} inliers, "
+            f"spread {c['inlier_spread_px_max']:.3f} px, shift {f['final_params']['shift_mm']:+.2f} mm, "
+            f"confidence {c['confidence']}{reasons}")
+
+
 def run(args) -> int:
-    options = BuildOptions(naming=args.naming, overlays=not args.no_overlays, alignment=args.alignment)
-    align = replace(options.align, seed=args.seed, **({"n_starts": args.starts} if args.starts else {}))
-    options = replace(options, align=align, reference=replace(options.reference, visibility=args.visibility))
-    report = build_dataset(args.cases, args.out, options, force=args.force)
-    for case in report["cases"]:
+    from ..pipeline import build_dataset
+
+    result = build_dataset(args.cases, args.out, options_from_args(args), force=args.force)
+    for case in result.report["cases"]:
         for f in case["frames"]:
-            c = f["consensus"]
-            print(f"{case['case']} frame {f['id']:03d}: {c['n_inliers']}/{c['n_alignments']} inliers, "
-                  f"spread {c['inlier_spread_px_max']:.3f} px, shift {f['final_params']['shift_mm']:+.2f} mm, "
-                  f"confidence {c['confidence']}" + (f" ({'; '.join(c['low_confidence_reasons'])})"
-                                                     if c["low_confidence_reasons"] else ""))
-    print(f"wrote {args.out}")
+            print(_line(case["case"], f))
+    print(f"wrote {result.out}")
     return 0

@@ -1,0 +1,175 @@
+"""One frame through every stage (paper 2.3-2.8): :func:`build_frame` -> :class:`FrameResult`."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..align.consensus import Consensus, consensus
+from ..align.optimise import align_multistart
+from ..align.overlay import overlay_pair
+from ..align.photo import build_pyramid, photo_score, texture_fraction
+from ..baselines import compute_disparity
+from ..calibration import StereoCalibration
+from ..case import FrameInputs
+from ..ct.endoscope import EndoscopeGeometry
+from ..dataset import Frame, ReferenceMaps
+from ..errors import InputError
+from ..initial_pose import InitialPose
+from ..manual_alignment import read_manual_alignments
+from ..pose import ConstrainedPose
+from ..reference import StereoReference, render_reference
+from ..render import SurfaceScene
+from .geometry import FrameGeometry, frame_geometry
+from .inputs import read_rectified_pair
+from .options import BuildOptions
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """What :func:`build_frame` made and measured on one frame.
+
+    Attributes
+    ----------
+    frame : dataset.Frame
+        The rectified pair and its CT reference maps, as written to the dataset.
+    consensus : Consensus
+        The averaged pose, inliers, spread, per-pixel uncertainty, confidence.
+    scene : SurfaceScene
+        The CT surface the reference was rendered from.
+    endoscope : EndoscopeGeometry
+    initial_pose : InitialPose
+        The pose from the marks (or from the proposed marks).
+    alignments : list of Alignment or None
+        The automatic alignments (None with ``alignment="manual"``).
+    overlays : (blended, edges) pair of images or None
+    reference : StereoReference
+        The reference maps rendered at the consensus pose.
+    calibration : StereoCalibration
+        The calibration the frame was built with.
+    ct_spacing_mm : tuple
+        The CT's voxel size (x, y, z).
+    figures : dict
+        What every stage measured (the frame's entry of ``build_report.json``, without its id).
+    seconds : dict
+        Time per stage (the frame's entry of ``timings.json``).
+    """
+
+    frame: Frame
+    consensus: Consensus
+    scene: SurfaceScene
+    endoscope: EndoscopeGeometry
+    initial_pose: InitialPose
+    alignments: list | None
+    overlays: tuple | None
+    reference: StereoReference
+    calibration: StereoCalibration
+    ct_spacing_mm: tuple
+    figures: dict
+    seconds: dict
+
+    @property
+    def id(self) -> int:
+        return self.frame.id
+
+
+class _Stopwatch:
+    """Seconds per stage, in the order the stages ran."""
+
+    def __init__(self):
+        self.seconds = {}
+        self._t = time.perf_counter()
+
+    def __call__(self, name):
+        now = time.perf_counter()
+        self.seconds[name] = round(now - self._t, 3)
+        self._t = now
+
+
+def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: BuildOptions):
+    """The frame's alignments (manual, automatic or both pooled): poses, costs, automatic ones."""
+    poses, costs, automatic = [], [], None
+    if options.alignment in ("manual", "both"):
+        manual = read_manual_alignments(inputs.manual_alignments, geometry.pose)
+        pyramid = build_pyramid(left, right, stereo, (0,), options.align.photo)
+        poses += manual
+        costs += [photo_score(geometry.scene, p, pyramid[0], options.align.photo).cost for p in manual]
+    if options.alignment in ("auto", "both"):
+        automatic = align_multistart(geometry.scene, left, right, stereo, geometry.pose, options.align)
+        poses += [a.cam_from_ct for a in automatic]
+        costs += [a.cost for a in automatic]
+    return poses, costs, automatic
+
+
+def _params(pose: ConstrainedPose, cam_from_ct) -> dict:
+    p = pose.params(cam_from_ct)
+    return {"rotation_deg": np.rad2deg(p[:3]).round(4).tolist(), "shift_mm": round(float(p[3]), 4)}
+
+
+def _figures(geometry: FrameGeometry, poses, costs, cons: Consensus, ref, texture, options) -> dict:
+    """The frame's entry of ``build_report.json``: what every stage measured."""
+    init, pose = geometry.initial_pose, geometry.pose
+    return dict(
+        alignment_source=options.alignment,
+        segmentation=geometry.segmentation.summary(),
+        surface={k: v for k, v in geometry.surface.summary().items() if k != "seconds"},  # times: timings.json
+        endoscope={k: v for k, v in geometry.endoscope.to_dict().items() if k in (
+            "axis", "tip_face_centre", "tip_face_normal", "radius_mm", "bevel_deg", "axis_rms_mm")},
+        initial_pose={"baseline_mm": init.baseline_mm, "target_distance_mm": init.target_distance_mm,
+                      "target_angle_deg": init.target_angle_deg, "proposed_marks": init.proposed},
+        alignments=[{**_params(pose, p), "cost": round(float(c), 6)} for p, c in zip(poses, costs)],
+        consensus=cons.summary(),
+        final_params=_params(pose, cons.cam_from_ct),
+        cam_from_ct=cons.cam_from_ct.tolist(),
+        coverage=float(np.mean(np.isfinite(ref.disparity))),
+        texture_fraction=texture,
+    )
+
+
+def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions) -> FrameResult:
+    """Run every stage on one frame (paper 2.3-2.8).
+
+    Parameters
+    ----------
+    inputs : FrameInputs
+        The frame's files.
+    calibration : StereoCalibration
+        The case's calibration (rectifies raw images; gives the rig).
+    options : BuildOptions
+        Usually :func:`~servct_reg.pipeline.case_options` of the frame's case.
+
+    Returns
+    -------
+    FrameResult
+    """
+    if options.alignment in ("manual", "both") and inputs.manual_alignments is None:
+        raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no manual_alignments")
+    stereo = calibration.rectified
+    lap = _Stopwatch()
+    geometry = frame_geometry(inputs, calibration, options, lap)
+    left, right = read_rectified_pair(inputs, calibration)
+    estimates = {name: compute_disparity(name, left, right, stereo) for name in options.estimates}
+    lap("independent estimates")
+    poses, costs, automatic = _alignments(inputs, geometry, left, right, stereo, options)
+    lap("alignment")
+
+    scene = geometry.scene
+    best_view = scene.render_view(poses[int(np.argmin(costs))], stereo.K1, stereo.image_size)
+    texture = texture_fraction(left, best_view.hit, options.align.photo)
+    cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus)
+    ref = render_reference(scene, cons.cam_from_ct, stereo, options.reference)
+    lap("averaging and reference")
+
+    overlays = overlay_pair(scene, cons.cam_from_ct, stereo, left, right) if options.overlays else None
+    figures = _figures(geometry, poses, costs, cons, ref, texture, options)
+    log.info("frame %03d: %d/%d inlier alignments, spread %.3f px, confidence %s, shift %.2f mm",
+             inputs.id, cons.inliers.sum(), len(poses), float(np.max(cons.spread_px[cons.inliers])),
+             cons.confidence, figures["final_params"]["shift_mm"])
+    frame = Frame(inputs.id, left, right, stereo, {"CT": ReferenceMaps.from_reference(ref)})
+    return FrameResult(frame, cons, scene, geometry.endoscope, geometry.initial_pose, automatic, overlays, ref,
+                       calibration, geometry.ct_spacing_mm, figures, lap.seconds)

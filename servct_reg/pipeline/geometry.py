@@ -1,0 +1,162 @@
+"""The CT side of a frame (paper 2.3-2.4): one stage for ``servct-reg build`` and
+``servct-reg segment``.
+
+:func:`ct_stage` reads the CT, segments the tissue and the endoscope with the
+hand edits, extracts the tissue surface and measures the endoscope; with marks,
+the left-camera mark tells which end of the endoscope is the tip (docs/ct.md
+measures this rule against the tip rules that use the scan alone).
+:func:`frame_geometry` adds what the alignment starts from: the initial pose
+from the marks (or marks proposed from the tip) and the constrained pose.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+from ..calibration import StereoCalibration
+from ..case import FrameInputs
+from ..ct.endoscope import EndoscopeGeometry, EndoscopeOptions, locate_endoscope
+from ..ct.io import CTVolume, read_ct
+from ..ct.segment import Segmentation, SegmentationOptions, read_edits, segment
+from ..ct.surface import Surface, SurfaceOptions, extract_surface, surface_from_segmentation
+from ..initial_pose import InitialPose, initial_pose, propose_marks
+from ..markups import Marks, read_marks
+from ..pose import ConstrainedPose
+from ..render import SurfaceScene
+from .options import BuildOptions
+
+log = logging.getLogger(__name__)
+
+
+def _no_lap(name):
+    return None
+
+
+@dataclass(frozen=True, eq=False)
+class CTStage:
+    """One CT read, segmented, meshed and its endoscope measured (paper 2.3-2.4).
+
+    Attributes
+    ----------
+    ct : CTVolume
+    segmentation : Segmentation
+        Tissue and endoscope masks (with the hand edits applied).
+    surface : Surface
+        The tissue surface in LPS mm.
+    endoscope : EndoscopeGeometry
+        Shaft axis, tip face, radius.
+    marks : Marks or None
+        The frame's marks (checked to lie inside the CT), if given.
+    """
+
+    ct: CTVolume
+    segmentation: Segmentation
+    surface: Surface
+    endoscope: EndoscopeGeometry
+    marks: Marks | None
+
+    @property
+    def ct_spacing_mm(self) -> tuple:
+        """The CT's voxel size (x, y, z): the scale of the surface's own error."""
+        return tuple(float(s) for s in self.ct.spacing)
+
+
+def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptions | None = None,
+             surface: SurfaceOptions | None = None, endoscope: EndoscopeOptions | None = None,
+             surface_level_hu: float | None = None, lap=_no_lap) -> CTStage:
+    """Read a CT and run the CT half of the method on it (paper 2.3-2.4).
+
+    Parameters
+    ----------
+    ct_path : path
+        CT volume (NIfTI, NRRD, MHA) or DICOM series folder.
+    edits : path, optional
+        Hand-edited label map in the CT's geometry (1 add, 2 remove).
+    marks : path or Marks, optional
+        The frame's marks. Their left camera tells which end of the endoscope
+        is the tip (``tip_near_mm``) unless ``endoscope`` already gives a point.
+    segmentation, surface, endoscope : options of the three steps, optional
+        Defaults: the paper's (``SegmentationOptions()`` and so on).
+    surface_level_hu : float, optional
+        Iso-level of the surface; None: the segmentation's tissue threshold.
+    lap : callable, optional
+        Called with a step name after each step (the build's timings).
+
+    Returns
+    -------
+    CTStage
+
+    Raises
+    ------
+    InputError
+        Unreadable CT, edits or marks, marks outside the CT, no endoscope, ...
+    """
+    segmentation = segmentation or SegmentationOptions()
+    surface = surface or SurfaceOptions()
+    endoscope = endoscope or EndoscopeOptions()
+    ct = read_ct(ct_path)
+    if marks is not None:
+        marks = (marks if isinstance(marks, Marks) else read_marks(marks)).check_inside(ct)
+    label_map = read_edits(edits, ct) if edits is not None else None
+    seg = segment(ct, segmentation, label_map)
+    lap("segmentation")
+    if surface_level_hu is None:
+        mesh = surface_from_segmentation(ct, seg, surface)
+    else:
+        mesh = extract_surface(ct, seg.tissue, surface_level_hu, surface)
+    lap("surface")
+    if marks is not None and endoscope.tip_near_mm is None:
+        endoscope = replace(endoscope, tip_near_mm=tuple(float(x) for x in marks.left_camera))
+    geometry = locate_endoscope(ct, seg.endoscope, seg.tissue, endoscope)
+    return CTStage(ct, seg, mesh, geometry, marks)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameGeometry:
+    """The CT side of one frame: what the alignment starts from (paper 2.3-2.4)."""
+
+    segmentation: Segmentation
+    surface: Surface
+    scene: SurfaceScene
+    endoscope: EndoscopeGeometry
+    initial_pose: InitialPose
+    pose: ConstrainedPose  # the initial pose with the shaft axis and the bounds
+    ct_spacing_mm: tuple  # the CT's voxel size (x, y, z), the scale of the surface's own error
+
+
+def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
+                   lap=_no_lap) -> FrameGeometry:
+    """The CT stage of a frame, its surface as a scene, and its initial and constrained pose.
+
+    Parameters
+    ----------
+    inputs : FrameInputs
+        The frame's files (CT, hand edits, marks).
+    calibration : StereoCalibration
+        Gives the baseline that places the pinholes about the tip centre.
+    options : BuildOptions
+    lap : callable, optional
+        Called with a stage name after each stage (the build's timings).
+
+    Returns
+    -------
+    FrameGeometry
+    """
+    stereo = calibration.rectified
+    stage = ct_stage(inputs.ct, inputs.segmentation_edits, inputs.marks, segmentation=options.segmentation,
+                     surface=options.surface, endoscope=options.endoscope,
+                     surface_level_hu=options.surface_level_hu, lap=lap)
+    scene = SurfaceScene(stage.surface.vertices, stage.surface.triangles, source=f"{inputs.ct} surface")
+    endoscope, marks = stage.endoscope, stage.marks
+    if marks is None:
+        marks = propose_marks(endoscope, baseline_mm=stereo.baseline, source=f"{inputs.ct} (proposed marks)")
+        log.warning("frame %03d: no marks; camera points proposed from the tip geometry", inputs.id)
+    init = initial_pose(marks)
+    if options.camera_centre == "tip":
+        pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds,
+                               tip_centre=endoscope.tip_face_centre, baseline_mm=stereo.baseline)
+    else:  # "marks"
+        pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds)
+    lap("endoscope and marks")
+    return FrameGeometry(stage.segmentation, stage.surface, scene, endoscope, init, pose, stage.ct_spacing_mm)

@@ -1,0 +1,139 @@
+"""A build's inputs, checked before any work, and read once the work starts.
+
+:func:`check_inputs` runs first, on every frame of every case: the marks,
+image pairs (readable 8-bit colour PNGs of one size), hand edits and CT files
+(complete, with a readable header) and manual alignments, so that a bad file
+in the last frame is reported in seconds, not after the first frames' CT work.
+:func:`check_image_sizes` repeats the size check against each case's
+calibration as soon as it is known, still before any CT is read.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import SimpleITK as sitk
+
+from .. import pngio
+from ..calibration import CalibrationOptions, StereoCalibration, calibrate_stereo_folder
+from ..case import Case, FrameInputs
+from ..ct.completeness import check_volume_file
+from ..errors import InputError
+from ..manual_alignment import parse_manual_alignments
+from ..markups import read_marks
+from ..rectify import rectify_pair
+from .options import BuildOptions
+
+log = logging.getLogger(__name__)
+
+
+def _volume_size(path: Path) -> tuple | None:
+    """(x, y, z) size from a volume file's header, after checking the file is whole;
+    None for a DICOM folder (read in full later)."""
+    if path.is_dir():
+        return None
+    check_volume_file(path)
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(str(path))
+    try:
+        reader.ReadImageInformation()
+    except RuntimeError:
+        raise InputError(path, "cannot read the volume's header") from None
+    return tuple(int(s) for s in reader.GetSize())
+
+
+def _pair_size(inputs: FrameInputs) -> tuple:
+    """(width, height) of a frame's image pair; both decoded, of one size."""
+    left, right = pngio.read_bgr8(inputs.left), pngio.read_bgr8(inputs.right)
+    if left.shape != right.shape:
+        raise InputError(inputs.right, f"image is {right.shape[1]}x{right.shape[0]} but the left image "
+                                       f"{inputs.left.name} is {left.shape[1]}x{left.shape[0]}")
+    return left.shape[1], left.shape[0]
+
+
+def check_frame_inputs(inputs: FrameInputs, options: BuildOptions) -> tuple:
+    """Check one frame's files without any CT work; return its images' (width, height).
+
+    Raises
+    ------
+    InputError
+        Unreadable marks; unreadable, non-colour or differently sized images; an
+        incomplete or unreadable CT or edits file, or edits of another size than
+        the CT; unparsable manual alignments, or none when they are asked for.
+    """
+    if inputs.marks is not None:
+        read_marks(inputs.marks)
+    size = _pair_size(inputs)
+    ct_size = _volume_size(inputs.ct)
+    if inputs.segmentation_edits is not None:
+        edits_size = _volume_size(inputs.segmentation_edits)
+        if ct_size is not None and edits_size != ct_size:
+            raise InputError(inputs.segmentation_edits, f"label map is {edits_size} voxels but the CT "
+                                                        f"{inputs.ct.name} is {ct_size}")
+    if options.alignment in ("manual", "both"):
+        if inputs.manual_alignments is None:
+            raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no "
+                                                   "manual_alignments")
+        parse_manual_alignments(inputs.manual_alignments)
+    return size
+
+
+def check_inputs(cases, options: BuildOptions) -> dict:
+    """Check every frame of every case (:func:`check_frame_inputs`) before any work.
+
+    Returns
+    -------
+    dict
+        Per case name, per image kind (``"raw"``, ``"rectified"``), the images'
+        (width, height): one per kind, as one calibration serves the case.
+    """
+    sizes = {}
+    for case in cases:
+        seen = {}  # image kind -> (size, the first frame of that size)
+        for inputs in case.frames:
+            size = check_frame_inputs(inputs, options)
+            first_size, first = seen.setdefault(inputs.images, (size, inputs))
+            if size != first_size:
+                raise InputError(inputs.left, f"image is {size[0]}x{size[1]} but frame {first.id}'s "
+                                              f"{first.left.name} is {first_size[0]}x{first_size[1]} "
+                                              "(one calibration serves the case)")
+        sizes[case.name] = {kind: size for kind, (size, _) in seen.items()}
+    return sizes
+
+
+def check_image_sizes(case: Case, sizes: dict, calibration: StereoCalibration) -> None:
+    """Raise :class:`InputError` when a case's images are not of its calibration's size.
+
+    ``sizes`` is this case's entry of :func:`check_inputs`.
+    """
+    expected = {"raw": tuple(int(s) for s in calibration.image_size),
+                "rectified": tuple(int(s) for s in calibration.rectified.image_size)}
+    for inputs in case.frames:
+        w, h = sizes[inputs.images]
+        cw, ch = expected[inputs.images]
+        if (w, h) != (cw, ch):
+            raise InputError(inputs.left, f"image is {w}x{h} but the calibration is for {cw}x{ch} "
+                                          f"({inputs.images} images)")
+
+
+def load_calibration(case: Case) -> StereoCalibration:
+    """The case's stereo calibration: read from its file, or computed from its chessboards."""
+    src = case.calibration
+    if src.file is not None:
+        return StereoCalibration.read_json(src.file)
+    options = CalibrationOptions(board=src.board, square_mm=src.square_mm)
+    calibration = calibrate_stereo_folder(src.chessboard_dir, options)
+    log.info("calibration from %s:\n%s", src.chessboard_dir, calibration.report())
+    return calibration
+
+
+def read_rectified_pair(inputs: FrameInputs, calibration: StereoCalibration):
+    """A frame's image pair, rectified with ``calibration`` (or checked, if already rectified)."""
+    left = pngio.read_bgr8(inputs.left)
+    right = pngio.read_bgr8(inputs.right)
+    if inputs.images == "raw":
+        return rectify_pair(calibration, left, right, sources=(str(inputs.left), str(inputs.right)))
+    calibration.rectified.check_image_size(left.shape, inputs.left)
+    calibration.rectified.check_image_size(right.shape, inputs.right)
+    return left, right

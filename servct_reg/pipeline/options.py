@@ -1,0 +1,73 @@
+"""What ``servct-reg build`` can be told: :class:`BuildOptions`, checked when made."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from .. import optioncheck as check
+from ..align.consensus import ConsensusOptions
+from ..align.optimise import AlignOptions
+from ..baselines import METHODS
+from ..case import Case
+from ..ct.endoscope import EndoscopeOptions
+from ..ct.segment import SegmentationOptions
+from ..ct.surface import SurfaceOptions
+from ..dataset import NAMINGS
+from ..errors import InputError
+from ..pose import PoseBounds
+from ..reference import ReferenceOptions
+
+_NESTED = {"segmentation": SegmentationOptions, "surface": SurfaceOptions, "endoscope": EndoscopeOptions,
+           "bounds": PoseBounds, "align": AlignOptions, "consensus": ConsensusOptions,
+           "reference": ReferenceOptions}
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """Everything ``servct-reg build`` can be told, with the paper's defaults.
+
+    Every value is checked when the options are made (an impossible one raises
+    :class:`~servct_reg.errors.InputError` naming it), so a bad setting is
+    refused before any CT is read.
+    """
+
+    segmentation: SegmentationOptions = field(default_factory=SegmentationOptions)
+    surface: SurfaceOptions = field(default_factory=SurfaceOptions)
+    endoscope: EndoscopeOptions = field(default_factory=EndoscopeOptions)
+    bounds: PoseBounds = field(default_factory=PoseBounds)
+    align: AlignOptions = field(default_factory=AlignOptions)
+    consensus: ConsensusOptions = field(default_factory=ConsensusOptions)
+    reference: ReferenceOptions = field(default_factory=ReferenceOptions)
+    estimates: tuple = ("sgbm", "quasidense")  # independent disparities for the outlier rule
+    alignment: str = "auto"  # "auto" (multi-start), "manual" (the case's file), or "both" pooled
+    camera_centre: str = "tip"  # "tip": pinholes symmetric about the measured tip; "marks": the paper's clicked point
+    surface_level_hu: float | None = None  # iso-level of the surface; None: the tissue threshold (paper)
+    naming: str = "reference"
+    overlays: bool = True
+
+    def __post_init__(self):
+        for name, cls in _NESTED.items():
+            check.instance(name, getattr(self, name), cls)
+        check.choice("alignment", self.alignment, ("auto", "manual", "both"))
+        check.choice("camera_centre", self.camera_centre, ("tip", "marks"))
+        check.choice("naming", self.naming, tuple(NAMINGS))
+        if not isinstance(self.estimates, (tuple, list)):
+            raise InputError("estimates", f"must be a tuple of method names, got {self.estimates!r}")
+        unknown = [m for m in self.estimates if m not in METHODS]
+        if unknown:
+            raise InputError("estimates", f"must be among {', '.join(METHODS)}, got {unknown}")
+        if self.surface_level_hu is not None:
+            check.number("surface_level_hu", self.surface_level_hu)
+        if not isinstance(self.overlays, bool):
+            raise InputError("overlays", f"must be True or False, got {self.overlays!r}")
+
+
+def case_options(case: Case, options: BuildOptions) -> BuildOptions:
+    """``options`` with what the case file says about its endoscope (scope angle,
+    shaft diameter) filled in where the options leave it open."""
+    endo = options.endoscope
+    if endo.scope_angle_deg is None and case.scope_angle_deg is not None:
+        endo = replace(endo, scope_angle_deg=case.scope_angle_deg)
+    if endo.shaft_diameter_mm is None and case.endoscope_diameter_mm is not None:
+        endo = replace(endo, shaft_diameter_mm=case.endoscope_diameter_mm)
+    return replace(options, endoscope=endo)

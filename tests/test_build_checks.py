@@ -1,0 +1,121 @@
+"""``build_dataset`` checks every frame's inputs, then the calibration, before any CT
+work: a bad file in the LAST frame is reported without a CT read or a calibration
+computed. Ground truth: the phantom's case files, with one of them broken."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from servct_reg import pipeline
+from servct_reg.cli import main
+from servct_reg.errors import InputError
+from servct_reg.pipeline import BuildOptions, build_dataset
+
+KEYS = ("ct", "left", "right", "marks", "segmentation_edits", "manual_alignments")
+
+
+def _case(tmp_path, phantom, last: dict) -> str:
+    """A two-frame case of the phantom's frame 1 twice; the second frame's files
+    replaced by ``last`` (key -> path)."""
+    f = phantom.case.frames[0]
+    files = {k: getattr(f, k) for k in KEYS}
+    lines = ['name = "Experiment_1"', "scope_angle_deg = 30.0", "[calibration]",
+             f'chessboard_dir = "{phantom.case.calibration.chessboard_dir}"', 'board = "9x6"', "square_mm = 2.5"]
+    for fid, frame_files in ((1, files), (2, {**files, **last})):
+        lines += ["[[frames]]", f"id = {fid}", 'images = "raw"']
+        lines += [f'{k} = "{p}"' for k, p in frame_files.items()]
+    path = tmp_path / "case.toml"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return str(path)
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Fail the test if the build reads a CT or computes a calibration."""
+    def forbidden(*args, **kwargs):
+        raise AssertionError("work started before the inputs were checked")
+    monkeypatch.setattr(pipeline.geometry, "read_ct", forbidden)
+    monkeypatch.setattr(pipeline.run, "load_calibration", forbidden)
+
+
+def _broken(tmp_path, phantom, kind):
+    """A broken copy of one of frame 1's files: (case key, path, expected message)."""
+    f = phantom.case.frames[0]
+    if kind == "marks":
+        p = tmp_path / "marks.mrk.json"
+        p.write_text('{"markups": [', encoding="utf-8")
+        return "marks", p, "JSON"
+    if kind == "marks missing a label":
+        p = tmp_path / "marks.mrk.json"
+        p.write_text(json.dumps({"left_camera": [0, 0, 0], "right_camera": [4, 0, 0]}), encoding="utf-8")
+        return "marks", p, "missing mark"
+    if kind == "right image size":
+        p = tmp_path / "right.png"
+        image = cv2.imread(str(f.right))
+        cv2.imwrite(str(p), image[:-2])
+        return "right", p, "but the left image"
+    if kind == "left image not a PNG":
+        p = tmp_path / "left.png"
+        p.write_bytes(b"GIF89a" + bytes(100))
+        return "left", p, "not a PNG"
+    if kind == "grey left image":
+        p = tmp_path / "left.png"
+        cv2.imwrite(str(p), np.zeros((8, 8), np.uint8))
+        return "left", p, "8-bit 3-channel"
+    if kind == "truncated edits":
+        p = tmp_path / "edits.nii.gz"
+        data = f.segmentation_edits.read_bytes()
+        p.write_bytes(data[: len(data) // 2])
+        return "segmentation_edits", p, ""
+    if kind == "manual alignments":
+        p = tmp_path / "alignments.json"
+        p.write_text(json.dumps({"alignments": [{"rotation_deg": [1, 2]}]}), encoding="utf-8")
+        return "manual_alignments", p, "alignment #1"
+    raise ValueError(kind)
+
+
+KINDS = ["marks", "marks missing a label", "right image size", "left image not a PNG", "grey left image",
+         "truncated edits", "manual alignments"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_bad_file_in_the_last_frame_is_reported_before_any_work(kind, phantom_expt1, tmp_path, no_work):
+    key, path, message = _broken(tmp_path, phantom_expt1, kind)
+    case = _case(tmp_path, phantom_expt1, {key: path})
+    options = BuildOptions(alignment="both" if key == "manual_alignments" else "auto")
+    with pytest.raises(InputError) as info:
+        build_dataset(case, tmp_path / "out", options)
+    assert str(info.value).startswith(str(path)), str(info.value)
+    assert message in str(info.value) and "\n" not in str(info.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_mixed_image_sizes_across_frames_are_refused_before_any_work(phantom_expt1, tmp_path, no_work):
+    f = phantom_expt1.case.frames[0]
+    for side in ("left", "right"):
+        cv2.imwrite(str(tmp_path / f"{side}.png"), cv2.imread(str(getattr(f, side)))[:, :-4])
+    case = _case(tmp_path, phantom_expt1, {"left": tmp_path / "left.png", "right": tmp_path / "right.png"})
+    with pytest.raises(InputError, match=r"left.png: image is \d+x\d+ but frame 1's left.png is \d+x\d+ \(one calibration"):
+        build_dataset(case, tmp_path / "out")
+
+
+def test_manual_alignments_asked_for_but_not_listed(phantom_expt1, tmp_path, no_work):
+    case = _case(tmp_path, phantom_expt1, {})
+    text = (tmp_path / "case.toml").read_text(encoding="utf-8")
+    last = text.rindex("manual_alignments")
+    (tmp_path / "case.toml").write_text(text[:last] + text[last:].split("\n", 1)[1], encoding="utf-8")
+    with pytest.raises(InputError, match="frame 2: manual alignment asked for"):
+        build_dataset(case, tmp_path / "out", BuildOptions(alignment="manual"))
+
+
+def test_an_output_inside_an_input_is_refused_before_any_work(phantom_expt1, tmp_path, capsys, no_work):
+    case = _case(tmp_path, phantom_expt1, {})
+    chessboards = phantom_expt1.case.calibration.chessboard_dir
+    before = sorted(p.name for p in chessboards.iterdir())
+    assert main(["build", case, "--out", str(chessboards / "dataset"), "--force"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "input" in err
+    assert sorted(p.name for p in chessboards.iterdir()) == before
+
