@@ -26,11 +26,12 @@ from servct_reg.phantom.truth import load_truth
 PRESETS = ("small", "full")
 
 
-def parser(doc: str, phantom: bool = False, preset: str = "small", preset_help: str = "") -> argparse.ArgumentParser:
-    """The common command line; ``phantom`` adds ``--phantom``."""
+def parser(doc: str, phantom: bool = False, preset: str = "small", preset_help: str = "",
+           out: str = "docs/figures") -> argparse.ArgumentParser:
+    """The common command line; ``phantom`` adds ``--phantom``, ``out`` is the default output folder."""
     p = argparse.ArgumentParser(description=doc.strip().splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    p.add_argument("--out", type=Path, default=Path("docs/figures"), help="output folder (default docs/figures)")
+    p.add_argument("--out", type=Path, default=Path(out), help=f"output folder (default {out})")
     p.add_argument("--preset", choices=PRESETS, default=preset,
                    help=preset_help or f"phantom preset to generate (default {preset})")
     if phantom:
