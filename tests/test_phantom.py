@@ -329,6 +329,7 @@ def test_ct_anatomy_projects_where_the_images_show_it(phantom, ct_surface):
 
 
 def test_truth_geometry_is_consistent(phantom):
+    # Ground truth: phantom (its truth.json), checked against OpenCV's stereoRectify and the marks rule.
     frame, truth = phantom.frame, phantom.truth
     rig, rect_R1 = truth.rig, truth.R1
     assert np.allclose(frames.camera_centre(frame.left_raw_from_ct), frame.pinholes[0], atol=1e-9)
@@ -360,6 +361,7 @@ def test_truth_geometry_is_consistent(phantom):
 
 
 def test_reference_maps_are_the_true_surface_rendered_in_the_true_rectified_rig(phantom):
+    # Ground truth: phantom (the true surface, rig and pose; OpenCV's remap for the images).
     truth, frame = phantom.truth, phantom.frame
     [experiment] = read_dataset(truth.reference_dir)
     assert experiment.name == "Experiment_1" and experiment.frame_ids == [1]
@@ -433,6 +435,7 @@ def test_truth_renderer_matches_a_closed_form_scene(phantom):
 
 
 def test_depths_span_the_papers_range(phantom):
+    # Ground truth: phantom (truth/reference) against the paper's depth range.
     # On the reference depth map read back from truth/, not the numbers the
     # generator recorded (sample_view already required those before accepting the pose).
     [experiment] = read_dataset(phantom.truth.reference_dir)
@@ -446,6 +449,7 @@ def test_depths_span_the_papers_range(phantom):
 
 
 def test_images_are_plausible(phantom):
+    # Ground truth: none (image statistics of the phantom's raw pair).
     left = cv2.imread(str(phantom.inputs.left))
     right = cv2.imread(str(phantom.inputs.right))
     for image in (left, right):
@@ -461,6 +465,7 @@ def test_images_are_plausible(phantom):
 
 
 def test_chessboards_are_found_by_opencv(phantom):
+    # Ground truth: none (OpenCV's detector must find the phantom's boards).
     folder = phantom.case.calibration.chessboard_dir
     paths = sorted(folder.glob("left/*.png")) + sorted(folder.glob("right/*.png"))
     found = [cv2.findChessboardCornersSB(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), (9, 6))[0] for p in paths]
@@ -474,6 +479,7 @@ def _tree_digest(root: Path) -> dict:
 
 
 def test_same_seed_same_bytes(tmp_path):
+    # Ground truth: none (determinism: two generations, byte for byte).
     # A coarse Experiment 2 phantom (0 degree scope), twice.
     options = PhantomOptions(experiment=2, frames=1, seed=3, preset="small", calibration_pairs=1,
                              ct_geometry=CTGeometry((108, 108, 80), (2.0, 2.0, 1.9)), surface_spacing_mm=1.2)
@@ -500,6 +506,7 @@ def test_another_seed_differs():
 
 
 def test_command_line_refuses_an_existing_output_and_bad_options(tmp_path, capsys):
+    # Ground truth: none (the command line's refusals).
     (tmp_path / "exists").mkdir()
     assert main(["phantom", str(tmp_path / "exists"), "--preset", "small"]) == 2
     assert "already exists" in capsys.readouterr().err
