@@ -80,7 +80,8 @@ def main(argv=None):
              "| spread (px) | shift (mm) | true offset (mm) | texture | confidence |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['id']:03d} | {r['experiment']} | {r['initial_rms_disparity_px']:.2f} "
+        lines.append(f"| {r['id']:03d} | {r['experiment'].removeprefix('Experiment_')} "
+                     f"| {r['initial_rms_disparity_px']:.2f} "
                      f"| {r['rms_disparity_px']:.3f} | {r['rms_depth_mm']:.3f} | "
                      f"{r['all_rms_disparity_px']:.2f} | {r['scored_fraction']:.0%} | {r['spread_px']:.3f} | "
                      f"{r['shift_mm']:.2f} | {r['true_offset_mm']:.2f} | {r['texture_fraction']:.2f} "
