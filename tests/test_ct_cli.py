@@ -78,3 +78,42 @@ def test_same_inputs_give_the_same_bytes(case, tmp_path):
         assert main(["segment", str(d / "ct.nrrd"), "--out", str(out)]) == 0
     for f in sorted(outs[0].iterdir()):
         assert f.read_bytes() == (outs[1] / f.name).read_bytes(), f.name
+
+
+def test_segment_uses_the_left_mark_as_the_tip_hint(case, tmp_path):
+    # The same CT stage as the build (servct_reg.pipeline.ct_stage): with marks, the
+    # left camera mark decides the tip end.
+    d, ct, scope = case
+    across = np.cross(scope.axis, [1.0, 0, 0])
+    across *= 2.0 / np.linalg.norm(across)  # 2 mm from the axis, on the face
+    marks = Marks(scope.face_centre - across, scope.face_centre + across, scope.face_centre + 20 * scope.axis)
+    write_marks(tmp_path / "marks.mrk.json", marks)
+    out = tmp_path / "seg"
+    assert main(["segment", str(d / "ct.nrrd"), "--out", str(out), "--marks", str(tmp_path / "marks.mrk.json")]) == 0
+    g = read_endoscope_json(out / "endoscope.json")
+    assert g.tip_rule == "hint"
+    assert np.linalg.norm(g.tip_face_centre - scope.face_centre) < 0.25 * S.SPACING.min()
+    report = json.loads((out / "segmentation.json").read_text(encoding="utf-8"))
+    assert report["marks"]["left_axis_mm"] == pytest.approx(2.0, abs=0.3)
+
+
+def test_segment_defaults_are_the_options_defaults(capsys):
+    # Unset arguments keep the library's defaults, and the help text quotes them.
+    from servct_reg.cli import build_parser
+    from servct_reg.commands import segment as command
+    from servct_reg.ct.endoscope import EndoscopeOptions
+    from servct_reg.ct.segment import SegmentationOptions
+    from servct_reg.ct.surface import SurfaceOptions
+
+    args = build_parser().parse_args(["segment", "ct.nii.gz", "--out", "o"])
+    options = command.options_from_args(args)
+    assert options == {"segmentation": SegmentationOptions(), "surface": SurfaceOptions(),
+                       "endoscope": EndoscopeOptions()}
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["segment", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    seg, surf = SegmentationOptions(), SurfaceOptions()
+    for quoted in (f"(default {seg.tissue_threshold_hu:g})", f"(default {seg.endoscope_threshold_hu:g})",
+                   f"(default {seg.endoscope_margin_mm:g})", f"default {surf.target_triangles})",
+                   f"(default {surf.step_size})"):
+        assert quoted in text, quoted
