@@ -66,7 +66,8 @@ def tissue_sdf(p):
     d = np.maximum(body, -cavity)
     organs = [_sphere(p, np.array([-55.0, 15.0, -30.0]), 55.0), _sphere(p, np.array([70.0, 35.0, 60.0]), 32.0),
               _sphere(p, np.array([60.0, 30.0, -70.0]), 30.0),
-              _torus(p, np.array([-10.0, 5.0, 70.0]), 38.0, 13.0), _torus(p, np.array([25.0, 10.0, 5.0]), 30.0, 11.0)]  # fmt: skip
+              _torus(p, np.array([-10.0, 5.0, 70.0]), 38.0, 13.0),
+              _torus(p, np.array([25.0, 10.0, 5.0]), 30.0, 11.0)]
     return np.minimum(d, np.minimum.reduce(organs))
 
 

@@ -37,8 +37,8 @@ def terrain_mesh(n: int = 708):
     Z -= 14 * (step(X - 2) - step(X - 10)) * step(40 - np.abs(Y))
     V = np.stack([X, Y, Z], -1).reshape(-1, 3)
     i = np.arange(n - 1)
-    I, J = np.meshgrid(i, i)
-    a = (I * n + J).ravel()
+    rows, cols = np.meshgrid(i, i)
+    a = (rows * n + cols).ravel()
     b, c = a + 1, a + n
     d = c + 1
     F = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)])
@@ -141,7 +141,8 @@ def main(argv=None):
     occluded = np.mean(ref.occlusion_left == Occlusion.OCCLUDED) * 100
     print(f"# Reference rendering, 720x576, {len(F):,} triangles ({occluded:.1f} % of left pixels occluded)")
     print(f"scene build: ours {build_ours * 1e3:.0f} ms, trimesh+embreex {build_alt * 1e3:.0f} ms (once per mesh)")
-    print(f"agreement: depth max |diff| {depth_diff:.2e} mm; occlusion codes equal on {agree_l:.3f} % (L), {agree_r:.3f} % (R)")
+    print(f"agreement: depth max |diff| {depth_diff:.2e} mm; "
+          f"occlusion codes equal on {agree_l:.3f} % (L), {agree_r:.3f} % (R)")
     print("| implementation | median ms per frame |")
     print("|---|---|")
     print(f"| servct_reg (Open3D RaycastingScene) | {ours:.0f} |")

@@ -87,7 +87,7 @@ class ReferenceMaps:
     occlusion_right: np.ndarray
 
     @classmethod
-    def from_reference(cls, reference: StereoReference) -> "ReferenceMaps":
+    def from_reference(cls, reference: StereoReference) -> ReferenceMaps:
         """The maps of a rendered :class:`~servct_reg.reference.StereoReference`."""
         return cls(
             depth_left=np.asarray(reference.depth_left, dtype=np.float64),

@@ -138,7 +138,7 @@ class EndoscopeGeometry:
         return {"coordinate_system": "LPS", "units": "mm", **to_jsonable(self)}  # NaN -> None (strict JSON)
 
     @classmethod
-    def from_dict(cls, d: dict, source="endoscope") -> "EndoscopeGeometry":
+    def from_dict(cls, d: dict, source="endoscope") -> EndoscopeGeometry:
         try:
             kw = {}
             for name, f in cls.__dataclass_fields__.items():

@@ -70,7 +70,7 @@ class SegmentationOptions:
     def __post_init__(self):
         self.validate()  # refused when made, before any CT is read
 
-    def validate(self) -> "SegmentationOptions":
+    def validate(self) -> SegmentationOptions:
         for name in ("tissue_threshold_hu", "endoscope_threshold_hu", "endoscope_margin_mm"):
             if not np.isfinite(getattr(self, name)):
                 raise InputError(name, "must be finite")
