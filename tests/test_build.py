@@ -33,6 +33,7 @@ def test_build_writes_the_dataset_and_reruns_identically(phantom_expt1, tmp_path
     report = json.loads(files["build_report.json"])
     f = report["cases"][0]["frames"][0]
     assert f["consensus"]["n_alignments"] == 2 and f["alignment_source"] == "auto"
+    assert f["endoscope"]["tip_rule"] == "hint"  # the left mark tells the tip end, as in `segment`
     manifest = json.loads(files["manifest.json"])[0]
     assert "frames/001/ct.nii.gz" in manifest["inputs_sha256"] and manifest["options"]["align"]["n_starts"] == 2
     std = decode_subpixel(read_uint16(out / "Uncertainty/Experiment_1/DisparityStd/001.png"))

@@ -119,7 +119,7 @@ def _figures(geometry: FrameGeometry, poses, costs, cons: Consensus, ref, textur
         segmentation=geometry.segmentation.summary(),
         surface={k: v for k, v in geometry.surface.summary().items() if k != "seconds"},  # times: timings.json
         endoscope={k: v for k, v in geometry.endoscope.to_dict().items() if k in (
-            "axis", "tip_face_centre", "tip_face_normal", "radius_mm", "bevel_deg", "axis_rms_mm")},
+            "axis", "tip_face_centre", "tip_face_normal", "radius_mm", "bevel_deg", "axis_rms_mm", "tip_rule")},
         initial_pose={"baseline_mm": init.baseline_mm, "target_distance_mm": init.target_distance_mm,
                       "target_angle_deg": init.target_angle_deg, "proposed_marks": init.proposed},
         alignments=[{**_params(pose, p), "cost": round(float(c), 6)} for p, c in zip(poses, costs)],
