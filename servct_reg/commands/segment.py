@@ -57,48 +57,15 @@ def options_from_args(args) -> dict:
     }
 
 
-def _report(args, stage) -> dict:
-    from .. import initial_pose
-
-    ct, seg = stage.ct, stage.segmentation
-    report = {
-        "ct": str(args.ct),
-        "ct_size": list(ct.size),
-        "ct_spacing_mm": ct.spacing.tolist(),
-        "edits": args.edits,
-        "segmentation": seg.summary(),
-        # Timings go to the log, not the file: same inputs, same bytes.
-        "surface": {k: v for k, v in stage.surface.summary().items() if k != "seconds"},
-        "endoscope": stage.endoscope.to_dict(),
-    }
-    if stage.marks is not None:
-        report["marks"] = {"file": str(args.marks), **initial_pose.marks_on_tip(stage.marks, stage.endoscope)}
-    return report
-
-
 def run(args) -> int:
-    import json
     import logging
 
-    from .. import initial_pose, markups
-    from ..ct.io import write_volume
-    from ..jsonio import to_jsonable
-    from ..outputs import atomic_dir, prepare_output
-    from ..pipeline import ct_stage
+    from ..outputs import prepare_output
+    from ..pipeline import ct_stage, write_ct_stage
 
     inputs = [p for p in (args.ct, args.edits, args.marks) if p is not None]
     out = prepare_output(args.out, inputs=inputs, force=args.force)
     stage = ct_stage(args.ct, args.edits, args.marks, **options_from_args(args))
-    report = _report(args, stage)
-    with atomic_dir(out, force=args.force) as tmp:
-        write_volume(stage.segmentation.tissue, stage.ct, tmp / "tissue.nii.gz")
-        write_volume(stage.segmentation.endoscope, stage.ct, tmp / "endoscope.nii.gz")
-        stage.surface.write(tmp / f"surface.{args.mesh_format}")
-        stage.endoscope.write_json(tmp / "endoscope.json")
-        if args.propose_marks is not None:
-            proposal = initial_pose.propose_marks(stage.endoscope, args.propose_marks,
-                                                  source=str(out / "proposed_marks"))
-            markups.write_marks(tmp / "proposed_marks.mrk.json", proposal)
-        (tmp / "segmentation.json").write_text(json.dumps(to_jsonable(report), indent=2) + "\n", encoding="utf-8")
+    write_ct_stage(stage, out, args.mesh_format, args.propose_marks, force=args.force)
     logging.getLogger(__name__).info("wrote %s", out)
     return 0

@@ -12,7 +12,8 @@ uncertainty, overlay images and a report beside the SERV-CT folders.
 
 Modules: :mod:`.options` (:class:`BuildOptions`), :mod:`.inputs` (checks
 before any work, calibration, image pairs), :mod:`.geometry` (the CT stage,
-shared with ``servct-reg segment``), :mod:`.frame` (one frame),
+shared with ``servct-reg segment``, which writes it with :mod:`.ct_outputs`),
+:mod:`.frame` (one frame),
 :mod:`.extras` (what is written beside the SERV-CT folders) and :mod:`.run`
 (:func:`build_dataset`); manual alignments are read by
 :mod:`servct_reg.manual_alignment` and the manifest made by
@@ -21,16 +22,24 @@ shared with ``servct-reg segment``), :mod:`.frame` (one frame),
 
 from ..manual_alignment import parse_manual_alignments, read_manual_alignments
 from ..provenance import manifest
+from .ct_outputs import write_ct_stage
 from .extras import OVERLAY_DIR, UNCERTAINTY_DIR
 from .frame import FrameResult, build_frame
 from .geometry import CTStage, FrameGeometry, ct_stage, frame_geometry
-from .inputs import check_frame_inputs, check_image_sizes, check_inputs, load_calibration, read_rectified_pair
+from .inputs import (
+    check_frame_inputs,
+    check_image_sizes,
+    check_inputs,
+    check_manual_alignments,
+    load_calibration,
+    read_rectified_pair,
+)
 from .options import BuildOptions, case_options
 from .run import BuildResult, CaseResult, build_dataset
 
 __all__ = [
     "BuildOptions", "BuildResult", "CTStage", "CaseResult", "FrameGeometry", "FrameResult", "OVERLAY_DIR",
     "UNCERTAINTY_DIR", "build_dataset", "build_frame", "case_options", "check_frame_inputs", "check_image_sizes",
-    "check_inputs", "ct_stage", "frame_geometry", "load_calibration", "manifest", "parse_manual_alignments",
-    "read_manual_alignments", "read_rectified_pair",
+    "check_inputs", "check_manual_alignments", "ct_stage", "frame_geometry", "load_calibration", "manifest",
+    "parse_manual_alignments", "read_manual_alignments", "read_rectified_pair", "write_ct_stage",
 ]

@@ -17,14 +17,13 @@ from ..calibration import StereoCalibration
 from ..case import FrameInputs
 from ..ct.endoscope import EndoscopeGeometry
 from ..dataset import Frame, ReferenceMaps
-from ..errors import InputError
 from ..initial_pose import InitialPose
 from ..manual_alignment import read_manual_alignments
 from ..pose import ConstrainedPose
 from ..reference import StereoReference, render_reference
 from ..render import SurfaceScene
 from .geometry import FrameGeometry, frame_geometry
-from .inputs import read_rectified_pair
+from .inputs import check_manual_alignments, read_rectified_pair
 from .options import BuildOptions
 
 log = logging.getLogger(__name__)
@@ -147,8 +146,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     -------
     FrameResult
     """
-    if options.alignment in ("manual", "both") and inputs.manual_alignments is None:
-        raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no manual_alignments")
+    check_manual_alignments(inputs, options)  # before the CT work, also when called alone
     stereo = calibration.rectified
     lap = _Stopwatch()
     geometry = frame_geometry(inputs, calibration, options, lap)

@@ -12,6 +12,7 @@ from the marks (or marks proposed from the tip) and the constrained pose.
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass, replace
 
 from ..calibration import StereoCalibration
@@ -20,7 +21,7 @@ from ..ct.endoscope import EndoscopeGeometry, EndoscopeOptions, locate_endoscope
 from ..ct.io import CTVolume, read_ct
 from ..ct.segment import Segmentation, SegmentationOptions, read_edits, segment
 from ..ct.surface import Surface, SurfaceOptions, extract_surface, surface_from_segmentation
-from ..initial_pose import InitialPose, initial_pose, propose_marks
+from ..initial_pose import InitialPose, initial_pose, marks_on_tip, propose_marks
 from ..markups import Marks, read_marks
 from ..pose import ConstrainedPose
 from ..render import SurfaceScene
@@ -48,6 +49,8 @@ class CTStage:
         Shaft axis, tip face, radius.
     marks : Marks or None
         The frame's marks (checked to lie inside the CT), if given.
+    edits : str or None
+        The hand-edit label map applied, if any.
     """
 
     ct: CTVolume
@@ -55,11 +58,30 @@ class CTStage:
     surface: Surface
     endoscope: EndoscopeGeometry
     marks: Marks | None
+    edits: str | None = None
 
     @property
     def ct_spacing_mm(self) -> tuple:
         """The CT's voxel size (x, y, z): the scale of the surface's own error."""
         return tuple(float(s) for s in self.ct.spacing)
+
+    def summary(self) -> dict:
+        """What every step measured, JSON-ready (``servct-reg segment``'s ``segmentation.json``).
+
+        Timings are left out (they go to the log): same inputs, same bytes.
+        """
+        report = {
+            "ct": self.ct.source,
+            "ct_size": list(self.ct.size),
+            "ct_spacing_mm": self.ct.spacing.tolist(),
+            "edits": self.edits,
+            "segmentation": self.segmentation.summary(),
+            "surface": {k: v for k, v in self.surface.summary().items() if k != "seconds"},
+            "endoscope": self.endoscope.to_dict(),
+        }
+        if self.marks is not None:
+            report["marks"] = {"file": self.marks.source, **marks_on_tip(self.marks, self.endoscope)}
+        return report
 
 
 def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptions | None = None,
@@ -109,7 +131,7 @@ def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptio
     if marks is not None and endoscope.tip_near_mm is None:
         endoscope = replace(endoscope, tip_near_mm=tuple(float(x) for x in marks.left_camera))
     geometry = locate_endoscope(ct, seg.endoscope, seg.tissue, endoscope)
-    return CTStage(ct, seg, mesh, geometry, marks)
+    return CTStage(ct, seg, mesh, geometry, marks, None if edits is None else os.fspath(edits))
 
 
 @dataclass(frozen=True, eq=False)

@@ -71,12 +71,17 @@ def check_frame_inputs(inputs: FrameInputs, options: BuildOptions) -> tuple:
         if ct_size is not None and edits_size != ct_size:
             raise InputError(inputs.segmentation_edits, f"label map is {edits_size} voxels but the CT "
                                                         f"{inputs.ct.name} is {ct_size}")
-    if options.alignment in ("manual", "both"):
-        if inputs.manual_alignments is None:
-            raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no "
-                                                   "manual_alignments")
-        parse_manual_alignments(inputs.manual_alignments)
+    check_manual_alignments(inputs, options)
     return size
+
+
+def check_manual_alignments(inputs: FrameInputs, options: BuildOptions) -> None:
+    """When ``options`` use manual alignments, the frame must list a parseable file of them."""
+    if options.alignment not in ("manual", "both"):
+        return
+    if inputs.manual_alignments is None:
+        raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no manual_alignments")
+    parse_manual_alignments(inputs.manual_alignments)
 
 
 def check_inputs(cases, options: BuildOptions) -> dict:
