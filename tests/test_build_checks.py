@@ -119,3 +119,23 @@ def test_an_output_inside_an_input_is_refused_before_any_work(phantom_expt1, tmp
     assert err.count("\n") == 1 and "input" in err
     assert sorted(p.name for p in chessboards.iterdir()) == before
 
+
+
+def test_images_of_another_size_than_the_calibration_are_refused_before_any_ct(phantom_expt1, tmp_path,
+                                                                                 monkeypatch):
+    calibration = pipeline.load_calibration(phantom_expt1.case)
+    calibration.write_json(tmp_path / "calibration.json")
+    doc = json.loads((tmp_path / "calibration.json").read_text(encoding="utf-8"))
+    w, h = doc["image_size"]["data"]
+    doc["image_size"]["data"] = [w + 8, h]  # a calibration of another camera mode
+    (tmp_path / "calibration.json").write_text(json.dumps(doc), encoding="utf-8")
+    case = _case(tmp_path, phantom_expt1, {})
+    text = (tmp_path / "case.toml").read_text(encoding="utf-8")
+    start, end = text.index("chessboard_dir"), text.index("[[frames]]")
+    (tmp_path / "case.toml").write_text(text[:start] + 'file = "calibration.json"\n' + text[end:], encoding="utf-8")
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a CT was read before the images were checked against the calibration")
+    monkeypatch.setattr(pipeline.geometry, "read_ct", forbidden)
+    with pytest.raises(InputError, match=rf"left.png: image is {w}x{h} but the calibration is for {w + 8}x{h}"):
+        build_dataset(case, tmp_path / "out")
