@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import optioncheck as check
 from . import pngio
 from .dataset import index_dataset
 from .errors import InputError
@@ -76,6 +77,11 @@ class SGBMOptions:
             raise InputError("block_size", f"must be odd and positive, got {self.block_size}")
         if self.mode not in _SGBM_MODES:
             raise InputError("mode", f"must be one of {sorted(_SGBM_MODES)}, got {self.mode!r}")
+        check.integer("uniqueness_ratio", self.uniqueness_ratio, 0)
+        check.number("uniqueness_ratio", self.uniqueness_ratio, maximum=100)
+        check.integer("speckle_window", self.speckle_window, 0)
+        check.integer("speckle_range", self.speckle_range, 0)
+        check.integer("disp12_max_diff", self.disp12_max_diff, -1)  # -1: OpenCV's "no check"
 
 
 @dataclass(frozen=True)
@@ -109,10 +115,13 @@ class QuasiDenseOptions:
     lk_pyramid_levels: int = 5
 
     def __post_init__(self):
-        if self.max_row_offset < 0:
-            raise InputError("max_row_offset", f"must be >= 0, got {self.max_row_offset}")
-        if self.lk_template_size < 3 or self.lk_pyramid_levels < 0:
-            raise InputError("lk_template_size", "must be >= 3, with lk_pyramid_levels >= 0")
+        check.integer("max_row_offset", self.max_row_offset, 0)
+        if self.correlation_threshold is not None:
+            check.number("correlation_threshold", self.correlation_threshold, -1, 1)
+        if self.correlation_window is not None:
+            check.integer("correlation_window", self.correlation_window, 1)
+        check.integer("lk_template_size", self.lk_template_size, 3)
+        check.integer("lk_pyramid_levels", self.lk_pyramid_levels, 0)
 
 
 def _check_pair(left_bgr, right_bgr, stereo: RectifiedStereo | None):

@@ -9,6 +9,7 @@ from servct_reg.align.consensus import ConsensusOptions
 from servct_reg.align.optimise import AlignOptions
 from servct_reg.align.photo import PhotoOptions
 from servct_reg.align.refine import RefineOptions
+from servct_reg.baselines import QuasiDenseOptions, SGBMOptions
 from servct_reg.ct.endoscope import EndoscopeOptions
 from servct_reg.ct.segment import SegmentationOptions
 from servct_reg.ct.surface import SurfaceOptions
@@ -67,6 +68,18 @@ BAD = [
     (ReferenceOptions, "visibility", "raycast"),
     (ReferenceOptions, "ray_tolerance_mm", 0.0),
     (ReferenceOptions, "depth_tolerance_mm", -0.5),
+    (SGBMOptions, "num_disparities", 100),
+    (SGBMOptions, "block_size", 4),
+    (SGBMOptions, "mode", "fast"),
+    (SGBMOptions, "uniqueness_ratio", -5),
+    (SGBMOptions, "speckle_window", -1),
+    (SGBMOptions, "speckle_range", 1.5),
+    (SGBMOptions, "disp12_max_diff", -2),
+    (QuasiDenseOptions, "max_row_offset", -1),
+    (QuasiDenseOptions, "correlation_threshold", 1.5),
+    (QuasiDenseOptions, "correlation_window", 0),
+    (QuasiDenseOptions, "lk_template_size", 2),
+    (QuasiDenseOptions, "lk_pyramid_levels", -1),
     (BuildOptions, "naming", "bogus"),
     (BuildOptions, "alignment", "automatic"),
     (BuildOptions, "camera_centre", "pupil"),
