@@ -139,3 +139,11 @@ def test_images_of_another_size_than_the_calibration_are_refused_before_any_ct(p
     monkeypatch.setattr(pipeline.geometry, "read_ct", forbidden)
     with pytest.raises(InputError, match=rf"left.png: image is {w}x{h} but the calibration is for {w + 8}x{h}"):
         build_dataset(case, tmp_path / "out")
+
+
+def test_an_impossible_option_is_refused_before_any_work(phantom_expt1, tmp_path, capsys, no_work):
+    case = _case(tmp_path, phantom_expt1, {})
+    assert main(["build", case, "--out", str(tmp_path / "out"), "--starts", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "n_starts: must be >= 1" in err
+    assert not (tmp_path / "out").exists()
