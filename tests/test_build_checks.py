@@ -97,7 +97,8 @@ def test_mixed_image_sizes_across_frames_are_refused_before_any_work(phantom_exp
     for side in ("left", "right"):
         cv2.imwrite(str(tmp_path / f"{side}.png"), cv2.imread(str(getattr(f, side)))[:, :-4])
     case = _case(tmp_path, phantom_expt1, {"left": tmp_path / "left.png", "right": tmp_path / "right.png"})
-    with pytest.raises(InputError, match=r"left.png: image is \d+x\d+ but frame 1's left.png is \d+x\d+ \(one calibration"):
+    mismatch = r"left.png: image is \d+x\d+ but frame 1's left.png is \d+x\d+ \(one calibration"
+    with pytest.raises(InputError, match=mismatch):
         build_dataset(case, tmp_path / "out")
 
 
