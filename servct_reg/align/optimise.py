@@ -53,6 +53,20 @@ class AlignOptions:
     seed : int
         Seed of the start perturbations.
     photo : PhotoOptions
+    texture_weight : float
+        Weight of the scan-texture cost against the photo-consistency cost when a
+        :class:`~servct_reg.align.texture.TextureTarget` is given: the search
+        minimises ``photo.cost + texture_weight * texture.cost`` (both are
+        1 - mean ZNCC). Measured on an analytic featureless scene and a textured
+        one (docs/alignment.md).
+    texture_finish_step : float
+        With texture, the finish at ``refine_levels`` is Nelder-Mead on the
+        combined cost (instead of Gauss-Newton on the stereo residual, which
+        would slide back along the valley the texture closes); its initial
+        simplex step in full-resolution pixels at the first refine level,
+        halved at each next one.
+    texture_finish_evals : int
+        Cost evaluations of that finish per level.
     """
 
     levels: tuple = (3, 2, 1)
@@ -68,6 +82,9 @@ class AlignOptions:
     start_spread_mm: float = 1.5
     seed: int = 0
     photo: PhotoOptions = field(default_factory=PhotoOptions)
+    texture_weight: float = 1.0
+    texture_finish_step: float = 1.0
+    texture_finish_evals: int = 60
 
     def __post_init__(self):
         if not (len(self.levels) == len(self.steps) == len(self.max_evals)) or not (self.levels or self.refine_levels):
@@ -86,6 +103,9 @@ class AlignOptions:
         check.integer("seed", self.seed, 0)  # NumPy refuses negative seeds, but only when the starts are drawn
         check.instance("refine", self.refine, RefineOptions)
         check.instance("photo", self.photo, PhotoOptions)
+        check.number("texture_weight", self.texture_weight, 0)
+        check.number("texture_finish_step", self.texture_finish_step, 0, strict=True)
+        check.integer("texture_finish_evals", self.texture_finish_evals, 1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,6 +132,11 @@ class Alignment:
         Cost evaluations used.
     seconds : float
         Wall time, and ``render_seconds`` of it spent rendering.
+    texture_cost, texture_zncc : float or None
+        Scan-texture cost and ZNCC at the finest level (None without texture).
+    objective : float or None
+        What the search minimised at the finest level, ``cost + texture_weight *
+        texture_cost`` (None without texture, where it is ``cost``).
     """
 
     cam_from_ct: np.ndarray
@@ -124,6 +149,9 @@ class Alignment:
     n_evals: int
     seconds: float
     render_seconds: float
+    texture_cost: float | None = None
+    texture_zncc: float | None = None
+    objective: float | None = None
 
 
 def pixel_scales(scene: SurfaceScene, pose: ConstrainedPose, stereo) -> np.ndarray:
@@ -168,8 +196,28 @@ class _Counted:
         return score
 
 
+class _Combined(_Counted):
+    """Photo-consistency plus the weighted scan-texture cost."""
+
+    def __init__(self, scene, pose, level, options, scales, texture, weight):
+        super().__init__(scene, pose, level, options, scales)
+        self.texture, self.weight = texture, weight
+
+    def cost(self, x) -> float:
+        photo = self(x)
+        tex = self.texture.score(self.pose.cam_from_ct(_to_params(x, self.scales)), self.level)
+        self.render_seconds += tex.seconds  # nearly all of it is the two texture renders
+        return photo.cost + self.weight * tex.cost
+
+
+def _nelder_mead(fn, x, step, max_evals, bounds):
+    simplex = np.vstack([x, x + step * np.eye(4)])
+    return minimize(fn, x, method="Nelder-Mead", bounds=bounds,
+                    options=dict(initial_simplex=simplex, maxfev=max_evals, xatol=step / 100, fatol=1e-9))
+
+
 def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_params,
-               options: AlignOptions = AlignOptions()) -> Alignment:
+               options: AlignOptions = AlignOptions(), texture=None) -> Alignment:
     """One constrained alignment from ``start_params`` (paper 2.6, automated).
 
     Parameters
@@ -184,11 +232,18 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
     start_params : (4,) array_like
         Starting parameters (radians, mm).
     options : AlignOptions
+    texture : TextureTarget, optional
+        The registered scan of the frame: its texture cost is added with
+        ``options.texture_weight`` at every Nelder-Mead level, and the finish
+        at ``options.refine_levels`` is Nelder-Mead on the combined cost.
+        None (the default) aligns on photo-consistency alone.
 
     Returns
     -------
     Alignment
     """
+    if texture is not None:
+        return _align_with_texture(scene, pyramid, pose, start_params, options, texture)
     t0 = time.perf_counter()
     scales = pixel_scales(scene, pose, pyramid[min(pyramid)].stereo) * 2.0 ** min(pyramid)
     lo, hi = pose.lower_upper()
@@ -221,6 +276,35 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
                      score.usable_fraction, level_costs, n_evals, time.perf_counter() - t0, render_s)
 
 
+def _align_with_texture(scene, pyramid, pose, start_params, options, texture) -> Alignment:
+    """:func:`align_once` with the scan-texture term (see there)."""
+    t0 = time.perf_counter()
+    scales = pixel_scales(scene, pose, pyramid[min(pyramid)].stereo) * 2.0 ** min(pyramid)
+    lo, hi = pose.lower_upper()
+    bounds = list(zip(_to_x(lo, scales), _to_x(hi, scales)))
+    x = np.clip(_to_x(start_params, scales), _to_x(lo, scales), _to_x(hi, scales))
+    level_costs, n_evals, render_s = {}, 0, 0.0
+    finish = [(lv, options.texture_finish_step * 0.5**i, options.texture_finish_evals)
+              for i, lv in enumerate(options.refine_levels)]
+    for level, step, max_evals in list(zip(options.levels, options.steps, options.max_evals)) + finish:
+        fn = _Combined(scene, pose, pyramid[level], options.photo, scales, texture, options.texture_weight)
+        res = _nelder_mead(fn.cost, x, step, max_evals, bounds)
+        x = res.x
+        level_costs[level] = float(res.fun)
+        n_evals += fn.n
+        render_s += fn.render_seconds
+        log.debug("level %d (texture): cost %.4f after %d evaluations", level, res.fun, fn.n)
+    params = _to_params(x, scales)
+    final = min(pyramid)
+    cam = pose.cam_from_ct(params)
+    score = photo_score(scene, cam, pyramid[final], options.photo)
+    tex = texture.score(cam, pyramid[final])
+    objective = score.cost + options.texture_weight * tex.cost
+    level_costs[final] = objective
+    return Alignment(cam, params, np.asarray(start_params, float), score.cost, score.zncc, score.usable_fraction,
+                     level_costs, n_evals, time.perf_counter() - t0, render_s, tex.cost, tex.zncc, objective)
+
+
 def start_points(options: AlignOptions) -> np.ndarray:
     """The multi-start parameters: the initial pose, then seeded perturbations."""
     rng = np.random.default_rng(options.seed)
@@ -232,8 +316,11 @@ def start_points(options: AlignOptions) -> np.ndarray:
 
 
 def align_multistart(scene: SurfaceScene, left_bgr, right_bgr, stereo, pose: ConstrainedPose,
-                     options: AlignOptions = AlignOptions()) -> list:
+                     options: AlignOptions = AlignOptions(), texture=None) -> list:
     """The multi-start set of alignments (the automatic repeated alignments, paper 2.7).
+
+    ``texture`` (a :class:`~servct_reg.align.texture.TextureTarget`, optional)
+    adds the registered scan's texture term to every alignment (:func:`align_once`).
 
     Returns
     -------
@@ -244,7 +331,7 @@ def align_multistart(scene: SurfaceScene, left_bgr, right_bgr, stereo, pose: Con
                             options.photo)
     out = []
     for i, start in enumerate(start_points(options)):
-        a = align_once(scene, pyramid, pose, start, options)
+        a = align_once(scene, pyramid, pose, start, options, texture=texture)
         log.info("alignment %d/%d: cost %.4f, ZNCC %.3f, rotation %s deg, shift %.2f mm (%.1f s)",
                  i + 1, options.n_starts, a.cost, a.zncc, np.round(np.rad2deg(a.params[:3]), 2), a.params[3], a.seconds)
         out.append(a)
