@@ -46,7 +46,8 @@ class RegistrationOptions:
     hypotheses : int
         Global runs with seeds ``seed, seed + 1, ...`` (the first with
         ``global_method``, the others RANSAC, since FGR does not depend on the
-        seed); after coarse ICP, two that
+        seed), plus the chosen pose turned 180 degrees about each of the scan's
+        principal axes; after coarse ICP, two that
         fit about equally well (``ambiguity_fitness``) but disagree by more than
         ``ambiguity_deg`` or ``ambiguity_mm`` make the fit ambiguous.
     ransac_iterations : int
@@ -151,8 +152,9 @@ class ScanRegistration:
     method : str
         ``"fgr+icp"``, ``"ransac+icp"``, ``"landmarks+icp"`` or ``"initial+icp"``.
     hypotheses : tuple of dict
-        Each global hypothesis after coarse ICP: seed, fitness, rotation and
-        translation from the chosen one.
+        Each start after coarse ICP (a global run's seed, or ``flipJ``: the chosen
+        pose turned 180 degrees about the scan's principal axis J): fitness,
+        rotation and translation from the chosen one.
     landmark_fre_mm : float or None
         RMS residual of the landmark fit, when landmarks were given.
     """
@@ -347,13 +349,24 @@ def _kernel(options):
     return None
 
 
-def signed_distance_to_surface(points, ct_vertices, ct_triangles) -> np.ndarray:
-    """Signed distance (mm) of each point from a triangle mesh, positive along the triangle's normal."""
+def _scene(vertices, triangles):
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(ct_vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(ct_triangles, dtype=np.uint32)))
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+    return scene
+
+
+def signed_distance_to_surface(points, ct_vertices=None, ct_triangles=None, scene=None) -> np.ndarray:
+    """Signed distance (mm) of each point from a triangle mesh, positive along the triangle's normal.
+
+    Pass the mesh, or a prepared Open3D ``RaycastingScene`` of it as ``scene``.
+    """
+    import open3d as o3d
+
+    scene = _scene(ct_vertices, ct_triangles) if scene is None else scene
+    points = np.asarray(points, dtype=np.float64)
     out = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
     q = out["points"].numpy().astype(np.float64)
     n = out["primitive_normals"].numpy().astype(np.float64)
@@ -420,6 +433,7 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
     tgt_small = _downsampled(ct_v, np.asarray(tgt_full.normals), options)
     src_small = _downsampled(scan.vertices, scan_normals, options)
     coarse_d = 2.0 * options.voxel_mm
+    scene = _scene(ct_v, ct_t)
     hypotheses = []
     fre = None
     if lm is not None:
@@ -429,32 +443,54 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             raise InputError(source, f"the landmark pairs disagree with each other: rigid fit RMS {fre:.2f} mm "
                                      f"> {options.landmark_fre_mm:g} mm (mislabelled or misplaced points?)")
         coarse, _, _ = _icp(src_small, tgt_small, start, coarse_d, 30)
+        coarse, _, _ = _icp(src_small, tgt_full, coarse, options.voxel_mm, 30)
         method = "landmarks+icp"
     elif initial is not None:
         start = initial
         coarse, _, _ = _icp(src_small, tgt_small, start, coarse_d, 30)
+        coarse, _, _ = _icp(src_small, tgt_full, coarse, options.voxel_mm, 30)
         method = "initial+icp"
     else:
         fs, ft = _features(src_small, options), _features(tgt_small, options)
         runs = []
+        small = np.asarray(src_small.points)
+
+        def refine(t0):
+            # coarse ICP on the voxel grids, then the voxel copy against the full-resolution CT,
+            # scored by the exact fraction of it within icp_max_distance of the CT triangles
+            # (the voxel grids' own fitness is too lax to tell a turned near-symmetric fit).
+            t1, _, _ = _icp(src_small, tgt_small, t0, coarse_d, 30)
+            t2, _, _ = _icp(src_small, tgt_full, t1, options.voxel_mm, 30)
+            d = signed_distance_to_surface(frames.apply(t2, small), scene=scene)
+            return t2, float(np.mean(np.abs(d) <= options.icp_max_distance_mm))
+
         for k in range(options.hypotheses):
             seed = options.seed + k
             # FGR is deterministic whatever the seed: its rivals are seeded RANSAC runs.
             how = options.global_method if k == 0 else "ransac"
-            t0 = _global(src_small, tgt_small, fs, ft, options, seed, how)
-            t1, fit, rmse = _icp(src_small, tgt_small, t0, coarse_d, 30)
+            t1, fit = refine(_global(src_small, tgt_small, fs, ft, options, seed, how))
             runs.append((seed, t1, fit))
         best = max(range(len(runs)), key=lambda i: (runs[i][2], -i))
-        coarse = runs[best][1]
+        coarse, best_fit = runs[best][1], runs[best][2]
+        # Rival starts: the best pose turned 180 degrees about each principal axis of
+        # the scan (a near-symmetric surface fits as well turned; feature matching on
+        # it may find only one of the poses).
+        pts = np.asarray(src_small.points)
+        centre = pts.mean(0)
+        axes = np.linalg.eigh(np.cov((pts - centre).T))[1]
+        for j in range(3):
+            flip = frames.rigid(axes @ np.diag([-1.0 if i != j else 1.0 for i in range(3)]) @ axes.T, np.zeros(3))
+            turned = coarse @ frames.rigid(np.eye(3), centre) @ flip @ frames.rigid(np.eye(3), -centre)
+            t1, fit = refine(turned)
+            runs.append((f"flip{j}", t1, fit))
         for seed, t1, fit in runs:
             angle = rotation_angle_deg(coarse, t1)
-            shift = float(np.linalg.norm(frames.apply(t1, src_small.get_center()[None]) -
-                                         frames.apply(coarse, src_small.get_center()[None])))
-            hypotheses.append({"seed": seed, "fitness": round(fit, 6), "rotation_deg": round(angle, 4),
+            shift = float(np.linalg.norm(frames.apply(t1, centre[None]) - frames.apply(coarse, centre[None])))
+            hypotheses.append({"start": str(seed), "fitness": round(fit, 6), "rotation_deg": round(angle, 4),
                                "translation_mm": round(shift, 4)})
-            if fit >= options.ambiguity_fitness * runs[best][2] and (angle > options.ambiguity_deg or shift > options.ambiguity_mm):
-                raise InputError(source, f"ambiguous fit to the CT surface: global hypotheses (seeds {runs[best][0]}, {seed}) "
-                                         f"fit equally well (fitness {runs[best][2]:.2f}, {fit:.2f}) but differ by "
+            if fit >= options.ambiguity_fitness * best_fit and (angle > options.ambiguity_deg or shift > options.ambiguity_mm):
+                raise InputError(source, f"ambiguous fit to the CT surface: starts {runs[best][0]} and {seed} fit about "
+                                         f"equally well (fitness {best_fit:.2f}, {fit:.2f}) but differ by "
                                          f"{angle:.1f} deg / {shift:.1f} mm; give landmarks or an initial transform")
         method = f"{options.global_method}+icp"
 
@@ -476,7 +512,7 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             raise InputError(source, f"the landmarks disagree with the surfaces: ICP moved a landmark {moved:.1f} mm "
                                      f"from the landmark fit (> {options.landmark_shift_mm:g} mm)")
 
-    residual = signed_distance_to_surface(frames.apply(final, scan.vertices), ct_v, ct_t)
+    residual = signed_distance_to_surface(frames.apply(final, scan.vertices), scene=scene)
     inside = np.abs(residual) <= options.icp_max_distance_mm
     overlap = float(np.mean(inside))
     if overlap < options.min_overlap:
