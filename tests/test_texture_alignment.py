@@ -91,8 +91,8 @@ def atlas(size=1024):
     return (np.clip(rgb, 0, 1) * 255).round().astype(np.uint8)
 
 
-@pytest.fixture(scope="module")
-def plane_scene():
+def make_plane_scene():
+    """The featureless-geometry, rich-albedo scene: scan, CT surface, rig, truth, images."""
     ct_from_cam = analytic.ct_from_cam_example()
     truth = frames.invert(ct_from_cam)
     rig = scaled_stereo(analytic.rig(), 2, (180, 144))  # f = 250 px, 180x144
@@ -105,6 +105,11 @@ def plane_scene():
     ct_scene = SurfaceScene(V_ct, F)
     return dict(scan=scan, scene=ct_scene, rig=rig, truth=truth, left=left, right=right,
                 axis=frames.rotate(ct_from_cam, [0, 0, 1.0]), ct_from_cam=ct_from_cam)
+
+
+@pytest.fixture(scope="module")
+def plane_scene():
+    return make_plane_scene()
 
 
 def test_render_texture_matches_the_closed_form_plane(plane_scene):
@@ -137,3 +142,95 @@ def test_render_texture_refuses_a_foreign_scene(plane_scene):
     with pytest.raises(InputError, match="build it from the scan"):
         render_texture(scan, SurfaceScene(scan.vertices, scan.triangles[:10]), plane_scene["truth"],
                        plane_scene["rig"].K1, (180, 144))
+
+
+# Starts 0.8/0.6/2.0 degrees and 0.8 mm off: photo-consistency alone ends 1.3 degrees of
+# roll off (measured), the plane's depth and slant being all it sees.
+START = np.r_[np.deg2rad([0.8, -0.6, 2.0]), 0.8]
+OPTIONS = AlignOptions(levels=(2, 1), steps=(8.0, 3.0), max_evals=(120, 90), refine_levels=(0,))
+
+
+@pytest.fixture(scope="module")
+def plane_pyramid(plane_scene):
+    s = plane_scene
+    return build_pyramid(s["left"], s["right"], s["rig"], (2, 1, 0), OPTIONS.photo)
+
+
+@pytest.mark.parametrize("measure", ["gradient", "grey"])
+def test_texture_score_is_lowest_at_the_true_pose_despite_the_lighting(plane_scene, plane_pyramid, measure):
+    s = plane_scene
+    target = TextureTarget(s["scan"], options=TextureOptions(measure=measure))
+    pose = ConstrainedPose(s["truth"], s["axis"])
+    level = plane_pyramid[0]
+    best = target.score(s["truth"], level)
+    # the scan is lit from elsewhere and the eyes differ in gain: still near 1 at the truth
+    assert best.zncc > 0.98 and best.coverage == 1.0 and best.usable_fraction > 0.3  # measured 0.37-
+    for k in range(4):
+        p = np.zeros(4)
+        p[k] = np.deg2rad(0.2) if k < 3 else 0.3
+        assert target.score(pose.cam_from_ct(p), level).cost > best.cost + 0.001
+    coverage, textured = target.support(s["truth"], level)
+    assert coverage == 1.0 and 0.4 < textured < 0.8  # measured 0.57
+
+
+def _pose_error(a):
+    return np.rad2deg(np.abs(a.params[:3])).max(), abs(a.params[3])
+
+
+def test_texture_fixes_the_slide_that_photo_consistency_leaves(plane_scene, plane_pyramid):
+    s = plane_scene
+    pose = ConstrainedPose(s["truth"], s["axis"])
+    off = align_once(s["scene"], plane_pyramid, pose, START, OPTIONS)
+    target = TextureTarget(s["scan"])
+    on = align_once(s["scene"], plane_pyramid, pose, START, OPTIONS, texture=target)
+    rot_off, _ = _pose_error(off)
+    rot_on, shift_on = _pose_error(on)
+    assert rot_off > 0.5  # measured 1.3 degrees of roll
+    assert rot_on < 0.03 and shift_on < 0.05  # measured 0.004 degrees, 0.014 mm
+    assert on.texture_zncc > 0.99 and off.texture_zncc is None
+    assert on.objective == pytest.approx(on.cost + OPTIONS.texture_weight * on.texture_cost)
+    # deterministic: same inputs, same pose to the last bit
+    again = align_once(s["scene"], plane_pyramid, pose, START, OPTIONS, texture=TextureTarget(s["scan"]))
+    assert np.array_equal(again.cam_from_ct, on.cam_from_ct)
+
+
+def test_consensus_lifts_the_low_texture_reason_only_when_the_scan_confirms(plane_scene):
+    s = plane_scene
+    rig, truth = s["rig"], s["truth"]
+    rng = np.random.default_rng(1)
+    poses = [frames.rigid(Rotation.from_rotvec(rng.normal(0, 2e-4, 3)), np.zeros(3)) @ truth for _ in range(4)]
+    common = dict(costs=[0.01] * 4, texture_fraction=0.1)
+    plain = consensus(s["scene"], rig, poses, **common)
+    assert plain.confidence == "low" and "texture to align on" in plain.low_confidence_reasons[0]
+    held = consensus(s["scene"], rig, poses, texture_zncc=[0.99] * 4, scan_support=(1.0, 0.57), **common)
+    assert held.confidence == "high" and any("holds the alignment" in n for n in held.notes)
+    # the texture does not confirm one inlier's pose
+    weak = consensus(s["scene"], rig, poses, texture_zncc=[0.99, 0.99, 0.3, 0.99], scan_support=(1.0, 0.57),
+                     **common)
+    assert weak.confidence == "low" and any("does not confirm" in n for n in weak.notes)
+    # the scan barely covers the view
+    small = consensus(s["scene"], rig, poses, texture_zncc=[0.99] * 4, scan_support=(0.1, 0.9), **common)
+    assert small.confidence == "low" and any("too little" in n for n in small.notes)
+
+
+def test_use_texture_rule():
+    assert not use_texture("off", True, 0.1, 1.0, 0.6)
+    assert not use_texture("on", False)
+    assert use_texture("on", True, 0.9, 0.0, 0.0)
+    # auto: where the view's own texture is low and the scan's holds it
+    assert use_texture("auto", True, 0.1, 0.8, 0.6)
+    assert not use_texture("auto", True, 0.4, 0.8, 0.6)  # the view has texture: photo-consistency alone
+    assert not use_texture("auto", True, 0.1, 0.2, 0.6)  # the scan is barely in view
+    assert not use_texture("auto", True, 0.1, 0.8, 0.1)  # the scan's texture is flat too
+    assert not use_texture("auto", True, 0.1)  # support unknown
+    with pytest.raises(InputError, match="texture"):
+        use_texture("maybe", True)
+
+
+def test_texture_options_refuse_bad_values():
+    with pytest.raises(InputError, match="measure"):
+        TextureOptions(measure="mi")
+    with pytest.raises(InputError, match="window"):
+        TextureOptions(window=8)
+    with pytest.raises(InputError, match="texture_weight"):
+        AlignOptions(texture_weight=-1.0)

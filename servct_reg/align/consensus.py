@@ -49,6 +49,17 @@ class ConsensusOptions:
         (its alignment is biased by up to 1 px): 0.25 tells them apart.
     min_inliers : int
         The frame is low-confidence with fewer inliers than this.
+    min_scan_coverage, min_scan_textured : float
+        With the registered scan's texture in the alignment, the low-texture
+        reason is lifted only when the scan covers at least this share of the
+        view, and at least ``min_scan_textured`` of that has texture (the same
+        test and threshold as the view's own ``min_texture_fraction``, on the
+        rendered scan texture: :meth:`~servct_reg.align.texture.TextureTarget.support`) ...
+    min_texture_zncc : float
+        ... and every inlier's texture ZNCC reaches this (the texture confirms
+        the pose). On the analytic textured plane: 0.997 at the truth, 0.986
+        with the view rolled 0.2 degrees, 0.39 and below at the in-plane slides
+        (0.4-20 degrees) that photo-consistency alone leaves.
 
     Notes
     -----
@@ -62,6 +73,9 @@ class ConsensusOptions:
     max_spread_px: float = 0.5
     min_texture_fraction: float = 0.25
     min_inliers: int = 2
+    min_scan_coverage: float = 0.3
+    min_scan_textured: float = 0.25
+    min_texture_zncc: float = 0.6
 
     def __post_init__(self):
         # Refused here, when the options are made, not frames later.
@@ -70,6 +84,9 @@ class ConsensusOptions:
         check.number("max_spread_px", self.max_spread_px, 0)
         check.number("min_texture_fraction", self.min_texture_fraction, 0, 1)
         check.integer("min_inliers", self.min_inliers, 1)
+        check.number("min_scan_coverage", self.min_scan_coverage, 0, 1)
+        check.number("min_scan_textured", self.min_scan_textured, 0, 1)
+        check.number("min_texture_zncc", self.min_texture_zncc, -1, 1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,7 +210,8 @@ def _pixel_std(maps) -> np.ndarray:
 
 
 def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, texture_fraction=None,
-              estimates=None, centre_ct=None, options: ConsensusOptions = ConsensusOptions()) -> Consensus:
+              estimates=None, centre_ct=None, options: ConsensusOptions = ConsensusOptions(),
+              texture_zncc=None, scan_support=None) -> Consensus:
     """Reject outliers, average the rest, and measure their spread (paper 2.7).
 
     Parameters
@@ -203,7 +221,9 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
     poses : sequence of (4, 4) array_like
         The alignments (rectified-left ``cam_from_ct``).
     costs : sequence of float, optional
-        Photo-consistency cost of each alignment (automatic alignments).
+        Cost of each alignment (automatic alignments): the photo-consistency
+        cost, or with the scan's texture the combined objective
+        (``Alignment.objective``).
     texture_fraction : float, optional
         Share of the view's pixels with texture to align on (texture check).
     estimates : dict of str -> (H, W) array, optional
@@ -211,10 +231,25 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
     centre_ct : (3,) array_like, optional
         Override the automatic centre of rotation.
     options : ConsensusOptions
+    texture_zncc : sequence of float, optional
+        Scan-texture ZNCC of each alignment (``Alignment.texture_zncc``), when
+        the scan's texture took part in the alignment.
+    scan_support : (float, float), optional
+        The scan's coverage of the view and its textured share
+        (:meth:`~servct_reg.align.texture.TextureTarget.support`).
 
     Returns
     -------
     Consensus
+
+    Notes
+    -----
+    With the scan's texture the low-texture reason is lifted when the texture
+    holds the view and confirms the pose: the scan covers the view with
+    contrast (``scan_support`` above ``min_scan_coverage`` and
+    ``min_scan_textured``) and every inlier's texture ZNCC reaches
+    ``min_texture_zncc``. The spread and the per-pixel uncertainty are those of
+    the inlier alignments, texture-driven ones included.
     """
     poses = [frames.validate_rigid(p, "alignment") for p in poses]
     n = len(poses)
@@ -271,8 +306,28 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
         low.append(f"only {int(inliers.sum())} inlier alignment(s)")
     if inliers.any() and spread[inliers].max() > options.max_spread_px:
         low.append(f"inlier alignments disagree by up to {spread[inliers].max():.2f} px RMS disparity")
-    if texture_fraction is not None and texture_fraction < options.min_texture_fraction:
+    lifted = False
+    if texture_fraction is not None and texture_fraction < options.min_texture_fraction and texture_zncc is not None:
+        lifted, why = _texture_holds(np.asarray(texture_zncc, dtype=np.float64)[inliers], scan_support, options)
+        notes.append(why)
+    if texture_fraction is not None and texture_fraction < options.min_texture_fraction and not lifted:
         low.append(f"only {100 * texture_fraction:.0f} % of the view has texture to align on "
                    f"(below {100 * options.min_texture_fraction:.0f} %)")
     return Consensus(mean, centre_ct, inliers, reasons, spread, bad3, disparity_std, depth_std,
                      "low" if low else "high", low, notes)
+
+
+def _texture_holds(inlier_zncc, scan_support, options: ConsensusOptions):
+    """Whether the scan's texture lifts the low-texture reason, and why (a note)."""
+    if scan_support is None:
+        return False, "the scan's texture was used, but its coverage of the view is unknown"
+    coverage, textured = (float(x) for x in scan_support)
+    if coverage < options.min_scan_coverage or textured < options.min_scan_textured:
+        return False, (f"the scan's texture covers {100 * coverage:.0f} % of the view, {100 * textured:.0f} % "
+                       f"of it with contrast: too little to hold the alignment")
+    worst = float(np.nanmin(inlier_zncc)) if np.isfinite(inlier_zncc).any() else -1.0
+    if worst < options.min_texture_zncc:
+        return False, (f"the scan's texture does not confirm the pose (texture ZNCC {worst:.3f} "
+                       f"below {options.min_texture_zncc:g})")
+    return True, (f"low view texture, but the scan's texture holds the alignment (coverage {100 * coverage:.0f} %, "
+                  f"texture ZNCC at least {worst:.3f})")

@@ -224,7 +224,7 @@ class TextureTarget:
 def use_texture(mode: str, has_scan: bool, texture_fraction: float | None = None,
                 scan_coverage: float | None = None, scan_textured_fraction: float | None = None,
                 min_texture_fraction: float = 0.25, min_coverage: float = 0.3,
-                min_scan_textured: float = 0.5) -> bool:
+                min_scan_textured: float = 0.25) -> bool:
     """Whether the alignment of a frame uses the scan's texture (``build --texture``).
 
     Parameters
