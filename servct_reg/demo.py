@@ -11,6 +11,7 @@ paper's evaluation table.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass, replace
@@ -18,13 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from . import frames
+from . import frames, optioncheck
+from .jsonio import to_jsonable
 from .align.optimise import AlignOptions
 from .baselines import write_baseline
 from .case import read_case
 from .evaluate import DISPARITY, evaluate_dataset
 from .outputs import atomic_dir
-from .phantom.generate import PhantomOptions, generate_phantom
+from .phantom.generate import PRESETS, PhantomOptions, generate_phantom
 from .phantom.scoring import reference_error, scoring_mask, true_maps
 from .phantom.truth import load_truth
 from .pipeline import BuildOptions, build_dataset
@@ -35,10 +37,22 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class DemoOptions:
+    """What ``servct-reg demo`` runs: frames per experiment, phantom preset, starts, seed."""
+
     frames: int = 2  # per experiment
     preset: str = "small"
     starts: int = 3
     seed: int = 0
+
+    def __post_init__(self):
+        # Checked before minutes of phantom generation, not after.
+        optioncheck.integer("frames", self.frames, minimum=1)
+        optioncheck.choice("preset", self.preset, tuple(PRESETS))
+        optioncheck.integer("starts", self.starts, minimum=1)
+        optioncheck.integer("seed", self.seed, minimum=0)
+
+    def build_options(self) -> BuildOptions:
+        return replace(BuildOptions(), align=replace(AlignOptions(), n_starts=self.starts, seed=self.seed))
 
 
 def reference_accuracy(case, build, truth) -> list:
@@ -74,13 +88,37 @@ def reference_accuracy(case, build, truth) -> list:
                      "rms_depth_mm": scored.rms_depth_mm, "all_rms_disparity_px": everywhere.rms_disparity_px,
                      "scored_fraction": scored.n_pixels / max(everywhere.n_pixels, 1),
                      "initial_rms_disparity_px": start.rms_disparity_px,
-                     "confidence": cons.confidence, "spread_px": float(np.max(cons.spread_px[cons.inliers]))})
+                     "confidence": cons.confidence, "spread_px": float(np.max(cons.spread_px[cons.inliers])),
+                     "whole_image": _figures(everywhere), "pose_only": _figures(scored),
+                     "initial_pose": _figures(start)})
     return rows
+
+
+def _figures(error) -> dict:
+    return {"median_abs_disparity_px": error.median_abs_disparity_px, "bad1_pct": error.bad1_pct,
+            "bad3_pct": error.bad3_pct, "rms_disparity_px": error.rms_disparity_px,
+            "rms_depth_mm": error.rms_depth_mm, "n_pixels": error.n_pixels}
+
+
+def truth_error_document(rows) -> dict:
+    """``truth_error.json``: each frame's reference against the phantom's truth.
+
+    Written by the demo beside the dataset (the build itself never reads truth):
+    ``whole_image`` over every pixel valid (black) in both the reference and the
+    truth; ``pose_only`` on the scored pixels (the CT surface within a voxel of the
+    true surface, away from depth edges); ``initial_pose`` the same at the pose
+    from the clicked marks.
+    """
+    return {"meaning": "reference maps against the phantom's truth, per frame",
+            "frames": {f"{r['id']:03d}": {"experiment": r["experiment"], "confidence": r["confidence"],
+                                          **{k: r[k] for k in ("whole_image", "pose_only", "initial_pose")}}
+                       for r in rows}}
 
 
 def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> str:
     """Run the demonstration into ``out`` and return the printed report."""
     out = Path(out)
+    build = options.build_options()  # every option checked before the phantoms are made
     lines = []
     t0 = time.perf_counter()
     with atomic_dir(out, force=force) as tmp:
@@ -93,7 +131,6 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
             cases.append(result.case_path)
             truths.append(result.truth_dir)
         # Experiment 2's ids must follow Experiment 1's (ids are global in SERV-CT).
-        build = replace(BuildOptions(), align=replace(AlignOptions(), n_starts=options.starts, seed=options.seed))
         built = build_dataset(cases, tmp / "dataset", build)
 
         accuracy = []
@@ -115,6 +152,8 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
                          f"{np.median([r['rms_disparity_px'] for r in good]):.3f} px, "
                          f"{np.median([r['rms_depth_mm'] for r in good]):.3f} mm")
         lines.append("")
+        (tmp / "truth_error.json").write_text(json.dumps(to_jsonable(truth_error_document(accuracy)), indent=2)
+                                              + "\n", encoding="utf-8")
 
         for method in ("sgbm", "quasidense"):
             write_baseline(tmp / "dataset", tmp / "estimates" / method, method)

@@ -120,3 +120,24 @@ def test_boundary_values_are_accepted():
     EndoscopeOptions(scope_angle_deg=0, tip_near_mm=(1, 2, 3), shaft_diameter_mm=12)
     PoseBounds(rotation_deg=180, shift_mm=0)
     BuildOptions(naming="ground_truth", estimates=(), surface_level_hu=-500)
+
+
+@pytest.mark.parametrize("field, value", [("frames", 0), ("preset", "bogus"), ("starts", 0), ("seed", -1),
+                                          ("frames", 1.5)])
+def test_demo_options_are_checked_when_made(field, value):
+    from servct_reg.demo import DemoOptions
+
+    with pytest.raises(InputError, match=field):
+        DemoOptions(**{field: value})
+
+
+def test_demo_refuses_bad_options_before_making_a_phantom(tmp_path, monkeypatch, capsys):
+    import servct_reg.demo as demo
+    from servct_reg import cli
+
+    def no_phantom(*args, **kwargs):
+        raise AssertionError("a phantom was generated before the options were checked")
+
+    monkeypatch.setattr(demo, "generate_phantom", no_phantom)
+    assert cli.main(["demo", "--out", str(tmp_path / "d"), "--starts", "0"]) == 2
+    assert "starts" in capsys.readouterr().err

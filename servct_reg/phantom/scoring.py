@@ -133,6 +133,8 @@ class ReferenceError:
     rms_depth_mm: float
     median_abs_disparity_px: float
     n_pixels: int
+    bad1_pct: float = float("nan")  # % of the pixels with |disparity error| > 1 px
+    bad3_pct: float = float("nan")  # ... > 3 px
 
 
 def reference_error(disparity, depth, occlusion_left, truth_maps: TrueMaps, mask=None) -> ReferenceError:
@@ -146,4 +148,5 @@ def reference_error(disparity, depth, occlusion_left, truth_maps: TrueMaps, mask
     dd = disparity[ok] - truth_maps.disparity[ok]
     dz = depth[ok] - truth_maps.depth[ok]
     return ReferenceError(float(np.sqrt(np.mean(dd**2))), float(np.sqrt(np.mean(dz**2))),
-                          float(np.median(np.abs(dd))), int(ok.sum()))
+                          float(np.median(np.abs(dd))), int(ok.sum()),
+                          float(100.0 * np.mean(np.abs(dd) > 1.0)), float(100.0 * np.mean(np.abs(dd) > 3.0)))
