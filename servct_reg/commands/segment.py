@@ -23,7 +23,8 @@ def add_arguments(p):
     p.add_argument("--mesh-format", choices=("ply", "stl", "obj"), default="ply")
     p.add_argument("--marks",
                    help="marks file: its left camera tells the tip end; marks are checked against the tip")
-    p.add_argument("--scope-angle", type=float, help="0 or 30: expected tip bevel (0 forces a flat face)")
+    p.add_argument("--scope-angle", type=float,
+                   help="expected tip bevel, 0 to 89 degrees (0 or 30 for the usual scopes; 0 forces a flat face)")
     p.add_argument("--shaft-diameter", type=float,
                    help="the endoscope's known diameter in mm: corrects the tip face for the CT's metal blur")
     p.add_argument("--propose-marks", type=float, metavar="BASELINE_MM",
