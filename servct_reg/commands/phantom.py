@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 NAME = "phantom"
 HELP = "generate a digital-twin phantom: a case folder (CT, images, marks, edits) and its truth"
 
@@ -19,6 +21,8 @@ def add_arguments(p):
     p.add_argument("--preset", choices=PRESETS, default="full",
                    help="small: ~1 mm CT voxels, for tests; full: O-arm-like 0.42 x 0.42 x 0.78 mm (default)")
     p.add_argument("--calibration-pairs", type=int, help="chessboard pairs (default 18 for Expt. 1, 14 for Expt. 2)")
+    p.add_argument("--scan", action=argparse.BooleanOptionalAction, default=None,
+                   help="write the textured structured-light scan under case/scan/ (default: Experiment 2 only)")
     p.add_argument("--axis-aligned", action="store_true", help="CT direction = identity (default: oblique)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
 
@@ -30,7 +34,7 @@ def run(args) -> int:
     prepare_output(args.out, force=args.force)  # no inputs; place checked before any rendering
     options = PhantomOptions(
         experiment=args.experiment, frames=args.frames, seed=args.seed, preset=args.preset,
-        calibration_pairs=args.calibration_pairs, oblique=not args.axis_aligned,
+        calibration_pairs=args.calibration_pairs, oblique=not args.axis_aligned, scan=args.scan,
     )
     result = generate_phantom(args.out, options, force=args.force)
     print(f"case:  {result.case_path}")

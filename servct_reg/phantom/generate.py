@@ -9,6 +9,8 @@ Paper sections 2.1-2.5, simulated::
                         marks.mrk.json     left_camera, right_camera, target (3D Slicer, LPS)
                         edits.nii.gz       hand edits (uint8: 1 add, 2 remove; CT geometry)
                         alignments.json    repeated manual alignments (cam_from_ct)
+             scan/scan.obj, scan.mtl, scan_texture.png, scan.ply
+                                   the textured structured-light scan (Experiment 2; scanner frame)
     OUT/truth/truth.json, surface_NNN.ply, reference/Experiment_N/...
 
 Everything is drawn from numpy generators seeded by (seed, experiment, frame,
@@ -45,6 +47,7 @@ from .endoscope import Endoscope
 from .imaging import ImagingOptions, render_raw_pair
 from .marks import clicked_marks, true_marks
 from .optics import da_vinci_rig
+from .scan import ScanOptions, simulate_scan, write_scan
 from .surface import true_surface
 from .truth import FORMAT_VERSION, TRUTH_FILE, write_truth
 from .views import VIEWS, sample_view_or_fallback
@@ -69,17 +72,21 @@ class Preset:
     surface_spacing_mm : float
         Marching-cubes step of the true surface.
     default_frames : int
+    scan_spacing_mm : float
+        Grid step of the textured scan (full: 0.2 mm, over 500 k vertices as a
+        Go SCAN 20 gives; small: 0.7 mm, for fast tests).
     """
 
     name: str
     ct: CTGeometry
     surface_spacing_mm: float
     default_frames: int
+    scan_spacing_mm: float
 
 
 PRESETS = {
-    "small": Preset("small", PRESET_GEOMETRY["small"], 0.7, 1),
-    "full": Preset("full", PRESET_GEOMETRY["full"], 0.35, 8),
+    "small": Preset("small", PRESET_GEOMETRY["small"], 0.7, 1, 0.7),
+    "full": Preset("full", PRESET_GEOMETRY["full"], 0.35, 8, 0.2),
 }
 
 
@@ -107,6 +114,9 @@ class PhantomOptions:
         Override the preset's true-surface step.
     ct_model : CTModel
     imaging : ImagingOptions
+    scan : bool or None
+        Write the textured structured-light scan (:mod:`.scan`) under ``case/scan/``;
+        None: yes for Experiment 2 (the paper scanned the second sample), no for 1.
     """
 
     experiment: int = 1
@@ -120,6 +130,7 @@ class PhantomOptions:
     surface_spacing_mm: float | None = None
     ct_model: CTModel = field(default_factory=CTModel)
     imaging: ImagingOptions = field(default_factory=ImagingOptions)
+    scan: bool | None = None
 
     def __post_init__(self):
         if self.experiment not in (1, 2):
@@ -132,6 +143,13 @@ class PhantomOptions:
             raise InputError("--calibration-pairs", "must be from 1 to 60")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise InputError("--seed", f"must be a non-negative integer, got {self.seed!r}")
+        if self.scan not in (None, True, False):
+            raise InputError("--scan", f"must be true, false or unset, got {self.scan!r}")
+
+    @property
+    def with_scan(self) -> bool:
+        """Whether the phantom gets a textured scan (default: Experiment 2 only)."""
+        return self.experiment == 2 if self.scan is None else bool(self.scan)
 
     @property
     def n_frames(self) -> int:
@@ -332,6 +350,31 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
             log.info("frame %s: %s, %d pose attempts, depth %.0f-%.0f mm", fid, view.spec.name, view.attempts,
                      *view.depth_range_mm)
 
+        scan_truth = None
+        if options.with_scan:
+            # The scan is of the state without the fascia, as most Experiment 2 frames are.
+            if False not in surfaces:
+                bare = true_surface(anatomy, grid, surface_spacing, False)
+                bare.write_ply(truth_dir / "surface_scan.ply")
+                surfaces[False] = (bare, bare.scene(), "surface_scan.ply")
+            bare, bare_scene, bare_name = surfaces[False]
+            scan = simulate_scan(anatomy, bare, bare_scene, texture_seed, _rng(seed, exp, 12),
+                                 ScanOptions(spacing_mm=preset.scan_spacing_mm))
+            files = write_scan(case_dir / "scan", scan)
+            stats = {k: v for k, v in scan.stats.items() if k != "seconds"}  # truth bytes stay deterministic
+            scan_truth = {
+                "mesh": f"scan/{files['obj']}", "ply": f"scan/{files['ply']}", "texture": f"scan/{files['texture']}",
+                "ct_from_scan": scan.ct_from_scan, "fascia": False, "surface": bare_name,
+                "meaning": ("what a structured-light scanner sees from above the opened torso, without the "
+                            "kidney fascia: noisy vertices in the scanner's frame; ct_from_scan maps them to CT"),
+                "figures": stats,
+            }
+            for frame in truth_frames:
+                frame["ct_from_scan"] = scan.ct_from_scan
+            log.info("scan: %d vertices at %.2f mm, %.0f%% holes, %.1f s", stats["n_vertices"],
+                     stats["spacing_mm"], 100 * stats["hole_fraction"], scan.stats["seconds"])
+            lap("scan")
+
         pairs = render_chessboard_pairs(rig, BOARD, SQUARE_MM, options.n_calibration_pairs,
                                         seed=_seed(seed, exp, 11), options=options.imaging)
         board_poses = []
@@ -345,8 +388,11 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
         calibration = {"chessboard_dir": "calibration", "board": f"{BOARD[0]}x{BOARD[1]}", "square_mm": SQUARE_MM}
         write_case_toml(case_dir / "case.toml",
                         case_toml(name, exp, scope.angle_deg, calibration, case_frames,
+                                  scan=None if scan_truth is None else scan_truth["mesh"],
                                   endoscope_diameter_mm=scope.diameter_mm))
+        scan_block = {} if scan_truth is None else {"scan": scan_truth}
         write_truth(truth_dir / TRUTH_FILE, {
+            **scan_block,
             "format_version": FORMAT_VERSION,
             "generator": {"seed": seed, "experiment": exp, "preset": preset.name, "frames": options.n_frames},
             "rig": {"K1": rig.K1, "D1": rig.D1, "K2": rig.K2, "D2": rig.D2, "R": rig.R, "T": rig.T,

@@ -14,7 +14,10 @@ pipeline cannot read it; tests of every stage read it to measure errors:
     camera), the shaft axis (point, unit direction from handle to tip), the tip
     face (centre, normal), pupils, pinholes, the true and the clicked marks, the
     painted edits, the simulated manual alignments, the surface file and what
-    the view shows.
+    the view shows; with a textured scan (Experiment 2), ``ct_from_scan`` per
+    frame (the same for every frame: the CT grid stays put) and a top-level
+    ``scan`` block (files, the fascia state scanned, the scan's options and
+    figures, :mod:`.scan`).
 ``truth/surface_NNN.ply``
     True anatomy surface (CT LPS mm, material per face; the endoscope excluded),
     one per anatomy state (fascia present or not), named after the first frame
@@ -77,6 +80,7 @@ class FrameTruth:
     marks_clicked: Marks
     surface_path: Path
     doc: dict
+    ct_from_scan: np.ndarray | None = None  # the textured scan's frame to CT (Experiment 2), or None
 
     def surface(self) -> TrueSurface:
         """Load this frame's true surface."""
@@ -128,6 +132,11 @@ class Truth:
         raise KeyError(f"no frame {frame_id} in the truth")
 
     @property
+    def scan(self) -> dict | None:
+        """The ``scan`` block of the truth (files, ``ct_from_scan``, figures), or None without a scan."""
+        return self.doc.get("scan")
+
+    @property
     def reference_dir(self) -> Path:
         """The SERV-CT dataset of the true reference maps (holds one experiment folder)."""
         return self.root / self.doc["reference"]["root"]
@@ -171,5 +180,6 @@ def load_truth(path) -> Truth:
             marks_true=marks(f["marks_true"], f"{file} marks_true"),
             marks_clicked=marks(f["marks_clicked"], f"{file} marks_clicked"),
             surface_path=root / f["surface"], doc=f,
+            ct_from_scan=_array(f["ct_from_scan"], (4, 4)) if "ct_from_scan" in f else None,
         ))
     return Truth(root, rig, mats["R1"], mats["R2"], stereo, frames, doc)
