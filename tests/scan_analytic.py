@@ -121,6 +121,7 @@ def scan_of(nt=500, nphi=1000, noise_mm=0.05, seed=0, scan_from_ct=None, bumps=T
         ff = ff[np.all(ff < len(fv), 1) & (ff.max(1) - ff.min(1) < 40)]
         f = np.concatenate([f, ff + len(v_true)])
         v_true = np.concatenate([v_true, fv])
+    f[:, [1, 2]] = f[:, [2, 1]]  # facing out, towards the scanner, as a scanner writes its mesh
     normals = v_true / np.linalg.norm(v_true, axis=1, keepdims=True)
     v_noisy = v_true + rng.normal(scale=noise_mm, size=(len(v_true), 1)) * normals
     if scan_from_ct is None:

@@ -143,7 +143,8 @@ class ScanRegistration:
     fitness : float
         Fraction of the fine ICP's scan points with a correspondence.
     inlier_rmse_mm : float
-        RMS point-to-point distance over those correspondences.
+        RMS distance from the CT surface over the scan vertices in the overlap
+        (not Open3D's point-to-point figure, which measures the CT's vertex spacing).
     overlap_fraction : float
         Fraction of all scan vertices within ``icp_max_distance_mm`` of the CT surface.
     residual_mm : (N,) ndarray of float64
@@ -288,11 +289,34 @@ def _mesh_normals(vertices, triangles) -> np.ndarray:
     """Area-weighted vertex normals of a triangle mesh (unit; zero where undefined)."""
     v, t = vertices, triangles
     fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, t[:, k], fn)
+    idx = t.ravel()
+    w = np.repeat(fn, 3, axis=0)  # each face normal to its three corners (bincount: far faster than add.at)
+    n = np.stack([np.bincount(idx, weights=w[:, k], minlength=len(v)) for k in range(3)], axis=1)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+def _edge_length(vertices, triangles) -> float:
+    """Longest edge of a sample of triangles (how far a surface point can be from every vertex)."""
+    t = triangles[:: max(1, len(triangles) // 20000)]
+    e = np.linalg.norm(vertices[t] - vertices[np.roll(t, 1, axis=1)], axis=2)
+    return float(e.max())
+
+
+def _scan_downsampled(scan, options):
+    """The scan on the voxel grid, with normals from its triangles.
+
+    Every k-th triangle's centroid and normal (k keeps ~200 k of them: still
+    hundreds per 2 mm voxel on a dense scan) are averaged per voxel; cheaper than
+    vertex normals of a million-vertex mesh, and oriented as the mesh is.
+    """
+    t = scan.triangles[:: max(1, len(scan.triangles) // 200_000)]
+    v = scan.vertices
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    n = np.cross(b - a, c - a)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    good = length[:, 0] > 0
+    return _downsampled(((a + b + c) / 3.0)[good], (n / np.where(length > 0, length, 1.0))[good], options)
 
 
 def _features(pcd, options):
@@ -349,30 +373,26 @@ def _kernel(options):
     return None
 
 
-def _scene(vertices, triangles):
-    import open3d as o3d
+class _SurfaceDistance:
+    """Signed distance (mm) from the CT surface, positive outside.
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
-    return scene
-
-
-def signed_distance_to_surface(points, ct_vertices=None, ct_triangles=None, scene=None) -> np.ndarray:
-    """Signed distance (mm) of each point from a triangle mesh, positive along the triangle's normal.
-
-    Pass the mesh, or a prepared Open3D ``RaycastingScene`` of it as ``scene``.
+    The distance to the nearest CT vertex's tangent plane (its area-weighted
+    normal), as the point-to-plane ICP measures it; beyond ``near_mm`` of every
+    vertex the distance to the nearest vertex (an upper bound) instead, so that a
+    point far off the surface never reads as on it. On a mesh of ~1 mm edges over
+    tissue-like curvature the tangent plane is within a few microns of the surface.
     """
-    import open3d as o3d
 
-    scene = _scene(ct_vertices, ct_triangles) if scene is None else scene
-    points = np.asarray(points, dtype=np.float64)
-    out = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
-    q = out["points"].numpy().astype(np.float64)
-    n = out["primitive_normals"].numpy().astype(np.float64)
-    d = points - q
-    dist = np.linalg.norm(d, axis=1)
-    return np.where(np.einsum("ij,ij->i", d, n) < 0, -dist, dist)
+    def __init__(self, vertices, normals, near_mm):
+        from scipy.spatial import cKDTree
+
+        self.vertices, self.normals, self.near = vertices, normals, float(near_mm)
+        self.tree = cKDTree(vertices)
+
+    def __call__(self, points) -> np.ndarray:
+        d, i = self.tree.query(points, workers=1)
+        plane = np.einsum("ij,ij->i", points - self.vertices[i], self.normals[i])
+        return np.where(d <= self.near, plane, np.copysign(d, plane))
 
 
 def register_scan(scan: ScanMesh, ct_vertices, ct_triangles, options: RegistrationOptions = RegistrationOptions(),
@@ -428,12 +448,12 @@ def register_scan(scan: ScanMesh, ct_vertices, ct_triangles, options: Registrati
 
 def _register(scan, ct_v, ct_t, options, lm, initial):
     source = scan.source
-    tgt_full = _pcd(ct_v, _mesh_normals(ct_v, ct_t))
-    scan_normals = _mesh_normals(scan.vertices, scan.triangles)
-    tgt_small = _downsampled(ct_v, np.asarray(tgt_full.normals), options)
-    src_small = _downsampled(scan.vertices, scan_normals, options)
+    ct_n = _mesh_normals(ct_v, ct_t)
+    tgt_full = _pcd(ct_v, ct_n)
+    distance = _SurfaceDistance(ct_v, ct_n, near_mm=2.0 * options.icp_max_distance_mm + _edge_length(ct_v, ct_t))
+    tgt_small = _downsampled(ct_v, ct_n, options)
+    src_small = _scan_downsampled(scan, options)
     coarse_d = 2.0 * options.voxel_mm
-    scene = _scene(ct_v, ct_t)
     hypotheses = []
     fre = None
     if lm is not None:
@@ -461,7 +481,7 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             # (the voxel grids' own fitness is too lax to tell a turned near-symmetric fit).
             t1, _, _ = _icp(src_small, tgt_small, t0, coarse_d, 30)
             t2, _, _ = _icp(src_small, tgt_full, t1, options.voxel_mm, 30)
-            d = signed_distance_to_surface(frames.apply(t2, small), scene=scene)
+            d = distance(frames.apply(t2, small))
             return t2, float(np.mean(np.abs(d) <= options.icp_max_distance_mm))
 
         for k in range(options.hypotheses):
@@ -483,6 +503,8 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             turned = coarse @ frames.rigid(np.eye(3), centre) @ flip @ frames.rigid(np.eye(3), -centre)
             t1, fit = refine(turned)
             runs.append((f"flip{j}", t1, fit))
+        best = max(range(len(runs)), key=lambda i: (runs[i][2], -i))  # a turned start may fit better
+        coarse, best_fit = runs[best][1], runs[best][2]
         for seed, t1, fit in runs:
             angle = rotation_angle_deg(coarse, t1)
             shift = float(np.linalg.norm(frames.apply(t1, centre[None]) - frames.apply(coarse, centre[None])))
@@ -503,7 +525,7 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
         src_fine = _pcd(scan.vertices[pick])
     else:
         src_fine = _pcd(scan.vertices)
-    final, fitness, rmse = _icp(src_fine, tgt_full, coarse, options.icp_max_distance_mm, options.icp_iterations,
+    final, fitness, _ = _icp(src_fine, tgt_full, coarse, options.icp_max_distance_mm, options.icp_iterations,
                                 _kernel(options))
 
     if lm is not None:
@@ -512,11 +534,12 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             raise InputError(source, f"the landmarks disagree with the surfaces: ICP moved a landmark {moved:.1f} mm "
                                      f"from the landmark fit (> {options.landmark_shift_mm:g} mm)")
 
-    residual = signed_distance_to_surface(frames.apply(final, scan.vertices), scene=scene)
+    residual = distance(frames.apply(final, scan.vertices))
     inside = np.abs(residual) <= options.icp_max_distance_mm
     overlap = float(np.mean(inside))
     if overlap < options.min_overlap:
         raise InputError(source, f"too little overlap with the CT surface: {overlap:.1%} of the scan within "
                                  f"{options.icp_max_distance_mm:g} mm after registration (< {options.min_overlap:.0%})")
+    rmse = float(np.sqrt(np.mean(residual[inside] ** 2)))
     residual = np.where(inside, residual, np.nan)
     return ScanRegistration(final, fitness, rmse, overlap, residual, method, tuple(hypotheses), fre)

@@ -1,0 +1,98 @@
+"""Benchmark: registration of a 1 M-vertex scan to a ~200 k-triangle CT surface.
+
+Ours: servct_reg.scan.register_scan with its defaults (FPFH on a 2 mm voxel grid,
+Fast Global Registration plus a seeded RANSAC rival and three turned rivals,
+coarse ICP, then Tukey point-to-plane ICP of a 100 k-point seeded subsample of
+the scan against the full CT vertices; residuals on every scan vertex), Open3D
+single-threaded for reproducible bytes.
+Alternative, measured in the same run: the same pipeline with the fine ICP on
+every scan vertex (``subsample=0``, Open3D's legacy ICP at full resolution).
+
+The scene is analytic (tests/scan_analytic.py): a closed bumpy ellipsoid as the CT
+surface, the scan sampled from the same function over its top cap, with holes, a
+loose fragment and 0.05 mm normal noise, a random rigid transform away. Prints
+medians and the ratio, each one's error against the truth, and the success count
+from 20 random initial errors (rotations up to 45 degrees, offsets up to 50 mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
+from scan_analytic import ct_surface, pose_error, random_transform, scan_of  # noqa: E402
+
+from servct_reg import frames  # noqa: E402
+from servct_reg.errors import InputError  # noqa: E402
+from servct_reg.scan.register import RegistrationOptions, register_scan  # noqa: E402
+
+
+def timed(fn, repeats):
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--scan-grid", type=int, default=1560, help="1560 gives ~1.0 M scan vertices")
+    args = parser.parse_args(argv)
+
+    v, f = ct_surface(224, 448)
+    scan, truth, _ = scan_of(args.scan_grid, 2 * args.scan_grid, seed=0)
+    ours_opt = RegistrationOptions()
+    full_opt = replace(ours_opt, subsample=0)
+    ours_s, ours = timed(lambda: register_scan(scan, v, f, ours_opt), args.repeats)
+    full_s, full = timed(lambda: register_scan(scan, v, f, full_opt), max(1, args.repeats // 2 + 1))
+    again = register_scan(scan, v, f, ours_opt)
+    same = again.ct_from_scan.tobytes() == ours.ct_from_scan.tobytes() and \
+        np.array_equal(again.residual_mm, ours.residual_mm, equal_nan=True)
+    e_ours = pose_error(ours.ct_from_scan, truth, scan.vertices)
+    e_full = pose_error(full.ct_from_scan, truth, scan.vertices)
+    e_between = pose_error(ours.ct_from_scan, full.ct_from_scan, scan.vertices)
+
+    print(f"# Scan registration: {scan.n_vertices:,} scan vertices to {len(f):,} CT triangles ({len(v):,} vertices)")
+    print(f"deterministic (same bytes twice): {same}")
+    print("| implementation | median s | rotation error deg | centroid error mm | RMS over scan vertices mm | fitness | overlap |")
+    print("|---|---|---|---|---|---|---|")
+    for name, s, r, e in (("register_scan, 100 k subsample (ours)", ours_s, ours, e_ours),
+                          ("register_scan, full-resolution fine ICP", full_s, full, e_full)):
+        print(f"| {name} | {s:.2f} | {e[0]:.4f} | {e[1]:.4f} | {e[2]:.4f} | {r.fitness:.3f} | {r.overlap_fraction:.3f} |")
+    print(f"ratio: {full_s / ours_s:.1f}x faster than the full-resolution fine ICP; "
+          f"the subsample's cost: {e_between[2]:.4f} mm RMS over the scan vertices from the full-resolution result")
+
+    rng = np.random.default_rng(1)
+    ok, worst, times = 0, (0.0, 0.0, 0.0), []
+    for _ in range(args.trials):
+        start = random_transform(rng, 45.0, 50.0)  # the scan's initial error: a fresh pose each trial
+        trial_scan, trial_truth = scan.transformed(start @ truth), frames.invert(start)
+        t0 = time.perf_counter()
+        try:
+            r = register_scan(trial_scan, v, f, ours_opt)
+        except InputError:
+            times.append(time.perf_counter() - t0)
+            continue
+        times.append(time.perf_counter() - t0)
+        e = pose_error(r.ct_from_scan, trial_truth, trial_scan.vertices)
+        worst = tuple(max(a, b) for a, b in zip(worst, e))
+        ok += e[0] <= 0.1 and e[2] <= 0.25
+    print(f"\nrandom initial errors (up to 45 deg, 50 mm): {ok}/{args.trials} within 0.1 deg and 0.25 mm RMS; "
+          f"worst success rotation {worst[0]:.4f} deg, RMS {worst[2]:.4f} mm; median {statistics.median(times):.2f} s a trial")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
