@@ -172,6 +172,21 @@ def prepare_output(path, inputs=(), force: bool = False) -> Path:
     return resolved
 
 
+@contextlib.contextmanager
+def _naming_write_errors(path: Path):
+    """Re-raise an ``OSError`` that names no file as :class:`InputError` naming ``path``.
+
+    ``write()`` failures (disk full, file size limit) carry no filename, so the
+    one-line error would not say which output failed.
+    """
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise InputError(path, f"cannot write: {exc.strerror or exc}") from exc
+
+
 def _check_place(path, force: bool, inputs, create_parents: bool) -> Path:
     """The checks shared by :func:`atomic_file` and :func:`atomic_dir`."""
     path = Path(path)
@@ -198,7 +213,9 @@ def atomic_file(path, force: bool = True, inputs=()):
     The temporary name keeps the final suffix so that libraries choosing a format
     by extension (OpenCV, SimpleITK, trimesh) still do the right thing. The place
     is checked as by :func:`prepare_output` (missing parents are created); on
-    any exception, including an interruption, the temporary is removed.
+    any exception, including an interruption, the temporary is removed. An
+    ``OSError`` naming no file (a failed ``write()``: disk full, file size
+    limit) is re-raised as :class:`InputError` naming ``path``.
     """
     path = _check_place(path, force, inputs, create_parents=True)
     suffix = "".join(path.suffixes) or ""
@@ -207,7 +224,8 @@ def atomic_file(path, force: bool = True, inputs=()):
     tmp = Path(tmp)
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs are shared like any file
-        yield tmp
+        with _naming_write_errors(path):
+            yield tmp
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -221,13 +239,16 @@ def atomic_dir(path, force: bool = False, inputs=()):
     With ``force`` an existing ``path`` is replaced, but only once the new
     content is complete; without it an existing ``path`` is refused up front.
     A ``path`` equal to, inside, or containing one of ``inputs`` is refused
-    always. On any exception, including an interruption, the temporary is removed.
+    always. On any exception, including an interruption, the temporary is
+    removed; an ``OSError`` naming no file is re-raised as :class:`InputError`
+    naming ``path``, as in :func:`atomic_file`.
     """
     path = _check_place(path, force, inputs, create_parents=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent))
     try:
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
-        yield tmp
+        with _naming_write_errors(path):
+            yield tmp
         if os.path.lexists(path):
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".old", dir=path.parent))
             moved = old / path.name

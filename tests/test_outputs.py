@@ -272,3 +272,20 @@ def test_stale_temporary_of_a_killed_run_is_removed_by_the_next_run(tmp_path, ca
     (warning,) = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert stale.name in warning and f"process {proc.pid} is gone" in warning
     assert list(tmp_path.iterdir()) == []
+
+
+# -- failed writes: named, refused, nothing left behind ----------------------------------------
+def test_oserror_naming_no_file_is_reraised_naming_the_output(tmp_path):
+    """write() failures (disk full, file size limit) carry no filename; the error must name the output."""
+    for manager, out in ((atomic_file, tmp_path / "scores.json"), (atomic_dir, tmp_path / "S")):
+        with pytest.raises(InputError) as info:
+            with manager(out):
+                raise OSError(27, "File too large")  # as write() raises it: errno and strerror, no filename
+        assert str(info.value) == f"{out}: cannot write: File too large"
+        assert isinstance(info.value.__cause__, OSError)
+    with pytest.raises(OSError) as info:  # one that names its file is left as it is
+        with atomic_file(tmp_path / "x.txt"):
+            raise PermissionError(13, "Permission denied", str(tmp_path / "elsewhere"))
+    assert not isinstance(info.value, InputError) and info.value.filename == str(tmp_path / "elsewhere")
+    assert list(tmp_path.iterdir()) == []
+
