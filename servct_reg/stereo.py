@@ -23,6 +23,26 @@ from .jsonio import read_json
 from .outputs import atomic_file
 
 
+def json_storage() -> cv2.FileStorage:
+    """An OpenCV FileStorage writing JSON into memory, for :func:`write_storage`."""
+    return cv2.FileStorage("storage.json", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_JSON
+                           | cv2.FILE_STORAGE_MEMORY)
+
+
+def write_storage(fs: cv2.FileStorage, path, force: bool = True) -> Path:
+    """Release a :func:`json_storage` and write its text to ``path`` atomically.
+
+    OpenCV's own file writing ignores a failed ``write()`` (disk full, file size
+    limit) and leaves a cut file; Python's raises, so the text is written here
+    (the bytes are the same as OpenCV's file output).
+    """
+    text = fs.releaseAndGetString()
+    path = Path(path)
+    with atomic_file(path, force=force) as tmp:
+        tmp.write_bytes(text.encode("utf-8"))
+    return path
+
+
 def q_from_projections(P1, P2) -> np.ndarray:
     """The reprojection matrix Q that ``cv2.stereoRectify`` returns for P1, P2.
 
@@ -254,11 +274,10 @@ class RectifiedStereo:
     # -- SERV-CT calibration JSON -------------------------------------------
     def write_json(self, path, force: bool = True) -> None:
         """Write P1, P2, Q as OpenCV FileStorage JSON (the SERV-CT layout)."""
-        with atomic_file(path, force=force) as tmp:
-            fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_JSON)
-            for name in ("P1", "P2", "Q"):
-                fs.write(name, np.ascontiguousarray(getattr(self, name)))
-            fs.release()
+        fs = json_storage()
+        for name in ("P1", "P2", "Q"):
+            fs.write(name, np.ascontiguousarray(getattr(self, name)))
+        write_storage(fs, path, force=force)
 
     @classmethod
     def read_json(cls, path, image_size) -> RectifiedStereo:

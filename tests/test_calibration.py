@@ -661,3 +661,20 @@ def test_cli_calibrate_bad_input(tmp_path, phantom, capsys, fast_detection):
     assert not (tmp_path / "c.json").exists()
     with pytest.raises(SystemExit):
         cli_main(["calibrate", str(folder), "--board", "9by6", "--square", "2.5", "--out", "x.json"])
+
+
+def test_calibration_file_cut_by_the_file_size_limit_is_an_error_and_leaves_nothing(tmp_path, calibration):
+    """OpenCV's FileStorage ignores a failed write(); the file is written through Python, which does not."""
+    from test_outputs import run_with_file_size_limit
+
+    source = tmp_path / "good.json"
+    calibration.write_json(source)
+    out = tmp_path / "out" / "calib.json"
+    out.parent.mkdir()
+    code = f"from servct_reg.calibration import StereoCalibration\nStereoCalibration.read_json({str(source)!r}).write_json(OUT)"
+    done = run_with_file_size_limit(code, out, 4096)
+    assert source.stat().st_size > 4096  # so the limit cuts it
+    assert done.returncode == 2, done.stderr
+    lines = [ln for ln in done.stderr.splitlines() if ln.startswith("servct-reg:")]
+    assert lines == [f"servct-reg: error: {out}: cannot write: File too large"], done.stderr
+    assert list(out.parent.iterdir()) == []

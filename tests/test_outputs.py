@@ -289,3 +289,68 @@ def test_oserror_naming_no_file_is_reraised_naming_the_output(tmp_path):
     assert not isinstance(info.value, InputError) and info.value.filename == str(tmp_path / "elsewhere")
     assert list(tmp_path.iterdir()) == []
 
+
+_WRITERS = {
+    # Each builds its content in memory first (well under the limit), then writes a file far above it.
+    "write_volume": """
+import numpy as np
+from servct_reg.ct.io import CTVolume, write_volume
+ct = CTVolume(np.zeros((60, 60, 60), np.int16), (0, 0, 0), (1, 1, 1), np.eye(3))
+rng = np.random.default_rng(0)
+write_volume(rng.integers(-1000, 2000, ct.shape).astype(np.int16), ct, OUT)
+""",
+    "write_nifti": """
+import numpy as np, SimpleITK as sitk
+from servct_reg.phantom.ct import write_nifti
+rng = np.random.default_rng(0)
+write_nifti(sitk.GetImageFromArray(rng.integers(-1000, 2000, (60, 60, 60)).astype(np.int16)), OUT)
+""",
+    "RectifiedStereo.write_json": """
+import numpy as np
+from servct_reg.stereo import RectifiedStereo
+P1 = np.array([[1000.0, 0, 320, 0], [0, 1000, 240, 0], [0, 0, 1, 0]])
+P2 = P1.copy(); P2[0, 3] = -5000.0
+rig = RectifiedStereo.from_matrices(P1, P2, (640, 480))
+rig.write_json(OUT)
+""",
+}
+
+
+def run_with_file_size_limit(code: str, out: Path, limit_bytes: int):
+    """Run ``code`` (OUT bound to ``out``) in a child whose files may not exceed ``limit_bytes``.
+
+    SIGXFSZ is ignored in the child, so an oversize write() fails with EFBIG
+    instead of killing the process; the child reports an InputError as the CLI does.
+    """
+    import resource
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, resource.RLIM_INFINITY))
+
+    script = (f"import sys\nfrom servct_reg.errors import InputError\nOUT = {str(out)!r}\ntry:\n"
+              + "".join(f"    {line}\n" for line in code.strip().splitlines())
+              + "except InputError as exc:\n    print(f'servct-reg: error: {exc}', file=sys.stderr)\n"
+              "    sys.exit(2)\n")
+    return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, preexec_fn=limit,
+                          timeout=120)
+
+
+@pytest.mark.parametrize("writer", sorted(_WRITERS))
+def test_write_cut_by_the_file_size_limit_is_an_error_and_leaves_nothing(tmp_path, writer):
+    """SimpleITK's NIfTI writer and OpenCV's FileStorage report a failed write() only on the console, if at all."""
+    if writer == "RectifiedStereo.write_json":
+        # The JSON is about 1 kB: the limit must be below it.
+        out, limit_bytes = tmp_path / "001.json", 256
+    else:
+        out, limit_bytes = tmp_path / "ct.nii.gz", 8192
+    done = run_with_file_size_limit(_WRITERS[writer], out, limit_bytes)
+    lines = [ln for ln in done.stderr.splitlines() if ln.startswith("servct-reg:")]
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"servct-reg: error: {out}: cannot write"), done.stderr
+    assert list(tmp_path.iterdir()) == []
+    # Without the limit the same code writes a complete file.
+    done = subprocess.run([sys.executable, "-c", f"OUT = {str(out)!r}\n" + _WRITERS[writer]],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert out.stat().st_size > limit_bytes

@@ -12,9 +12,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..jsonio import read_json
-from ..outputs import atomic_file
 from ..rectify import rectification_maps
-from ..stereo import RectifiedStereo
+from ..stereo import RectifiedStereo, json_storage, write_storage
 
 _FILE_FORMAT = "servct-reg stereo calibration 1"
 
@@ -200,45 +199,44 @@ class StereoCalibration:
         views; ``cv2.FileStorage`` and ``json.load`` both read it, and
         ``json.load(f)["P1"]["data"]`` gives the 12 numbers of P1 as in SERV-CT.
         """
-        with atomic_file(path, force=force) as tmp:
-            fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_JSON)
-            fs.write("format", _FILE_FORMAT)
-            fs.write("image_size", np.array([list(self.image_size)], dtype=np.int32))
-            for name in ("K1", "D1", "K2", "D2", "R", "T", "E", "F", "R1", "R2", "P1", "P2", "Q"):
-                fs.write(name, np.ascontiguousarray(getattr(self, name), dtype=np.float64))
-            for name in ("rms_left", "rms_right", "rms_stereo", "row_error_rms", "row_error_max"):
-                value = getattr(self, name)
-                if math.isfinite(value):
-                    fs.write(name, float(value))
-            if self.board:
-                fs.write("board", np.array([list(self.board)], dtype=np.int32))
-            if math.isfinite(self.square_mm):
-                fs.write("square_mm", float(self.square_mm))
-            fs.write("flags", int(self.flags))
-            fs.write("stereo_flags", int(self.stereo_flags))
-            fs.write("alpha", float(self.alpha))
-            fs.write("zero_disparity", int(bool(self.zero_disparity)))
-            if self.distortion_note:
-                fs.write("distortion_note", self.distortion_note)
-            fs.startWriteStruct("views", cv2.FileNode_SEQ)
-            for v in self.views:
-                fs.startWriteStruct("", cv2.FileNode_MAP)
-                fs.write("name", v.name)
-                for key in ("rms_left", "rms_right", "rms_stereo", "row_rms", "row_max"):
-                    if math.isfinite(getattr(v, key)):
-                        fs.write(key, float(getattr(v, key)))
-                if v.method:
-                    fs.write("method", v.method)
-                fs.endWriteStruct()
+        fs = json_storage()
+        fs.write("format", _FILE_FORMAT)
+        fs.write("image_size", np.array([list(self.image_size)], dtype=np.int32))
+        for name in ("K1", "D1", "K2", "D2", "R", "T", "E", "F", "R1", "R2", "P1", "P2", "Q"):
+            fs.write(name, np.ascontiguousarray(getattr(self, name), dtype=np.float64))
+        for name in ("rms_left", "rms_right", "rms_stereo", "row_error_rms", "row_error_max"):
+            value = getattr(self, name)
+            if math.isfinite(value):
+                fs.write(name, float(value))
+        if self.board:
+            fs.write("board", np.array([list(self.board)], dtype=np.int32))
+        if math.isfinite(self.square_mm):
+            fs.write("square_mm", float(self.square_mm))
+        fs.write("flags", int(self.flags))
+        fs.write("stereo_flags", int(self.stereo_flags))
+        fs.write("alpha", float(self.alpha))
+        fs.write("zero_disparity", int(bool(self.zero_disparity)))
+        if self.distortion_note:
+            fs.write("distortion_note", self.distortion_note)
+        fs.startWriteStruct("views", cv2.FileNode_SEQ)
+        for v in self.views:
+            fs.startWriteStruct("", cv2.FileNode_MAP)
+            fs.write("name", v.name)
+            for key in ("rms_left", "rms_right", "rms_stereo", "row_rms", "row_max"):
+                if math.isfinite(getattr(v, key)):
+                    fs.write(key, float(getattr(v, key)))
+            if v.method:
+                fs.write("method", v.method)
             fs.endWriteStruct()
-            fs.startWriteStruct("rejected", cv2.FileNode_SEQ)
-            for r in self.rejected:
-                fs.startWriteStruct("", cv2.FileNode_MAP)
-                fs.write("source", r.source)
-                fs.write("reason", r.reason)
-                fs.endWriteStruct()
+        fs.endWriteStruct()
+        fs.startWriteStruct("rejected", cv2.FileNode_SEQ)
+        for r in self.rejected:
+            fs.startWriteStruct("", cv2.FileNode_MAP)
+            fs.write("source", r.source)
+            fs.write("reason", r.reason)
             fs.endWriteStruct()
-            fs.release()
+        fs.endWriteStruct()
+        write_storage(fs, path, force=force)
 
     @classmethod
     def read_json(cls, path) -> StereoCalibration:

@@ -113,7 +113,9 @@ def nifti_data_extent(header: bytes) -> tuple[int, int, bool] | None:
     return int(vox_offset), (n_voxels * int(bitpix) + 7) // 8, single
 
 
-def _is_nifti_name(path: Path) -> bool:
+def is_nifti_name(path) -> bool:
+    """Whether a file name is a NIfTI one (``.nii``, ``.nii.gz``, ``.hdr``, ``.hdr.gz``)."""
+    path = Path(path)
     name = path.name.lower()
     return name.endswith((".nii", ".nii.gz", ".hdr", ".hdr.gz"))
 
@@ -135,10 +137,10 @@ def check_volume_file(path, source=None) -> None:
     """
     path = Path(path)
     source = os.fspath(path) if source is None else source
-    if not (_is_nifti_name(path) or path.name.lower().endswith(".gz")):
+    if not (is_nifti_name(path) or path.name.lower().endswith(".gz")):
         return
     head, length = _head_and_length(path, source)
-    if not _is_nifti_name(path):
+    if not is_nifti_name(path):
         return
     extent = nifti_data_extent(head)
     if extent is None:

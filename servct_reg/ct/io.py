@@ -24,7 +24,7 @@ import SimpleITK as sitk
 
 from ..errors import InputError
 from ..outputs import atomic_file
-from .completeness import check_dicom_series, check_volume_file
+from .completeness import check_dicom_series, check_volume_file, is_nifti_name
 
 log = logging.getLogger(__name__)
 
@@ -304,13 +304,52 @@ def read_like(path, ct: CTVolume) -> np.ndarray:
     return sitk.GetArrayFromImage(image)
 
 
+def _check_written(tmp: Path, image: sitk.Image, path: Path) -> None:
+    """Refuse a just-written volume that is not whole.
+
+    ITK's NIfTI writer reports a failed ``write()`` (disk full, file size limit)
+    only on the console and returns normally, so the temporary is verified before
+    it is renamed into place: completeness as for an input
+    (:func:`~servct_reg.ct.completeness.check_volume_file`), then the header's
+    size; formats without a size promise we can check cheaply are read back.
+    """
+    try:
+        check_volume_file(tmp, os.fspath(path))
+        reader = sitk.ImageFileReader()
+        reader.SetFileName(os.fspath(tmp))
+        if is_nifti_name(tmp):
+            reader.ReadImageInformation()
+            size = reader.GetSize()
+        else:
+            size = reader.Execute().GetSize()  # NRRD/MHA refuse a short file when read
+    except (InputError, RuntimeError):
+        size = None
+    if size is None or tuple(size) != tuple(image.GetSize()):
+        raise InputError(path, "cannot write: the written file is incomplete (disk full or file size limit?)")
+
+
+def write_image(image: sitk.Image, path, force: bool = False) -> Path:
+    """Write a SimpleITK image atomically, compressed, refusing an incomplete write.
+
+    The format follows the extension (``.nii.gz``, ``.nrrd``, ``.mha``).
+
+    Raises
+    ------
+    InputError
+        The output's place is refused (:func:`~servct_reg.outputs.atomic_file`) or
+        the file could not be written whole; nothing is left behind.
+    """
+    path = Path(path)
+    with atomic_file(path, force=force) as tmp:
+        sitk.WriteImage(image, os.fspath(tmp), useCompression=True)
+        _check_written(tmp, image, path)
+    return path
+
+
 def write_volume(array, ct: CTVolume, path, force: bool = False) -> Path:
     """Write ``array`` (z, y, x; bool is stored as uint8) with ``ct``'s geometry, atomically.
 
-    The format follows the extension (``.nii.gz``, ``.nrrd``, ``.mha``).
+    The format follows the extension (``.nii.gz``, ``.nrrd``, ``.mha``); an
+    incomplete write is refused as in :func:`write_image`.
     """
-    path = Path(path)
-    image = ct.to_sitk(array)
-    with atomic_file(path, force=force) as tmp:
-        sitk.WriteImage(image, os.fspath(tmp), useCompression=True)
-    return path
+    return write_image(ct.to_sitk(array), path, force=force)

@@ -39,7 +39,7 @@ import SimpleITK as sitk
 from scipy.ndimage import distance_transform_edt, gaussian_filter
 from scipy.spatial.transform import Rotation
 
-from ..outputs import atomic_file
+from ..ct.io import write_image
 from .materials import Material
 from .response import threshold_depth, voxel_response
 from .surface import Grid
@@ -203,9 +203,8 @@ def to_image(array_kji, grid: Grid) -> sitk.Image:
 
 
 def write_nifti(image: sitk.Image, path, force: bool = True) -> None:
-    """Write a ``.nii.gz`` atomically (compressed, deterministic bytes)."""
-    with atomic_file(path, force=force) as tmp:
-        sitk.WriteImage(image, str(tmp), useCompression=True)
+    """Write a ``.nii.gz`` atomically (compressed, deterministic bytes); an incomplete write is refused."""
+    write_image(image, path, force=force)
 
 
 def _blocks(grid: Grid, block: int):
