@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import os
 
+#: Names shown in one error or warning line; the rest are counted.
+LISTED = 3
+
 
 class InputError(ValueError):
     """Bad input: an unreadable file, a wrong shape, a NaN, an inconsistent value.
@@ -26,3 +29,13 @@ class InputError(ValueError):
         self.problem = " ".join(str(problem).split())
         message = self.problem if self.source is None else f"{self.source}: {self.problem}"
         super().__init__(message)
+
+
+def listed(names, limit: int = LISTED) -> str:
+    """The first ``limit`` names joined by commas, and how many more: ``"a, b, c and 4 more"``.
+
+    Keeps an error line short however many files share the problem.
+    """
+    names = [str(n) for n in names]
+    more = len(names) - limit
+    return ", ".join(names[:limit]) + (f" and {more} more" if more > 0 else "")

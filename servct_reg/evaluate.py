@@ -44,7 +44,7 @@ import numpy as np
 
 from . import pngio
 from .dataset import ReferenceMaps, natural_key, index_dataset
-from .errors import InputError
+from .errors import InputError, listed
 from .outputs import atomic_dir
 from .reference import Occlusion
 from .render import pinhole_directions
@@ -59,10 +59,6 @@ BAD_THRESHOLDS = (0.5, 1, 2, 3, 4, 5)
 IGNORED_DISPARITIES = (0.0, 255.0)
 
 _STATS = ("Mean", "Median", "Std", "Max", "Min", "Q1", "Q3")
-
-#: File names shown in a warning or error line; the rest are counted.
-LISTED_NAMES = 3
-
 
 def metric_names(domain: str = DISPARITY) -> list:
     """Names of the per-sample metrics, in servcttk's column order, plus ours."""
@@ -374,12 +370,6 @@ def _cell(mean, std) -> str:
     return f"{mean:.2f} (±{std:.2f})" if math.isfinite(std) else f"{mean:.2f}"  # as the paper prints
 
 
-def _listed(names) -> str:
-    names = list(names)
-    more = len(names) - LISTED_NAMES
-    return ", ".join(names[:LISTED_NAMES]) + (f" and {more} more" if more > 0 else "")
-
-
 def decode_estimate(raw) -> np.ndarray:
     """Float64 values of an estimate PNG as servcttk reads them.
 
@@ -415,8 +405,7 @@ def find_estimates(estimates_root, frames) -> dict:
         else:
             missing.append(f"{f.experiment}/{f.name}.png")
     if missing:
-        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
-        raise InputError(root, f"no estimate for {len(missing)} frame(s): {shown} "
+        raise InputError(root, f"no estimate for {len(missing)} frame(s): {listed(missing)} "
                                f"(expected <Experiment>/<id>.png or <id>.png)")
     return found
 
@@ -474,7 +463,7 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
     extra = unused_estimate_files(estimates_root, paths.values())
     if extra:
         log.warning("%s: %d file(s) match no frame with a reference and are not scored: %s",
-                    estimates_root, len(extra), _listed(extra))
+                    estimates_root, len(extra), listed(extra))
     ref_kind = "Disparity" if domain == DISPARITY else "DepthL"
     rows, eight_bit = [], []
     for f in frames:
@@ -497,7 +486,7 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
     if eight_bit:
         unit = "px" if domain == DISPARITY else "mm"
         log.warning("%s: %d estimate(s) are 8-bit PNGs, scored as whole %s unscaled (as servcttk), "
-                    "not as 16-bit value/256: %s", estimates_root, len(eight_bit), unit, _listed(eight_bit))
+                    "not as 16-bit value/256: %s", estimates_root, len(eight_bit), unit, listed(eight_bit))
     rows.sort(key=lambda s: (natural_key(s.experiment), s.modality, not s.include_occlusions, s.sample))
     return Evaluation(domain=domain, samples=rows, inputs=(Path(dataset_root), Path(estimates_root)))
 

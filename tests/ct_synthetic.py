@@ -11,6 +11,7 @@ independent implementation of SimpleITK's geometry (origin + D @ (spacing * ijk)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -116,3 +117,39 @@ def mesh_sample_points(vertices, triangles, per_triangle=3, seed=0):
     u[flip] = 1 - u[flip]
     return (tri[:, None, 0] + u[..., :1] * (tri[:, None, 1] - tri[:, None, 0])
             + u[..., 1:] * (tri[:, None, 2] - tri[:, None, 0])).reshape(-1, 3)  # fmt: skip
+
+
+def write_dicom_series(folder, array_zyx, series_uid="1.2.826.0.1.3680043.2.1125.1.424242", spacing=SPACING,
+                       direction=DIRECTION, origin=ORIGIN):
+    """Write ``array_zyx`` as a DICOM CT series, one ``NNN.dcm`` per slice, in ``folder``.
+
+    Each slice carries the series and instance UIDs, its position (0020,0032) and
+    orientation (0020,0037), so that GDCM sorts and places it as a scanner's.
+    Returns the SimpleITK image written.
+    """
+    import SimpleITK as sitk
+
+    img = sitk.GetImageFromArray(np.asarray(array_zyx))
+    img.SetSpacing(tuple(float(v) for v in spacing))
+    img.SetDirection(tuple(float(v) for v in np.asarray(direction).ravel()))
+    img.SetOrigin(tuple(float(v) for v in origin))
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    D = np.asarray(direction)
+    for k in range(img.GetDepth()):
+        sl = img[:, :, k]
+        tags = {
+            "0008|0060": "CT",
+            "0020|000e": series_uid,
+            "0020|000d": series_uid + ".1",
+            "0008|0018": f"{series_uid}.2.{k}",
+            "0020|0037": "\\".join(f"{v:.10f}" for v in (*D[:, 0], *D[:, 1])),
+            "0020|0032": "\\".join(f"{v:.10f}" for v in img.TransformIndexToPhysicalPoint((0, 0, k))),
+            "0020|0013": str(k + 1),
+            "0018|0050": f"{spacing[2]:.6f}",
+        }
+        for tag, value in tags.items():
+            sl.SetMetaData(tag, value)
+        writer.SetFileName(str(Path(folder) / f"{k:03d}.dcm"))
+        writer.Execute(sl)
+    return img

@@ -118,18 +118,26 @@ def test_documented_scope_angles_are_accepted(tmp_path, value):
     assert read_case(path).scope_angle_deg == float(value)
 
 
-@pytest.mark.parametrize("top, words", [
-    ("scope_angle_deg = 90", "scope_angle_deg must be a number from 0 to 89 degrees, got 90"),
-    ("scope_angle_deg = -5", "scope_angle_deg must be a number from 0 to 89"),
-    ('scope_angle_deg = "30"', "scope_angle_deg must be a number"),
-    ("scope_angle_deg = true", "scope_angle_deg must be a number"),
-    ("scope_angle_deg = nan", "scope_angle_deg must be a number"),
-    ("endoscope_diameter_mm = 0", "endoscope_diameter_mm must be a positive number"),
-    ("endoscope_diameter_mm = inf", "endoscope_diameter_mm must be a positive number"),
+@pytest.mark.parametrize("table, text, words", [
+    # Values outside the documented set.
+    ("top", "scope_angle_deg = 90", "scope_angle_deg must be a number from 0 to 89 degrees, got 90"),
+    ("top", "scope_angle_deg = -5", "scope_angle_deg must be a number from 0 to 89"),
+    ("top", 'scope_angle_deg = "30"', "scope_angle_deg must be a number"),
+    ("top", "scope_angle_deg = true", "scope_angle_deg must be a number"),
+    ("top", "scope_angle_deg = nan", "scope_angle_deg must be a number"),
+    ("top", "endoscope_diameter_mm = 0", "endoscope_diameter_mm must be a positive number"),
+    ("top", "endoscope_diameter_mm = inf", "endoscope_diameter_mm must be a positive number"),
+    # [calibration]: one documented form.
+    ("calibration", 'file = "calib.json"\nchessboard_dir = "boards"', "file or chessboard_dir, not both"),
+    ("calibration", 'file = "calib.json"\nboard = "9x6"', "board apply only with chessboard_dir"),
+    ("calibration", 'chessboard_dir = "boards"\nboard = "9x6"', "needs board and square_mm"),
+    ("calibration", 'chessboard_dir = "boards"\nboard = "9x6"\nsquare_mm = -1', "square_mm must be a positive number"),
+    ("calibration", 'chessboard_dir = "boards"\nboard = "2x6"\nsquare_mm = 2.5', "board must be COLSxROWS"),
 ])
-def test_values_outside_the_documented_set_are_refused(tmp_path, top, words):
-    path, _ = _case(tmp_path, top=top)
-    assert words in _refused(path)
+def test_values_outside_the_documented_forms_are_refused_naming_the_case(tmp_path, table, text, words):
+    path, _ = _case(tmp_path, **{table: text})
+    message = _refused(path)
+    assert words in message and str(path) in message
 
 
 def test_experiment_and_frame_id_must_be_positive_integers_not_bools(tmp_path):
@@ -139,19 +147,6 @@ def test_experiment_and_frame_id_must_be_positive_integers_not_bools(tmp_path):
     assert "experiment must be a positive integer" in _refused(path)
     path.write_text(text.replace("id = 1\n", "id = true\n"))
     assert "[[frames]] #1: id must be a positive integer" in _refused(path)
-
-
-@pytest.mark.parametrize("calibration, words", [
-    ('file = "calib.json"\nchessboard_dir = "boards"', "file or chessboard_dir, not both"),
-    ('file = "calib.json"\nboard = "9x6"', "board apply only with chessboard_dir"),
-    ('chessboard_dir = "boards"\nboard = "9x6"', "needs board and square_mm"),
-    ('chessboard_dir = "boards"\nboard = "9x6"\nsquare_mm = -1', "square_mm must be a positive number"),
-    ('chessboard_dir = "boards"\nboard = "2x6"\nsquare_mm = 2.5', "board must be COLSxROWS"),
-])
-def test_calibration_table_is_one_documented_form(tmp_path, calibration, words):
-    path, _ = _case(tmp_path, calibration=calibration)
-    assert words in _refused(path)
-    assert str(path) in _refused(path)
 
 
 def test_scan_table_needs_an_existing_mesh(tmp_path):

@@ -67,30 +67,11 @@ def test_read_formats_keep_values_and_geometry(tmp_path, suffix):
 
 def test_read_dicom_series_folder(tmp_path):
     arr, img = oblique_image((5, 6, 7))
-    series = "1.2.826.0.1.3680043.2.1125.1.424242"
-    writer = sitk.ImageFileWriter()
-    writer.KeepOriginalImageUIDOn()
-    D = S.DIRECTION
-    for k in range(img.GetDepth()):
-        sl = img[:, :, k]
-        tags = {
-            "0008|0060": "CT",
-            "0020|000e": series,
-            "0020|000d": series + ".1",
-            "0008|0018": f"{series}.2.{k}",
-            "0020|0037": "\\".join(f"{v:.10f}" for v in (*D[:, 0], *D[:, 1])),
-            "0020|0032": "\\".join(f"{v:.10f}" for v in img.TransformIndexToPhysicalPoint((0, 0, k))),
-            "0020|0013": str(k + 1),
-            "0018|0050": f"{S.SPACING[2]:.6f}",
-        }
-        for tag, value in tags.items():
-            sl.SetMetaData(tag, value)
-        writer.SetFileName(str(tmp_path / f"{k:03d}.dcm"))
-        writer.Execute(sl)
+    S.write_dicom_series(tmp_path, arr)
     ct = read_ct(tmp_path)
     assert np.array_equal(ct.array, arr)
     np.testing.assert_allclose(ct.spacing, S.SPACING, rtol=1e-6)
-    np.testing.assert_allclose(ct.direction, D, atol=1e-6)
+    np.testing.assert_allclose(ct.direction, S.DIRECTION, atol=1e-6)
     np.testing.assert_allclose(ct.origin, S.ORIGIN, atol=1e-6)
 
 

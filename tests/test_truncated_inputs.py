@@ -156,37 +156,10 @@ def _write(path, img):
     return path
 
 
-def _dicom_series(folder, arr):
-    img = sitk.GetImageFromArray(arr)
-    img.SetSpacing(tuple(S.SPACING))
-    img.SetDirection(tuple(S.DIRECTION.ravel()))
-    img.SetOrigin(tuple(S.ORIGIN))
-    series = "1.2.826.0.1.3680043.2.1125.1.434343"
-    writer = sitk.ImageFileWriter()
-    writer.KeepOriginalImageUIDOn()
-    D = S.DIRECTION
-    for k in range(img.GetDepth()):
-        sl = img[:, :, k]
-        tags = {
-            "0008|0060": "CT",
-            "0020|000e": series,
-            "0020|000d": series + ".1",
-            "0008|0018": f"{series}.2.{k}",
-            "0020|0037": "\\".join(f"{v:.10f}" for v in (*D[:, 0], *D[:, 1])),
-            "0020|0032": "\\".join(f"{v:.10f}" for v in img.TransformIndexToPhysicalPoint((0, 0, k))),
-            "0020|0013": str(k + 1),
-            "0018|0050": f"{S.SPACING[2]:.6f}",
-        }
-        for tag, value in tags.items():
-            sl.SetMetaData(tag, value)
-        writer.SetFileName(str(folder / f"{k:03d}.dcm"))
-        writer.Execute(sl)
-
-
 @pytest.mark.parametrize("how", ["half", "minus8"])
 def test_cut_dicom_slice_is_refused_naming_it(tmp_path, how):
     arr, _ = _volume((6, 32, 32))
-    _dicom_series(tmp_path, arr)
+    S.write_dicom_series(tmp_path, arr)
     assert np.array_equal(read_ct(tmp_path).array, arr)
     victim = tmp_path / "003.dcm"
     data = victim.read_bytes()
@@ -203,7 +176,7 @@ def test_other_unreadable_dicom_files_are_named_in_a_warning(tmp_path, caplog):
     # A DICOM file of no series (here: a preamble and a header GDCM cannot use) is not a slice
     # of the CT: the series reads, and the file is named.
     arr, _ = _volume((5, 16, 16))
-    _dicom_series(tmp_path, arr)
+    S.write_dicom_series(tmp_path, arr)
     (tmp_path / "DICOMDIR").write_bytes(b"\0" * 128 + b"DICM" + b"\0" * 64)
     (tmp_path / "sr.dcm").write_bytes(b"\0" * 128 + b"DICM" + b"\2\0\0\0UL\4\0" + b"\0" * 32)
     with caplog.at_level("WARNING"):
@@ -214,7 +187,7 @@ def test_other_unreadable_dicom_files_are_named_in_a_warning(tmp_path, caplog):
 
 def test_missing_dicom_slice_is_refused(tmp_path):
     arr, _ = _volume((6, 16, 16))
-    _dicom_series(tmp_path, arr)
+    S.write_dicom_series(tmp_path, arr)
     (tmp_path / "002.dcm").unlink()
     with pytest.raises(InputError, match=r"uneven DICOM slice spacing: .* between 001\.dcm and 003\.dcm"):
         read_ct(tmp_path)

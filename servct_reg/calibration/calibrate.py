@@ -12,7 +12,7 @@ from collections.abc import Iterable
 import cv2
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, listed
 from ..rectify import rectify_points
 from ..stereo import RectifiedStereo
 from .corners import SB_FLAGS, to_gray, detect_chessboard, match_corner_order
@@ -164,16 +164,7 @@ def _worst_outlier(errors, options) -> int | None:
     return worst if errors[worst] > limit else None
 
 
-#: Failed images (or rejected views) named in the error when too few views remain; the rest are counted.
-MAX_LISTED = 3
-
 NOT_FOUND = "chessboard not found"
-
-
-def _listed(names) -> str:
-    names = list(names)
-    more = len(names) - MAX_LISTED
-    return ", ".join(names[:MAX_LISTED]) + (f" and {more} more" if more > 0 else "")
 
 
 def _folder_of(failures) -> str | None:
@@ -206,9 +197,9 @@ def _too_few(what, n_usable, options, failures, n_images, source=None) -> InputE
     other = [f"{name(r)}: {r.reason}" for r in failures if r.reason != NOT_FOUND]
     parts = []
     if missing:
-        parts.append(f"chessboard not found in {len(missing)} of {n_images} images: {_listed(missing)}")
+        parts.append(f"chessboard not found in {len(missing)} of {n_images} images: {listed(missing)}")
     if other:
-        parts.append(f"{len(other)} other rejection{'s' if len(other) > 1 else ''}: {_listed(other)}")
+        parts.append(f"{len(other)} other rejection{'s' if len(other) > 1 else ''}: {listed(other)}")
     if not parts:
         parts.append(f"{n_images // 2} image pairs given" if n_images else "no views given")
     return InputError(
@@ -376,7 +367,7 @@ def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions, s
         Images of different sizes or not 8-bit; fewer than ``min_views``
         usable views for a camera or for the stereo fit (one line naming the
         folder, counting the images without a chessboard and the other
-        rejections, and naming the first :data:`MAX_LISTED` of each); a rig
+        rejections, and naming the first :data:`~servct_reg.errors.LISTED` of each); a rig
         that is not horizontal.
     """
     if not isinstance(options, CalibrationOptions):

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from ..errors import InputError
+from ..errors import InputError, listed
 
 log = logging.getLogger(__name__)
 
@@ -181,11 +181,6 @@ def _looks_like_dicom(path: Path) -> bool:
         return False
 
 
-def _listed(names) -> str:
-    more = f" and {len(names) - 3} more" if len(names) > 3 else ""
-    return ", ".join(names[:3]) + more
-
-
 def check_dicom_series(folder, series_uid, series_files, all_series_files) -> None:
     """Raise :class:`InputError` when a DICOM series folder is visibly incomplete.
 
@@ -219,11 +214,11 @@ def check_dicom_series(folder, series_uid, series_files, all_series_files) -> No
         raise InputError(
             folder / cut[0],
             f"unreadable DICOM file of the series (truncated or damaged); {len(cut)} such file(s) in the folder: "
-            f"{_listed(cut)}",
+            f"{listed(cut)}",
         )
     if orphans:
         log.warning("%s: %d DICOM file(s) in no readable series, not read: %s",
-                    folder, len(orphans), _listed([p.name for p in orphans]))
+                    folder, len(orphans), listed([p.name for p in orphans]))
     _check_slice_spacing(folder, series_files)
 
 

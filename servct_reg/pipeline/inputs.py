@@ -110,16 +110,13 @@ def check_inputs(cases, options: BuildOptions) -> dict:
 def check_image_sizes(case: Case, sizes: dict, calibration: StereoCalibration) -> None:
     """Raise :class:`InputError` when a case's images are not of its calibration's size.
 
-    ``sizes`` is this case's entry of :func:`check_inputs`.
+    ``sizes`` is this case's entry of :func:`check_inputs`. Raw and rectified
+    images share the calibration's one size, checked by
+    :meth:`~servct_reg.stereo.RectifiedStereo.check_image_size`.
     """
-    expected = {"raw": tuple(int(s) for s in calibration.image_size),
-                "rectified": tuple(int(s) for s in calibration.rectified.image_size)}
     for inputs in case.frames:
         w, h = sizes[inputs.images]
-        cw, ch = expected[inputs.images]
-        if (w, h) != (cw, ch):
-            raise InputError(inputs.left, f"image is {w}x{h} but the calibration is for {cw}x{ch} "
-                                          f"({inputs.images} images)")
+        calibration.rectified.check_image_size((h, w), inputs.left)
 
 
 def load_calibration(case: Case) -> StereoCalibration:
