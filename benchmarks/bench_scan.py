@@ -36,12 +36,15 @@ from servct_reg.scan.register import RegistrationOptions, register_scan  # noqa:
 
 
 def timed(fn, repeats):
-    times, out = [], None
+    """Median wall and CPU seconds (the machine is shared: CPU time is the load-free figure;
+    the registration runs Open3D on one thread)."""
+    wall, cpu, out = [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return (statistics.median(wall), statistics.median(cpu)), out
 
 
 def main(argv=None):
@@ -50,6 +53,9 @@ def main(argv=None):
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--scan-grid", type=int, default=1560, help="1560 gives ~1.0 M scan vertices")
     args = parser.parse_args(argv)
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # keep the report a clean table
 
     v, f = ct_surface(224, 448)
     scan, truth, _ = scan_of(args.scan_grid, 2 * args.scan_grid, seed=0)
@@ -66,12 +72,12 @@ def main(argv=None):
 
     print(f"# Scan registration: {scan.n_vertices:,} scan vertices to {len(f):,} CT triangles ({len(v):,} vertices)")
     print(f"deterministic (same bytes twice): {same}")
-    print("| implementation | median s | rotation error deg | centroid error mm | RMS over scan vertices mm | fitness | overlap |")
-    print("|---|---|---|---|---|---|---|")
+    print("| implementation | median wall s | median CPU s | rotation error deg | centroid error mm | RMS over scan vertices mm | fitness | overlap |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, s, r, e in (("register_scan, 100 k subsample (ours)", ours_s, ours, e_ours),
                           ("register_scan, full-resolution fine ICP", full_s, full, e_full)):
-        print(f"| {name} | {s:.2f} | {e[0]:.4f} | {e[1]:.4f} | {e[2]:.4f} | {r.fitness:.3f} | {r.overlap_fraction:.3f} |")
-    print(f"ratio: {full_s / ours_s:.1f}x faster than the full-resolution fine ICP; "
+        print(f"| {name} | {s[0]:.2f} | {s[1]:.2f} | {e[0]:.4f} | {e[1]:.4f} | {e[2]:.4f} | {r.fitness:.3f} | {r.overlap_fraction:.3f} |")
+    print(f"ratio (CPU): {full_s[1] / ours_s[1]:.1f}x faster than the full-resolution fine ICP; "
           f"the subsample's cost: {e_between[2]:.4f} mm RMS over the scan vertices from the full-resolution result")
 
     rng = np.random.default_rng(1)
@@ -79,18 +85,18 @@ def main(argv=None):
     for _ in range(args.trials):
         start = random_transform(rng, 45.0, 50.0)  # the scan's initial error: a fresh pose each trial
         trial_scan, trial_truth = scan.transformed(start @ truth), frames.invert(start)
-        t0 = time.perf_counter()
+        c0 = time.process_time()
         try:
             r = register_scan(trial_scan, v, f, ours_opt)
         except InputError:
-            times.append(time.perf_counter() - t0)
+            times.append(time.process_time() - c0)
             continue
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - c0)
         e = pose_error(r.ct_from_scan, trial_truth, trial_scan.vertices)
         worst = tuple(max(a, b) for a, b in zip(worst, e))
         ok += e[0] <= 0.1 and e[2] <= 0.25
     print(f"\nrandom initial errors (up to 45 deg, 50 mm): {ok}/{args.trials} within 0.1 deg and 0.25 mm RMS; "
-          f"worst success rotation {worst[0]:.4f} deg, RMS {worst[2]:.4f} mm; median {statistics.median(times):.2f} s a trial")
+          f"worst success rotation {worst[0]:.4f} deg, RMS {worst[2]:.4f} mm; median {statistics.median(times):.2f} CPU s a trial")
     return 0
 
 

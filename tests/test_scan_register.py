@@ -158,3 +158,27 @@ def test_read_landmark_pairs(tmp_path):
 def test_options_validated(bad):
     with pytest.raises(InputError, match="RegistrationOptions"):
         RegistrationOptions(**bad)
+
+
+def test_phantom_scan_to_ct_and_true_surface(phantom_expt2):
+    """The small Experiment 2 phantom's scan, registered to the frame's CT surface and to
+    its true surface; both against the truth ct_from_scan."""
+    from servct_reg.pipeline.geometry import ct_stage
+    from servct_reg.scan.io import check_scan_scale, read_scan
+
+    case, truth = phantom_expt2.case, phantom_expt2.truth
+    scan = read_scan(case.scan)
+    frame = case.frames[0]
+    expected = truth.frame(frame.id).ct_from_scan
+    stage = ct_stage(frame.ct, frame.segmentation_edits, frame.marks)
+    check_scan_scale(scan, stage.surface.vertices)
+    true_surface = truth.frame(frame.id).surface
+    on_ct = register_scan(scan, stage.surface.vertices, stage.surface.triangles)
+    on_true = register_scan(scan, true_surface.vertices, true_surface.triangles)
+    rot_t, _, rms_t = pose_error(on_true.ct_from_scan, expected, scan.vertices)
+    rot_c, _, rms_c = pose_error(on_ct.ct_from_scan, expected, scan.vertices)
+    floor = pose_error(on_ct.ct_from_scan, on_true.ct_from_scan, scan.vertices)[2]
+    assert rot_t < 0.05 and rms_t < 0.05, (rot_t, rms_t)  # the floor: noise only
+    assert rot_c < 0.1 and rms_c < 0.25, (rot_c, rms_c)  # the CT surface's own offset on top
+    assert floor < 0.2
+    assert on_ct.overlap_fraction > 0.5 and on_true.overlap_fraction > 0.8
