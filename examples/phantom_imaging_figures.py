@@ -4,9 +4,13 @@ The scene is built here from trimesh primitives (a bumpy cavity wall, a kidney,
 a liver lobe, bowel loops, fat lobules, a membrane), not from the phantom's
 anatomy, so the figure shows the optics and imaging alone.
 
-    python examples/phantom_imaging_figures.py [--out docs/figures]
+    python examples/phantom_imaging_figures.py [--out docs/figures] [--docs docs]
 
-No phantom case is generated, so ``--preset`` changes nothing here.
+Table (docs/phantom-imaging.md): ``phantom_chessboard_calibration``, the rendered
+chessboards of rig (1, 0) (16 pairs) and rig (2, 0) (14 pairs) detected with plain
+``cv2.findChessboardCornersSB`` and calibrated with ``cv2.stereoCalibrate(..., flags=0)``,
+against the true corners and rig. No phantom case is generated, so ``--preset``
+changes nothing here.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from servct_reg.calibration import match_corner_order
 from servct_reg.phantom.chessboard import render_chessboard_pairs
 from servct_reg.phantom.imaging import ImagingOptions, render_raw_pair
 from servct_reg.phantom.materials import Material
@@ -80,6 +85,34 @@ def texture_swatches(size_mm=30.0, n=180):
     return np.concatenate(tiles, 1)
 
 
+def chessboard_calibration(experiment, seed, n_pairs):
+    """Plain OpenCV on the rendered boards of ``da_vinci_rig(experiment, seed)``: one table row."""
+    rig = da_vinci_rig(experiment, seed)
+    pairs = render_chessboard_pairs(rig, n_poses=n_pairs, seed=seed)
+    obj, left, right, found, errors = [], [], [], 0, []
+    for p in pairs:
+        corners = []
+        for image, truth in ((p.left_bgr, p.corners_left), (p.right_bgr, p.corners_right)):
+            ok, c = cv2.findChessboardCornersSB(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), p.board)
+            found += bool(ok)
+            if ok:  # the detector may number the symmetric board from another corner
+                c, _ = match_corner_order(np.asarray(truth, np.float64), c.reshape(-1, 2).astype(np.float64), p.board)
+                errors.append(np.linalg.norm(c - truth, axis=1))
+            corners.append(c.astype(np.float32) if ok else None)
+        if all(c is not None for c in corners):
+            obj.append(p.object_points.astype(np.float32))
+            left.append(corners[0])
+            right.append(corners[1])
+    rms, K1, _, K2, _, _, T, _, _ = cv2.stereoCalibrate(obj, left, right, None, None, None, None, rig.image_size,
+                                                        flags=0)
+    f_err = [100 * abs(K[i, i] / Kt[i, i] - 1) for K, Kt in ((K1, rig.K1), (K2, rig.K2)) for i in (0, 1)]
+    pp = max(np.linalg.norm(K[:2, 2] - Kt[:2, 2]) for K, Kt in ((K1, rig.K1), (K2, rig.K2)))
+    e = np.concatenate(errors)
+    return (f"| Expt. {experiment} (rig seed {seed}), {n_pairs} pairs | {found}/{2 * n_pairs} | "
+            f"{np.sqrt(np.mean(e ** 2)):.2f} px | {rms:.2f} px | {min(f_err):.2f}-{max(f_err):.2f} % | "
+            f"{pp:.1f} px | {100 * abs(np.linalg.norm(T) / rig.baseline - 1):.2f} % |")
+
+
 def main(argv=None):
     args = _common.parser(__doc__, preset_help="accepted for uniformity; no phantom is generated").parse_args(argv)
     out = Path(args.out)
@@ -106,6 +139,14 @@ def main(argv=None):
                            np.concatenate([b.left_bgr for b in boards[2:]], 1)], 0)
     grid = cv2.cvtColor(cv2.resize(grid, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2GRAY)
     cv2.imwrite(str(out / "phantom_chessboards.png"), grid)  # grey keeps the figure small
+    t = time.time()
+    rows = [chessboard_calibration(1, 0, 16), chessboard_calibration(2, 0, 14)]  # the paper's 18 / 14 pairs
+    print(f"chessboard calibrations (30 pairs): {time.time() - t:.1f} s")
+    table = "\n".join(["| rig, pairs | found | corner error (RMS) | reprojection RMS | f error | principal point "
+                       "| baseline |", "| --- | --- | --- | --- | --- | --- | --- |", *rows])
+    print(table)
+    _common.publish_table(args, "phantom-imaging.md", "phantom_chessboard_calibration", table,
+                          _common.command("phantom_imaging_figures.py", args, "--out", "docs/figures"))
 
 
 if __name__ == "__main__":
