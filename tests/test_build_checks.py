@@ -3,6 +3,7 @@ work: a bad file in the LAST frame is reported without a CT read or a calibratio
 computed. Ground truth: the phantom's case files, with one of them broken."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -107,8 +108,10 @@ def test_manual_alignments_asked_for_but_not_listed(phantom_expt1, tmp_path, no_
     text = (tmp_path / "case.toml").read_text(encoding="utf-8")
     last = text.rindex("manual_alignments")
     (tmp_path / "case.toml").write_text(text[:last] + text[last:].split("\n", 1)[1], encoding="utf-8")
-    with pytest.raises(InputError, match="frame 2: manual alignment asked for"):
+    with pytest.raises(InputError) as err:
         build_dataset(case, tmp_path / "out", BuildOptions(alignment="manual"))
+    where = f"{Path(case).resolve()} [[frames]] id 2"  # the case file and the frame, as the case file names it
+    assert str(err.value).startswith(f"{where}: manual alignment asked for"), str(err.value)
 
 
 def test_an_output_inside_an_input_is_refused_before_any_work(phantom_expt1, tmp_path, capsys, no_work):

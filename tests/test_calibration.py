@@ -678,3 +678,14 @@ def test_calibration_file_cut_by_the_file_size_limit_is_an_error_and_leaves_noth
     lines = [ln for ln in done.stderr.splitlines() if ln.startswith("servct-reg:")]
     assert lines == [f"servct-reg: error: {out}: cannot write: File too large"], done.stderr
     assert list(out.parent.iterdir()) == []
+
+
+@pytest.mark.parametrize("source", ["boards", None])
+def test_swapped_rig_is_refused_naming_the_folder(phantom, fast_detection, source):
+    """Left and right exchanged put the right camera on the left: refused, naming where the views are."""
+    _, pairs = phantom
+    views = [StereoView(f"{k:02d}", p.right_bgr, p.left_bgr, f"boards/left_{k:02d}.png", f"boards/right_{k:02d}.png")
+             for k, p in enumerate(pairs)]
+    with pytest.raises(InputError) as err:
+        calibrate_stereo(views, OPTIONS, source=source)
+    assert str(err.value).startswith("boards: the right camera is left of the left camera"), str(err.value)

@@ -167,9 +167,12 @@ def _worst_outlier(errors, options) -> int | None:
 NOT_FOUND = "chessboard not found"
 
 
-def _folder_of(failures) -> str | None:
-    """The folder all failed images are in, when their names are paths with a folder."""
-    paths = [p for r in failures for p in r.source.split(" + ")]
+def _folder_of(names) -> str | None:
+    """The folder all named images are in, when their names are paths with a folder.
+
+    ``names`` are image names or pair names (``"left + right"``).
+    """
+    paths = [p for name in names for p in name.split(" + ")]
     folders = [os.path.dirname(p) for p in paths]
     if not paths or not all(folders):
         return None
@@ -181,7 +184,7 @@ def _folder_of(failures) -> str | None:
 
 def _too_few(what, n_usable, options, failures, n_images, source=None) -> InputError:
     """One line: what fell short, how many images had no chessboard (the first few named), other rejections."""
-    folder = os.fspath(source) if source is not None else _folder_of(failures)
+    folder = os.fspath(source) if source is not None else _folder_of(r.source for r in failures)
 
     def name(r):
         # Names are shown relative to the folder; a relative name given with an explicit
@@ -319,13 +322,14 @@ def _stereo_stage(records, obj, image_size, cams, flags, options, rejected, sour
         rejected.append(RejectedView(record.sources["pair"], reason))
 
 
-def _rectify(K1, D1, K2, D2, image_size, R, T, options):
+def _rectify(K1, D1, K2, D2, image_size, R, T, options, source):
+    """The rectified rig of a horizontal stereo pair; ``source`` names the views in errors."""
     t = T.ravel()
     if abs(t[1]) > abs(t[0]) or abs(t[2]) > abs(t[0]):
-        raise InputError(None, f"the cameras are not side by side (T = {format_vector(t)} mm): "
+        raise InputError(source, f"the cameras are not side by side (T = {format_vector(t)} mm): "
                                "only horizontal stereo rigs are supported")
     if t[0] > 0:
-        raise InputError(None, f"the right camera is left of the left camera (T_x = {t[0]:+.3f} mm): "
+        raise InputError(source, f"the right camera is left of the left camera (T_x = {t[0]:+.3f} mm): "
                                "are the left and right images swapped?")
     R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
         K1, D1, K2, D2, image_size, R, T,
@@ -354,8 +358,8 @@ def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions, s
     options : CalibrationOptions
     source : str or os.PathLike, optional
         The folder the views come from, named in the error when too few views
-        are usable (default: the folder common to the failed images' names,
-        when they are paths).
+        are usable or the rig is not horizontal (default: the folder common to
+        the images' names, when they are paths).
 
     Returns
     -------
@@ -424,7 +428,8 @@ def calibrate_stereo(views: Iterable[StereoView], options: CalibrationOptions, s
     log.info("distortion model: %s", distortion_note)
     rms_stereo, K1, D1, K2, D2, R, T, E, F, used, stereo_errors = _stereo_stage(
         records, obj, image_size, cams, flags, options, rejected, source)
-    R1, R2, P1, P2, Q = _rectify(K1, D1, K2, D2, image_size, R, T, options)
+    where = source if source is not None else (_folder_of(r.sources["pair"] for r in records) or "stereo calibration")
+    R1, R2, P1, P2, Q = _rectify(K1, D1, K2, D2, image_size, R, T, options, where)
     rectified = RectifiedStereo.from_matrices(P1, P2, image_size, Q=Q, source="stereo calibration")
 
     calib = StereoCalibration(

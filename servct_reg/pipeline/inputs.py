@@ -52,8 +52,10 @@ def _pair_size(inputs: FrameInputs) -> tuple:
     return left.shape[1], left.shape[0]
 
 
-def check_frame_inputs(inputs: FrameInputs, options: BuildOptions) -> tuple:
+def check_frame_inputs(inputs: FrameInputs, options: BuildOptions, case_path=None) -> tuple:
     """Check one frame's files without any CT work; return its images' (width, height).
+
+    ``case_path`` (the case file) names the frame in errors about what it lists.
 
     Raises
     ------
@@ -71,16 +73,21 @@ def check_frame_inputs(inputs: FrameInputs, options: BuildOptions) -> tuple:
         if ct_size is not None and edits_size != ct_size:
             raise InputError(inputs.segmentation_edits, f"label map is {edits_size} voxels but the CT "
                                                         f"{inputs.ct.name} is {ct_size}")
-    check_manual_alignments(inputs, options)
+    check_manual_alignments(inputs, options, case_path)
     return size
 
 
-def check_manual_alignments(inputs: FrameInputs, options: BuildOptions) -> None:
-    """When ``options`` use manual alignments, the frame must list a parseable file of them."""
+def check_manual_alignments(inputs: FrameInputs, options: BuildOptions, case_path=None) -> None:
+    """When ``options`` use manual alignments, the frame must list a parseable file of them.
+
+    The error for a frame listing none names ``case_path`` (the case file) and the
+    frame's id, ``<case.toml> [[frames]] id N``, or just the frame when no path is given.
+    """
     if options.alignment not in ("manual", "both"):
         return
     if inputs.manual_alignments is None:
-        raise InputError(f"frame {inputs.id}", "manual alignment asked for but the case lists no manual_alignments")
+        where = f"frame {inputs.id}" if case_path is None else f"{case_path} [[frames]] id {inputs.id}"
+        raise InputError(where, "manual alignment asked for but the case lists no manual_alignments")
     parse_manual_alignments(inputs.manual_alignments)
 
 
@@ -97,7 +104,7 @@ def check_inputs(cases, options: BuildOptions) -> dict:
     for case in cases:
         seen = {}  # image kind -> (size, the first frame of that size)
         for inputs in case.frames:
-            size = check_frame_inputs(inputs, options)
+            size = check_frame_inputs(inputs, options, case.path)
             first_size, first = seen.setdefault(inputs.images, (size, inputs))
             if size != first_size:
                 raise InputError(inputs.left, f"image is {size[0]}x{size[1]} but frame {first.id}'s "
