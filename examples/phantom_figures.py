@@ -7,7 +7,10 @@ Generates a one-frame small phantom (or reads an existing one) and draws
   true surface (green) and the hand edits (yellow add, blue remove);
 * ``phantom_case_pair.png``: the raw stereo pair of the case;
 * ``phantom_truth_maps.png``: the true rectified left image, disparity and
-  left occlusion map, in the SERV-CT layout of ``truth/reference``.
+  left occlusion map, in the SERV-CT layout of ``truth/reference``;
+* ``phantom_scan.png`` (Experiment 2, which has the textured scan): the scan's
+  texture atlas and a rendering of the scan mesh in its own frame, textured and
+  shaded, seen obliquely (holes and loose fragments show).
 
     python examples/phantom_figures.py [--out docs/figures] [--phantom DIR] [--preset small] [--seed S] [--experiment E]
 """
@@ -146,6 +149,58 @@ def truth_figure(phantom_dir: Path, out: Path) -> None:
     cv2.imwrite(str(out / "phantom_truth_maps.png"), figure, [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
+def scan_figure(phantom_dir: Path, out: Path) -> bool:
+    from servct_reg.render import SurfaceScene, pinhole_directions
+    from servct_reg.scan.mesh import ScanMesh
+    from servct_reg import frames
+
+    truth = load_truth(phantom_dir / "truth")
+    if truth.scan is None:
+        return False
+    import trimesh
+
+    mesh = trimesh.load(phantom_dir / "case" / truth.scan["mesh"], process=False, force="mesh")
+    uv = np.asarray(mesh.visual.uv)
+    texture = np.asarray(mesh.visual.material.image.convert("RGB"), dtype=np.uint8)
+    faces = np.asarray(mesh.faces)
+    scan = ScanMesh(np.asarray(mesh.vertices), faces, uv[faces], texture, source="scan.obj")
+    # View the scan as it sits over the CT: from 300 mm above the cavity, tilted 20 degrees.
+    in_ct = scan.transformed(truth.frames[0].ct_from_scan)
+    anatomy = make_anatomy(truth.doc["generator"]["experiment"], truth.doc["generator"]["seed"])
+    towards = -anatomy.ct_from_anatomy[:3, 1]
+    target = anatomy.to_ct([0.0, 30.0, 0.0])[0]
+    tilt = anatomy.ct_from_anatomy[:3, 2]
+    eye = target + 300.0 * (np.cos(np.radians(20)) * towards + np.sin(np.radians(20)) * tilt)
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    up = anatomy.ct_from_anatomy[:3, 2]
+    right = np.cross(forward, -up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    rot = np.stack([right, down, forward])
+    cam_from_ct = frames.rigid(rot, -rot @ eye)
+    size = (900, 700)
+    K = np.array([[1100.0, 0, size[0] / 2], [0, 1100.0, size[1] / 2], [0, 0, 1]])
+    scene = SurfaceScene(in_ct.vertices, in_ct.triangles, source="scan")
+    view = scene.render_view(cam_from_ct, K, size)
+    colour = scan.colour_at(view.triangle_ids, view.barycentric)
+    rays = view.directions / np.linalg.norm(view.directions, axis=-1, keepdims=True)
+    lambert = np.abs(np.einsum("hwk,hwk->hw", view.normals, rays))
+    render = np.nan_to_num(colour * (0.35 + 0.65 * lambert[..., None]), nan=0.0)
+    render = np.ascontiguousarray((np.clip(render, 0, 1) * 255).astype(np.uint8)[..., ::-1])
+    atlas = np.ascontiguousarray(texture[..., ::-1])
+    scale = size[1] / atlas.shape[0]
+    atlas = cv2.resize(atlas, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    figures = truth.scan["figures"]
+    cv2.putText(atlas, f"texture atlas {texture.shape[1]}x{texture.shape[0]}", (8, 22),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(render, f"scan: {figures['n_vertices']} vertices at {figures['spacing_mm']} mm, "
+                f"{100 * figures['hole_fraction']:.0f}% holes", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    figure = np.concatenate([atlas, render], axis=1)
+    cv2.imwrite(str(out / "phantom_scan.png"), figure, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return True
+
+
 def main():
     parser = _common.parser(__doc__, phantom=True)
     parser.add_argument("--seed", type=int, default=0)
@@ -164,7 +219,10 @@ def main():
         ct_figure(phantom_dir, args.out)
         pair_figure(phantom_dir, args.out)
         truth_figure(phantom_dir, args.out)
-    for name in ("phantom_ct.png", "phantom_case_pair.png", "phantom_truth_maps.png"):
+        names = ["phantom_ct.png", "phantom_case_pair.png", "phantom_truth_maps.png"]
+        if scan_figure(phantom_dir, args.out):
+            names.append("phantom_scan.png")
+    for name in names:
         path = args.out / name
         print(f"{path}: {path.stat().st_size // 1024} KiB")
 
