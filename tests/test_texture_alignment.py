@@ -129,9 +129,9 @@ def test_render_texture_matches_the_closed_form_plane(plane_scene):
     expected = albedo(a, b) * (0.35 + 0.9 * _shading(p, SCANNER_LIGHT))[..., None]
     assert inside.mean() > 0.99 and np.isfinite(rgb[inside]).all()
     err = np.abs(rgb[inside] - expected[inside])
-    # atlas: 0.1 mm texels, 8-bit rounding (0.002) and bilinear interpolation of the albedo;
-    # a half-texel or v-flip slip gives errors of 0.05-0.3
-    assert err.max() < 0.01 and err.mean() < 0.002
+    # atlas: 0.1 mm texels, 8-bit rounding and bilinear interpolation of the albedo: measured
+    # 0.0023 max, 0.0006 mean; a half-texel slip gives 0.014 / 0.0015, a v-flip 0.2 / 0.03
+    assert err.max() < 0.006 and err.mean() < 0.001
     # a ray that misses the scan is NaN
     far = frames.rigid(Rotation.from_rotvec([0.0, 1.2, 0.0]), np.zeros(3)) @ truth
     assert np.isnan(render_texture(scan, scan_scene(scan), far, rig.K1, rig.image_size)).all()
