@@ -202,6 +202,9 @@ class TextureTarget:
     def support(self, cam_from_ct, level: PyramidLevel, min_std: float = 4.0):
         """How much the scan's texture can hold the left view at a pose.
 
+        Pass the half-resolution level (1) to measure as
+        :func:`~servct_reg.align.photo.texture_fraction` does on the view.
+
         Returns
         -------
         coverage : float
