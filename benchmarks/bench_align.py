@@ -7,12 +7,14 @@ multi-start set, on a full-preset phantom frame generated here (about 70 s;
 time between rendering the CT surface and scoring the photo-consistency. The
 alternative measured in the same run is the same search without the pyramid:
 Nelder-Mead at full resolution only, with the pyramid's total evaluation budget,
-then the same Gauss-Newton finish at full resolution.
+then the same Gauss-Newton finish at full resolution. ``--table FILE`` also writes
+the table docs/alignment.md shows (for ``benchmarks/run.py --docs``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -38,11 +40,17 @@ def prepare(case_path: Path):
     return geometry.scene, calibration.rectified, geometry.pose, left, right
 
 
+def _fractions(levels, sep=", ") -> str:
+    """Pyramid levels as image scales: (3, 2, 1) -> "1/8, 1/4, 1/2"."""
+    return sep.join("1/1" if level == 0 else f"1/{2 ** level}" for level in levels)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--preset", choices=("small", "full"), default="full")
     parser.add_argument("--case", type=Path, help="an existing case.toml (its first frame) instead of a new phantom")
+    parser.add_argument("--table", type=Path, help="also write the docs' table (Markdown) to this file")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         case_path = args.case or generate_phantom(
@@ -68,17 +76,23 @@ def main(argv=None):
     flat_times = [align_once(scene, flat_pyr, pose, starts[i % len(starts)], flat).seconds for i in range(args.repeats)]
 
     source = args.case or f"one {args.preset}-preset phantom frame"
-    print(f"# Alignment of {source}, 720x576, {scene.n_triangles:,} triangles")
-    print("| run | median s | share rendering |")
-    print("|---|---|---|")
-    print(f"| one alignment, pyramid {options.levels} ({int(np.median(evals))} evaluations) | "
-          f"{statistics.median(singles):.1f} | {100 * statistics.median(renders):.0f} % |")
-    print(f"| multi-start set ({options.n_starts} alignments) | {multi_s:.1f} | "
-          f"{100 * sum(a.render_seconds for a in multi) / sum(a.seconds for a in multi):.0f} % |")
-    print(f"| alternative: one alignment at full resolution only ({sum(options.max_evals)} evaluations) | "
-          f"{statistics.median(flat_times):.1f} | |")
-    print(f"ratio: the pyramid is {statistics.median(flat_times) / statistics.median(singles):.1f}x faster "
-          "than the single-level search")
+    single, flat_s = statistics.median(singles), statistics.median(flat_times)
+    multi_render = 100 * sum(a.render_seconds for a in multi) / sum(a.seconds for a in multi)
+    table = "\n".join([
+        "| run | median s | share rendering |",
+        "|---|---|---|",
+        f"| one alignment: Nelder-Mead at {_fractions(options.levels)} and the Gauss-Newton finish at "
+        f"{_fractions(options.refine_levels, ' and ')} ({int(np.median(evals))} evaluations) | {single:.1f} | "
+        f"{100 * statistics.median(renders):.0f} % |",
+        f"| the default multi-start set ({options.n_starts} alignments) | {multi_s:.1f} | {multi_render:.0f} % |",
+        f"| alternative: Nelder-Mead at full resolution only, same budget, same finish | {flat_s:.1f} | |",
+    ])
+    print(f"# Alignment of {source}, 720x576, {scene.n_triangles:,} triangles, medians of {args.repeats} runs")
+    print(table)
+    print(f"ratio: the pyramid is {flat_s / single:.1f}x faster than the single-level search")
+    if args.table:
+        args.table.write_text(table + f"\n\nMedians of {args.repeats} runs (load average {os.getloadavg()[0]:.1f} on "
+                              f"{os.cpu_count()} CPUs at the end).\n", encoding="utf-8")
     return 0
 
 

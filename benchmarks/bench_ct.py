@@ -17,13 +17,15 @@ Each run is a fresh process (its peak memory is the process's maximum RSS);
 the time excludes reading the volume and the accuracy measurement, which is
 reported separately. Accuracy: distance from points spread over the final mesh
 to the analytic -700 HU iso-surface (mean, 99th percentile) and the mesh's own
-distance figures to the full-resolution iso-surface.
+distance figures to the full-resolution iso-surface. ``--table FILE`` also writes the
+table docs/ct.md shows (for ``benchmarks/run.py --docs``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -160,6 +162,7 @@ def _spread(vertices, triangles, seed=0):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--table", type=Path, help="also write the docs' table (Markdown) to this file")
     parser.add_argument("--child", nargs=2, metavar=("VARIANT", "NPY"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
@@ -207,7 +210,27 @@ def main(argv=None) -> int:
           f"(half a voxel = {0.5 * vox:.2f} mm)")  # fmt: skip
     stages = {k: statistics.median(r["stages"].get(k, 0.0) for r in runs["ours"]) for k in runs["ours"][0]["stages"]}
     print("ours, median seconds by stage: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
+    if args.table:
+        args.table.write_text(doc_table(runs, med, ratio), encoding="utf-8")
     return 0
+
+
+ROUTES = {"hybrid": "hybrid: step-2 grid, full-resolution patches on the membrane and edges",
+          "full": "full: the patches would cover too much, all at full resolution"}
+
+
+def doc_table(runs, med, ratio) -> str:
+    """The table of docs/ct.md ("Speed, with the accuracy kept") and the ratio."""
+    lines = ["| route | seconds | peak memory | marching-cubes triangles | mean / p99 distance to the true surface |",
+             "|---|---|---|---|---|"]
+    route = runs["ours"][0]["route"]
+    for variant, label in (("ours", f"ours ({ROUTES.get(route, route)})"),
+                           ("straightforward", "full-resolution marching cubes + the same decimation")):
+        kilo = f"{runs[variant][0]['mc_triangles'] / 1000:,.0f}".replace(",", " ")
+        lines.append(f"| {label} | {med(variant, 'seconds'):.1f} | {max(r['peak_gb'] for r in runs[variant]):.2f} GB | "
+                     f"{kilo} k | {med(variant, 'true_mean'):.3f} / {med(variant, 'true_p99'):.3f} mm |")
+    return "\n".join(lines) + (f"\n\nratio (same run): {ratio:.1f}x faster; medians of {len(runs['ours'])} runs "
+                                f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at the end).\n")
 
 
 if __name__ == "__main__":

@@ -8,15 +8,18 @@ point, a first-hit cast from the other camera compared with the point's distance
 The two must agree (checked and printed) for the ratio to mean anything.
 
 Prints medians over repeated runs and the ratio; machines are noisy, so read the
-ratio rather than the absolute figure.
+ratio rather than the absolute figure. The printout is the report docs/rendering.md
+shows (``--table FILE`` also writes it there for ``benchmarks/run.py --docs``).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -107,6 +110,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--grid", type=int, default=708, help="height-field side; 708 gives ~1.0 M triangles")
+    parser.add_argument("--table", type=Path, help="also write the report (Markdown) to this file")
     args = parser.parse_args(argv)
 
     import trimesh
@@ -139,16 +143,24 @@ def main(argv=None):
     cast_only, _ = median_ms(lambda: scene.render_view(cam_from_ct, stereo.K1, stereo.image_size), args.repeats)
 
     occluded = np.mean(ref.occlusion_left == Occlusion.OCCLUDED) * 100
-    print(f"# Reference rendering, 720x576, {len(F):,} triangles ({occluded:.1f} % of left pixels occluded)")
-    print(f"scene build: ours {build_ours * 1e3:.0f} ms, trimesh+embreex {build_alt * 1e3:.0f} ms (once per mesh)")
-    print(f"agreement: depth max |diff| {depth_diff:.2e} mm; "
-          f"occlusion codes equal on {agree_l:.3f} % (L), {agree_r:.3f} % (R)")
-    print("| implementation | median ms per frame |")
-    print("|---|---|")
-    print(f"| servct_reg (Open3D RaycastingScene) | {ours:.0f} |")
-    print(f"| trimesh + embreex | {theirs:.0f} |")
-    print(f"| (one Open3D view cast alone) | {cast_only:.0f} |")
-    print(f"ratio: {theirs / ours:.1f}x faster than trimesh + embreex")
+    report = "\n".join([
+        f"720x576, {len(F):,} triangles ({occluded:.1f} % of left pixels occluded); medians of {args.repeats} "
+        f"(servct_reg, one view) and {max(3, args.repeats // 2)} (trimesh) runs. Scene build, once per mesh: "
+        f"ours {build_ours * 1e3:.0f} ms, trimesh+embreex {build_alt * 1e3:.0f} ms. Agreement: depth max "
+        f"|diff| {depth_diff:.1e} mm, occlusion codes equal on {agree_l:.3f} % (L), {agree_r:.3f} % (R) of the pixels.",
+        "",
+        "| implementation | median ms per frame |",
+        "|---|---|",
+        f"| servct_reg (Open3D `RaycastingScene`) | {ours:.0f} |",
+        f"| trimesh + embreex | {theirs:.0f} |",
+        f"| one Open3D view cast alone (`render_view`) | {cast_only:.0f} |",
+        "",
+        f"ratio: {theirs / ours:.1f}x faster than trimesh + embreex, in the same run "
+        f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at its end).",
+    ])
+    print(report)
+    if args.table:
+        args.table.write_text(report + "\n", encoding="utf-8")
     return 0
 
 

@@ -1,31 +1,68 @@
 """Run every benchmark (``benchmarks/bench_*.py``) and keep their reports.
 
+    python benchmarks/run.py [--only bench_render ...] [--docs docs]
+
 Each benchmark prints a Markdown table with medians and the ratio against an
-alternative measured in the same run. Reports are also written to
+alternative measured in the same run. Reports are written to
 ``bench-output/<name>.md``. Speed is measured here, never in the test suite.
+
+With ``--docs DIR`` the benchmarks that a page shows (``PAGES``) also write their
+table (``--table``), and it goes into that page between the lines
+``<!-- BEGIN <name> ... -->`` and ``<!-- END <name> -->`` (``examples/_common.py``'s
+``publish_table``, the mechanism the example scripts use), so that the pages show
+what the last ``--docs`` run measured, never a pasted copy. ``make bench`` leaves
+docs/ alone; ``make bench-docs`` publishes.
 """
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "examples"))
+import _common  # noqa: E402
+
+# benchmark -> the page (in --docs) whose table it measures; the table's marker name is the benchmark's
+PAGES = {"bench_render": "rendering.md", "bench_ct": "ct.md", "bench_align": "alignment.md"}
+REGENERATE = "python benchmarks/run.py --docs docs"
 
 
-def main() -> int:
-    out_dir = HERE.parent / "bench-output"
-    out_dir.mkdir(exist_ok=True)
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these benchmarks (e.g. bench_render)")
+    parser.add_argument("--docs", type=Path, help="also write the measured tables into the pages in this folder")
+    parser.add_argument("--out", type=Path, default=HERE.parent / "bench-output", help="reports folder")
+    args = parser.parse_args(argv)
+    scripts = sorted(HERE.glob("bench_*.py"))
+    if args.only:
+        unknown = sorted(set(args.only) - {s.stem for s in scripts})
+        if unknown:
+            parser.error(f"no benchmark {', '.join(unknown)} (have {', '.join(s.stem for s in scripts)})")
+        scripts = [s for s in scripts if s.stem in args.only]
+    if args.docs:  # before hours of measuring, not after
+        for script in scripts:
+            if script.stem in PAGES:
+                _common.check_markers(args.docs / PAGES[script.stem], script.stem)
+    args.out.mkdir(parents=True, exist_ok=True)
     failed = []
-    for script in sorted(HERE.glob("bench_*.py")):
+    for script in scripts:
         print(f"\n## {script.stem}\n", flush=True)
-        proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
+        table = args.out / f"{script.stem}.table.md"
+        table.unlink(missing_ok=True)
+        extra = ["--table", str(table)] if args.docs and script.stem in PAGES else []
+        proc = subprocess.run([sys.executable, str(script), *extra], capture_output=True, text=True)
         sys.stdout.write(proc.stdout)
+        (args.out / f"{script.stem}.md").write_text(proc.stdout)
         if proc.returncode != 0:
             sys.stdout.write(proc.stderr)
             failed.append(script.name)
-        (out_dir / f"{script.stem}.md").write_text(proc.stdout)
+        elif extra:  # a failed run publishes nothing
+            _common.publish_table(args, PAGES[script.stem], script.stem, table.read_text(encoding="utf-8"),
+                                  REGENERATE)
     if failed:
         print(f"\nfailed: {', '.join(failed)}", file=sys.stderr)
         return 1

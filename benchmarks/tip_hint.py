@@ -1,20 +1,28 @@
 """Which rule should tell the endoscope's tip end: the left camera mark, or the scan alone?
 
+    python benchmarks/tip_hint.py [--docs docs]            # generates the six phantoms
     python benchmarks/tip_hint.py PHANTOM_DIR [PHANTOM_DIR ...]
 
-Each PHANTOM_DIR is written by ``servct-reg phantom OUT --preset small --experiment E
---seed S --frames 2`` (case/ and truth/). For every frame the CT is segmented with the
+Without folders it generates, in a temporary folder, the six phantoms the table of
+docs/ct.md is measured on (Experiments 1 and 2, seeds 1-3, small preset, two frames
+each: what ``servct-reg phantom OUT --preset small --experiment E --seed S --frames 2``
+writes; several minutes on two cores). Each PHANTOM_DIR is such a folder (case/ and
+truth/). For every frame the CT is segmented with the
 hand edits and the endoscope located twice: with the left camera mark as
 ``tip_near_mm`` (what ``servct_reg.pipeline.ct_stage`` does with marks) and without
 (the border and tissue rules). Both are scored against the phantom's true tip-face
 centre and shaft direction, on the scan as written and on the scan padded with air so
 that the shaft no longer reaches the volume border. Prints the Markdown table of
-docs/ct.md ("Which rule tells the tip end, with marks").
+docs/ct.md ("Which rule tells the tip end, with marks"); with ``--docs DIR`` also
+writes it into DIR/ct.md between the ``tip_hint`` markers (generated phantoms only,
+so that the page's command reproduces the table).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -26,9 +34,15 @@ from servct_reg.ct.io import CTVolume, read_ct
 from servct_reg.ct.segment import SegmentationOptions, read_edits, segment
 from servct_reg.errors import InputError
 from servct_reg.markups import read_marks
+from servct_reg.phantom.generate import PhantomOptions, generate_phantom
 from servct_reg.phantom.truth import load_truth
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
+import _common  # noqa: E402  (the one table-publishing mechanism, shared with the examples)
+
 PAD = 12  # voxels of air on every side: the shaft no longer touches the border
+PHANTOMS = [(experiment, seed) for experiment in (1, 2) for seed in (1, 2, 3)]
+FRAMES = 2
 
 
 def padded(ct: CTVolume, edits):
@@ -79,15 +93,35 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
+def generated_phantoms(folder: Path) -> list:
+    """The six small-preset phantoms of the docs' table, written under ``folder``."""
+    out = []
+    for experiment, seed in PHANTOMS:
+        options = PhantomOptions(experiment=experiment, frames=FRAMES, seed=seed, preset="small")
+        out.append(generate_phantom(folder / f"expt{experiment}_seed{seed}", options).root)
+        print(f"generated {out[-1]}", flush=True)
+    return out
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
-    parser.add_argument("phantoms", nargs="+", type=Path, help="phantom folders (case/ and truth/)")
+    parser.add_argument("phantoms", nargs="*", type=Path,
+                        help="phantom folders (case/ and truth/); none: generate the docs' six")
+    parser.add_argument("--docs", type=Path, help="also write the table into DIR/ct.md (generated phantoms only)")
     args = parser.parse_args(argv)
-    rows = [row for folder in args.phantoms for row in measure(folder)]
+    if args.docs and args.phantoms:
+        parser.error("--docs publishes the table of the generated phantoms only: give no folders")
+    if args.docs:
+        _common.check_markers(args.docs / "ct.md", "tip_hint")
+    with tempfile.TemporaryDirectory() as tmp:
+        folders = args.phantoms or generated_phantoms(Path(tmp))
+        rows = [row for folder in folders for row in measure(folder)]
     for r in rows:
         if not isinstance(r["result"], tuple):
             print(f"{r['phantom']} frame {r['frame']:03d}, {r['scan']}, {r['rule']}: {r['result']}")
     print(table(rows))
+    if args.docs:
+        _common.publish_table(args, "ct.md", "tip_hint", table(rows), "python benchmarks/tip_hint.py --docs docs")
 
 
 if __name__ == "__main__":
