@@ -84,7 +84,7 @@ def test_refuses_no_overlap(ct):
     from servct_reg.scan.mesh import ScanMesh
 
     big = ScanMesh(s.vertices * 1.6, s.triangles, vertex_colors=s.vertex_colors, source="far-scan.ply")
-    with pytest.raises(InputError, match=r"far-scan.ply: (too little overlap|ambiguous)"):
+    with pytest.raises(InputError, match=r"far-scan.ply: too little overlap with the CT surface: at best \d+\.\d% of the scan"):
         register_scan(big, *ct, FAST)
 
 
@@ -172,13 +172,15 @@ def test_phantom_scan_to_ct_and_true_surface(phantom_expt2):
     expected = truth.frame(frame.id).ct_from_scan
     stage = ct_stage(frame.ct, frame.segmentation_edits, frame.marks)
     check_scan_scale(scan, stage.surface.vertices)
-    true_surface = truth.frame(frame.id).surface
-    on_ct = register_scan(scan, stage.surface.vertices, stage.surface.triangles)
-    on_true = register_scan(scan, true_surface.vertices, true_surface.triangles)
+    true_surface = truth.frame(frame.id).surface()
+    on_ct = register_scan(scan, stage.surface.vertices, stage.surface.triangles, FAST)
+    on_true = register_scan(scan, true_surface.vertices, true_surface.triangles, FAST)
     rot_t, _, rms_t = pose_error(on_true.ct_from_scan, expected, scan.vertices)
     rot_c, _, rms_c = pose_error(on_ct.ct_from_scan, expected, scan.vertices)
-    floor = pose_error(on_ct.ct_from_scan, on_true.ct_from_scan, scan.vertices)[2]
-    assert rot_t < 0.05 and rms_t < 0.05, (rot_t, rms_t)  # the floor: noise only
-    assert rot_c < 0.1 and rms_c < 0.25, (rot_c, rms_c)  # the CT surface's own offset on top
-    assert floor < 0.2
-    assert on_ct.overlap_fraction > 0.5 and on_true.overlap_fraction > 0.8
+    # The floor (the true surface): the scan's 0.07 mm noise over 51 k vertices, a few microns.
+    assert rot_t < 0.02 and rms_t < 0.03, (rot_t, rms_t)
+    # The CT surface: its -700 HU level sits a quarter voxel outside the true surface
+    # (truth: threshold_offset_mm, 0.27 mm on the small preset), carrying the scan with it.
+    offset = max(truth.doc["ct"]["threshold_offset_mm"].values())
+    assert rot_c < 0.1 and rms_c < 1.6 * offset, (rot_c, rms_c, offset)
+    assert on_ct.overlap_fraction > 0.9 and on_true.overlap_fraction > 0.95

@@ -505,6 +505,9 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             runs.append((f"flip{j}", t1, fit))
         best = max(range(len(runs)), key=lambda i: (runs[i][2], -i))  # a turned start may fit better
         coarse, best_fit = runs[best][1], runs[best][2]
+        if best_fit < options.min_overlap:  # nothing fits: an overlap problem, not an ambiguity
+            raise InputError(source, f"too little overlap with the CT surface: at best {best_fit:.1%} of the scan within "
+                                     f"{options.icp_max_distance_mm:g} mm of it (< {options.min_overlap:.0%})")
         for seed, t1, fit in runs:
             angle = rotation_angle_deg(coarse, t1)
             shift = float(np.linalg.norm(frames.apply(t1, centre[None]) - frames.apply(coarse, centre[None])))
