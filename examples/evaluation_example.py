@@ -18,6 +18,7 @@ No phantom case is generated, so ``--preset`` changes nothing here.
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 
@@ -124,7 +125,8 @@ def main(argv=None):
         scoring = time.perf_counter() - t0
         evaluation.write(out / f"scores_{method}")
         summary = (f"{dataset}; `{method}`: {seconds:.0f} s for the {N_FRAMES} frames, {coverage:.0f} % of pixels "
-                   f"with a disparity; scoring the {len(evaluation.samples)} samples took {scoring:.1f} s.")
+                   f"with a disparity; scoring the {len(evaluation.samples)} samples took {scoring:.1f} s "
+                   f"(wall clock; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs).")
         print(summary)
         print(evaluation.markdown_table())
         _common.publish_table(args, "evaluation.md", f"evaluation_{method}",
