@@ -140,7 +140,7 @@ def main(argv=None):
     grid = cv2.cvtColor(cv2.resize(grid, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2GRAY)
     cv2.imwrite(str(out / "phantom_chessboards.png"), grid)  # grey keeps the figure small
     t = time.time()
-    rows = [chessboard_calibration(1, 0, 16), chessboard_calibration(2, 0, 14)]  # the paper's 18 / 14 pairs
+    rows = [chessboard_calibration(1, 0, 16), chessboard_calibration(2, 0, 14)]  # Expt. 2: the paper's 14 pairs
     print(f"chessboard calibrations (30 pairs): {time.time() - t:.1f} s")
     table = "\n".join(["| rig, pairs | found | corner error (RMS) | reprojection RMS | f error | principal point "
                        "| baseline |", "| --- | --- | --- | --- | --- | --- | --- |", *rows])
