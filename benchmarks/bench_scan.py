@@ -72,11 +72,13 @@ def main(argv=None):
 
     print(f"# Scan registration: {scan.n_vertices:,} scan vertices to {len(f):,} CT triangles ({len(v):,} vertices)")
     print(f"deterministic (same bytes twice): {same}")
-    print("| implementation | median wall s | median CPU s | rotation error deg | centroid error mm | RMS over scan vertices mm | fitness | overlap |")
+    print("| implementation | median wall s | median CPU s | rotation error deg | centroid error mm "
+          "| RMS over scan vertices mm | fitness | overlap |")
     print("|---|---|---|---|---|---|---|---|")
     for name, s, r, e in (("register_scan, 100 k subsample (ours)", ours_s, ours, e_ours),
                           ("register_scan, full-resolution fine ICP", full_s, full, e_full)):
-        print(f"| {name} | {s[0]:.2f} | {s[1]:.2f} | {e[0]:.4f} | {e[1]:.4f} | {e[2]:.4f} | {r.fitness:.3f} | {r.overlap_fraction:.3f} |")
+        print(f"| {name} | {s[0]:.2f} | {s[1]:.2f} | {e[0]:.4f} | {e[1]:.4f} | {e[2]:.4f} "
+              f"| {r.fitness:.3f} | {r.overlap_fraction:.3f} |")
     print(f"ratio (CPU): {full_s[1] / ours_s[1]:.1f}x faster than the full-resolution fine ICP; "
           f"the subsample's cost: {e_between[2]:.4f} mm RMS over the scan vertices from the full-resolution result")
 
@@ -96,7 +98,8 @@ def main(argv=None):
         worst = tuple(max(a, b) for a, b in zip(worst, e))
         ok += e[0] <= 0.1 and e[2] <= 0.25
     print(f"\nrandom initial errors (up to 45 deg, 50 mm): {ok}/{args.trials} within 0.1 deg and 0.25 mm RMS; "
-          f"worst success rotation {worst[0]:.4f} deg, RMS {worst[2]:.4f} mm; median {statistics.median(times):.2f} CPU s a trial")
+          f"worst success rotation {worst[0]:.4f} deg, RMS {worst[2]:.4f} mm; "
+          f"median {statistics.median(times):.2f} CPU s a trial")
     return 0
 
 

@@ -43,7 +43,8 @@ def _grid_triangles(nt, nphi):
     b = i * nphi + (j + 1) % nphi
     c = (i + 1) * nphi + j
     d = (i + 1) * nphi + (j + 1) % nphi
-    return np.concatenate([np.stack([a.ravel(), b.ravel(), c.ravel()], 1), np.stack([b.ravel(), d.ravel(), c.ravel()], 1)])
+    return np.concatenate([np.stack([a.ravel(), b.ravel(), c.ravel()], 1),
+                           np.stack([b.ravel(), d.ravel(), c.ravel()], 1)])
 
 
 def ct_surface(nt=120, nphi=240, bumps=True):

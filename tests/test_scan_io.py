@@ -87,7 +87,7 @@ def test_nan_vertices(tmp_path):
 
 
 def test_no_faces(tmp_path):
-    path = _obj(tmp_path / "e", obj="\n".join(l for l in OBJ.splitlines() if not l.startswith("f ")) + "\n")
+    path = _obj(tmp_path / "e", obj="\n".join(x for x in OBJ.splitlines() if not x.startswith("f ")) + "\n")
     with pytest.raises(InputError, match=r"s.obj: the scan has no faces"):
         read_scan(path)
 
@@ -121,7 +121,8 @@ CT = np.array([[0, 0, 0], [180, 0, 0], [0, 120, 0], [0, 0, 60.0]])
 
 def test_scale_check():
     check_scan_scale(_scan(), CT)  # same order: accepted
-    with pytest.raises(InputError, match=r"scan.ply: the scan spans 0.18 units, the CT surface 224 mm: metres\? scale by 1000"):
+    with pytest.raises(InputError, match=r"scan.ply: the scan spans 0.18 units, the CT surface 224 mm: "
+                                         r"metres\? scale by 1000"):
         check_scan_scale(_scan(0.001), CT)
     with pytest.raises(InputError, match=r"centimetres\? scale by 10$"):
         check_scan_scale(_scan(0.1), CT)

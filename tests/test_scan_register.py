@@ -84,7 +84,8 @@ def test_refuses_no_overlap(ct):
     from servct_reg.scan.mesh import ScanMesh
 
     big = ScanMesh(s.vertices * 1.6, s.triangles, vertex_colors=s.vertex_colors, source="far-scan.ply")
-    with pytest.raises(InputError, match=r"far-scan.ply: too little overlap with the CT surface: at best \d+\.\d% of the scan"):
+    with pytest.raises(InputError, match=r"far-scan.ply: too little overlap with the CT surface: "
+                                         r"at best \d+\.\d% of the scan"):
         register_scan(big, *ct, FAST)
 
 
@@ -148,7 +149,7 @@ def test_read_landmark_pairs(tmp_path):
     np.testing.assert_array_equal(s, [[1, 2, 3], [4, 5, 6], [7, 8, 10]])
     np.testing.assert_array_equal(c, [[0, 0, 2], [0, 0, 3], [0, 0, 1]])
     _markups(tmp_path / "ct2.mrk.json", {"A": [0, 0, 2], "B": [0, 0, 3], "D": [0, 0, 1]})
-    with pytest.raises(InputError, match="scan.mrk.json: landmark\\(s\\) c have no partner|landmark\\(s\\) C have no partner"):
+    with pytest.raises(InputError, match=r"scan.mrk.json: landmark\(s\) [cC] have no partner"):
         read_landmark_pairs(tmp_path / "scan.mrk.json", tmp_path / "ct2.mrk.json")
 
 
@@ -168,6 +169,13 @@ def test_phantom_scan_to_ct_and_true_surface(phantom_expt2):
 
     case, truth = phantom_expt2.case, phantom_expt2.truth
     scan = read_scan(case.scan)
+    # the OBJ's atlas, looked up at each triangle's first corner, gives the PLY's vertex colour
+    # (a vertically flipped atlas would be 0.1 off on average)
+    ply = read_scan(case.scan.with_suffix(".ply"))
+    np.testing.assert_allclose(ply.vertices, scan.vertices, atol=1e-3)
+    t = np.arange(scan.n_triangles)
+    looked_up = scan.colour_at(t, np.zeros((len(t), 2)))
+    assert np.abs(looked_up - ply.vertex_colors[scan.triangles[:, 0]] / 255.0).mean() < 0.005
     frame = case.frames[0]
     expected = truth.frame(frame.id).ct_from_scan
     stage = ct_stage(frame.ct, frame.segmentation_edits, frame.marks)

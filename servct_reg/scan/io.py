@@ -49,7 +49,8 @@ def read_scan(path) -> ScanMesh:
         raise InputError(source, "no such file")
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
-        raise InputError(source, f"a scan must be an .obj (with .mtl and texture) or a coloured .ply, not {suffix or 'no suffix'}")
+        raise InputError(source, "a scan must be an .obj (with .mtl and texture) or a coloured .ply, "
+                                 f"not {suffix or 'no suffix'}")
     if suffix == ".obj":
         _check_obj_materials(path)
     mesh = _load_trimesh(path)
@@ -61,7 +62,8 @@ def read_scan(path) -> ScanMesh:
         raise InputError(source, "the scan has no faces")
     finite = np.all(np.isfinite(vertices), axis=1)
     if not finite.all():
-        raise InputError(source, f"{int((~finite).sum())} vertices are not finite (first: vertex {int(np.flatnonzero(~finite)[0])})")
+        first = int(np.flatnonzero(~finite)[0])
+        raise InputError(source, f"{int((~finite).sum())} vertices are not finite (first: vertex {first})")
     visual = mesh.visual
     if visual.kind == "texture" and getattr(visual, "uv", None) is not None and len(visual.uv):
         image = getattr(visual.material, "image", None)
@@ -91,13 +93,15 @@ def _load_trimesh(path: Path):
             warnings.simplefilter("ignore")
             loaded = trimesh.load(str(path), process=False)
     except Exception as exc:  # trimesh raises anything from a parser: report, don't crash
-        raise InputError(source, f"cannot read the mesh ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+        detail = str(exc).splitlines()[0] if str(exc) else ""
+        raise InputError(source, f"cannot read the mesh ({type(exc).__name__}: {detail})") from None
     if isinstance(loaded, trimesh.Scene):
         geoms = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
         if not geoms:
             raise InputError(source, "the scan has no faces")
         if len(geoms) > 1:
-            raise InputError(source, f"the scan holds {len(geoms)} meshes (several materials); export it with one texture atlas")
+            raise InputError(source, f"the scan holds {len(geoms)} meshes (several materials); "
+                                     "export it with one texture atlas")
         loaded = geoms[0]
     if not isinstance(loaded, trimesh.Trimesh):
         raise InputError(source, "the scan has no faces")

@@ -11,7 +11,7 @@ Fast Global Registration or RANSAC, or three or more landmark pairs, or a given
 initial transform), a coarse point-to-plane ICP at the voxel size, then a robust
 (Tukey) point-to-plane ICP of a seeded random subsample of the scan against the
 full-resolution CT vertices with the CT mesh's normals. Residuals are measured on
-every scan vertex against the CT triangles. Open3D runs single-threaded here by
+every scan vertex (to the CT vertices' tangent planes). Open3D runs single-threaded here by
 default: its RANSAC is not reproducible across threads even when seeded.
 """
 
@@ -110,7 +110,8 @@ class RegistrationOptions:
             if value is not None and not (np.isfinite(value) and value > 0):
                 raise InputError(src, f"{name} must be positive or None, got {value!r}")
         if self.global_method not in GLOBAL_METHODS:
-            raise InputError(src, f"global_method must be one of {', '.join(GLOBAL_METHODS)}, got {self.global_method!r}")
+            raise InputError(src, f"global_method must be one of {', '.join(GLOBAL_METHODS)}, "
+                                  f"got {self.global_method!r}")
         if self.kernel not in KERNELS:
             raise InputError(src, f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
         for name, low in (("hypotheses", 1), ("ransac_iterations", 1), ("icp_iterations", 1), ("threads", 1),
@@ -355,7 +356,8 @@ def _icp(src, tgt, init, distance, iterations, kernel=None):
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    est = reg.TransformationEstimationPointToPlane() if kernel is None else reg.TransformationEstimationPointToPlane(kernel)
+    plane = reg.TransformationEstimationPointToPlane
+    est = plane() if kernel is None else plane(kernel)
     res = reg.registration_icp(src, tgt, distance, np.asarray(init, dtype=np.float64), est,
                                reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
                                                           max_iteration=int(iterations)))
@@ -506,15 +508,18 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
         best = max(range(len(runs)), key=lambda i: (runs[i][2], -i))  # a turned start may fit better
         coarse, best_fit = runs[best][1], runs[best][2]
         if best_fit < options.min_overlap:  # nothing fits: an overlap problem, not an ambiguity
-            raise InputError(source, f"too little overlap with the CT surface: at best {best_fit:.1%} of the scan within "
+            raise InputError(source, f"too little overlap with the CT surface: at best {best_fit:.1%} of the scan "
+                                     f"within "
                                      f"{options.icp_max_distance_mm:g} mm of it (< {options.min_overlap:.0%})")
         for seed, t1, fit in runs:
             angle = rotation_angle_deg(coarse, t1)
             shift = float(np.linalg.norm(frames.apply(t1, centre[None]) - frames.apply(coarse, centre[None])))
             hypotheses.append({"start": str(seed), "fitness": round(fit, 6), "rotation_deg": round(angle, 4),
                                "translation_mm": round(shift, 4)})
-            if fit >= options.ambiguity_fitness * best_fit and (angle > options.ambiguity_deg or shift > options.ambiguity_mm):
-                raise InputError(source, f"ambiguous fit to the CT surface: starts {runs[best][0]} and {seed} fit about "
+            differ = angle > options.ambiguity_deg or shift > options.ambiguity_mm
+            if fit >= options.ambiguity_fitness * best_fit and differ:
+                raise InputError(source, f"ambiguous fit to the CT surface: starts {runs[best][0]} and {seed} fit "
+                                         f"about "
                                          f"equally well (fitness {best_fit:.2f}, {fit:.2f}) but differ by "
                                          f"{angle:.1f} deg / {shift:.1f} mm; give landmarks or an initial transform")
         method = f"{options.global_method}+icp"

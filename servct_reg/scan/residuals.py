@@ -96,10 +96,12 @@ def residual_figure(scan: ScanMesh, ct_from_scan, residual_mm, limit_mm: float =
     img[ys, size + 20:size + 40] = residual_colours(vals, limit_mm)[:, None, ::-1]
     for y, text in ((24, f"+{limit_mm:g} mm"), (124, "0"), (222, f"-{limit_mm:g} mm")):
         cv2.putText(img, text, (size + 42, y), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "grey: no overlap", (10, img.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "grey: no overlap", (10, img.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                cv2.LINE_AA)
     return img
 
 
-def write_residual_figure(path, scan: ScanMesh, ct_from_scan, residual_mm, limit_mm: float = 0.5, size: int = 800) -> None:
+def write_residual_figure(path, scan: ScanMesh, ct_from_scan, residual_mm, limit_mm: float = 0.5,
+                          size: int = 800) -> None:
     """Write :func:`residual_figure` as a PNG (atomically)."""
     write_bgr8(path, residual_figure(scan, ct_from_scan, residual_mm, limit_mm, size))
