@@ -91,7 +91,24 @@ def reference_accuracy(case, build, truth) -> list:
                      "confidence": cons.confidence, "spread_px": float(np.max(cons.spread_px[cons.inliers])),
                      "whole_image": _figures(everywhere), "pose_only": _figures(scored),
                      "initial_pose": _figures(start)})
+        if result.reference_rgb is not None:  # the scan's reference, against the same truth
+            rgb = result.reference_rgb
+            rows[-1]["rgb_whole_image"] = _figures(reference_error(rgb.disparity, rgb.depth_left,
+                                                                   rgb.occlusion_left, tm))
+            rows[-1]["texture"] = result.texture.summary()
+            ct_from_scan = result.scan.registration.ct_from_scan
+            rows[-1]["scan_registration"] = scan_registration_error(ct_from_scan, ft.ct_from_scan,
+                                                                    result.scan.scan_in_ct.vertices)
     return rows
+
+
+def scan_registration_error(ct_from_scan, true_ct_from_scan, scan_in_ct_vertices) -> dict:
+    """RMS over the scan's vertices (mm) and rotation (degrees) of a registration against the truth."""
+    true_points = frames.apply(true_ct_from_scan @ frames.invert(ct_from_scan), scan_in_ct_vertices)
+    rms = float(np.sqrt(np.mean(np.sum((true_points - scan_in_ct_vertices) ** 2, axis=1))))
+    rotation = ct_from_scan[:3, :3] @ np.asarray(true_ct_from_scan)[:3, :3].T
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
+    return {"rms_mm": rms, "rotation_deg": angle}
 
 
 def _figures(error) -> dict:
@@ -107,11 +124,15 @@ def truth_error_document(rows) -> dict:
     ``whole_image`` over every pixel valid (black) in both the reference and the
     truth; ``pose_only`` on the scored pixels (the CT surface within a voxel of the
     true surface, away from depth edges); ``initial_pose`` the same at the pose
-    from the clicked marks.
+    from the clicked marks. With a textured scan (Experiment 2): ``rgb_whole_image``
+    for Reference_RGB, ``scan_registration`` (``ct_from_scan`` against the truth)
+    and ``texture`` (whether the alignment used the scan's texture).
     """
     return {"meaning": "reference maps against the phantom's truth, per frame",
             "frames": {f"{r['id']:03d}": {"experiment": r["experiment"], "confidence": r["confidence"],
-                                          **{k: r[k] for k in ("whole_image", "pose_only", "initial_pose")}}
+                                          **{k: r[k] for k in ("whole_image", "pose_only", "initial_pose",
+                                                               "rgb_whole_image", "scan_registration", "texture")
+                                             if k in r}}
                        for r in rows}}
 
 
@@ -151,6 +172,21 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
             lines.append(f"median over high-confidence frames: "
                          f"{np.median([r['rms_disparity_px'] for r in good]):.3f} px, "
                          f"{np.median([r['rms_depth_mm'] for r in good]):.3f} mm")
+        rgb_rows = [r for r in accuracy if "rgb_whole_image" in r]
+        if rgb_rows:
+            lines.append("")
+            lines.append("Reference_RGB (the registered scan) against the truth, every valid pixel, "
+                         "beside Reference_CT:")
+            lines.append(f"{'frame':>6} {'scan RMS mm':>11} {'scan rot deg':>12} {'texture':>7} "
+                         f"{'CT median px':>12} {'CT RMS px':>9} {'RGB median px':>13} {'RGB RMS px':>10} "
+                         f"{'RGB Bad3 %':>10}")
+            for r in rgb_rows:
+                ct, rgb, reg = r["whole_image"], r["rgb_whole_image"], r["scan_registration"]
+                lines.append(f"{r['id']:03d}".rjust(6) + f" {reg['rms_mm']:>11.3f} {reg['rotation_deg']:>12.3f} "
+                             f"{'on' if r['texture']['used'] else 'off':>7} "
+                             f"{ct['median_abs_disparity_px']:>12.3f} {ct['rms_disparity_px']:>9.3f} "
+                             f"{rgb['median_abs_disparity_px']:>13.3f} {rgb['rms_disparity_px']:>10.3f} "
+                             f"{rgb['bad3_pct']:>10.2f}")
         lines.append("")
         (tmp / "truth_error.json").write_text(json.dumps(to_jsonable(truth_error_document(accuracy)), indent=2)
                                               + "\n", encoding="utf-8")

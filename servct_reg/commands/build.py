@@ -26,6 +26,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-overlays", action="store_true", help="do not write overlay images")
     parser.add_argument("--visibility", choices=("exact", "depth"), default=None,
                         help="occlusion test: exact ray casting (default) or the paper's depth comparison")
+    parser.add_argument("--texture", choices=("auto", "on", "off"), default=None,
+                        help="use the case's textured scan in the alignment: auto (default: where the view "
+                             "itself lacks texture and the scan's texture covers it), on, or off")
 
 
 def _given(**values) -> dict:
@@ -44,15 +47,20 @@ def options_from_args(args):
         options,
         align=replace(options.align, **_given(n_starts=args.starts, seed=args.seed)),
         reference=replace(options.reference, **_given(visibility=args.visibility)),
-        **_given(naming=args.naming, alignment=args.alignment, overlays=False if args.no_overlays else None),
+        **_given(naming=args.naming, alignment=args.alignment, overlays=False if args.no_overlays else None,
+                 texture=args.texture),
     )
 
 
 def _line(case: str, f: dict) -> str:
     c = f["consensus"]
     reasons = f" ({'; '.join(c['low_confidence_reasons'])})" if c["low_confidence_reasons"] else ""
+    scan = ""
+    if "scan" in f:
+        scan = (f", scan RMSE {f['scan']['inlier_rmse_mm']:.3f} mm over {100 * f['scan']['overlap_fraction']:.0f} %"
+                f" of it, texture {'on' if f['texture']['used'] else 'off'}")
     return (f"{case} frame {f['id']:03d}: {c['n_inliers']}/{c['n_alignments']} inliers, "
-            f"spread {c['inlier_spread_px_max']:.3f} px, shift {f['final_params']['shift_mm']:+.2f} mm, "
+            f"spread {c['inlier_spread_px_max']:.3f} px, shift {f['final_params']['shift_mm']:+.2f} mm{scan}, "
             f"confidence {c['confidence']}{reasons}")
 
 

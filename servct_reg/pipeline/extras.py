@@ -11,6 +11,7 @@ from ..jsonio import to_jsonable
 
 UNCERTAINTY_DIR = "Uncertainty"
 OVERLAY_DIR = "Overlays"
+SCAN_DIR = "Scan"
 
 
 def write_uncertainty(folder: Path, experiment: str, result) -> None:
@@ -29,6 +30,19 @@ def write_overlays(folder: Path, experiment: str, result) -> None:
     blended, edges = result.overlays
     pngio.write_bgr8(folder / OVERLAY_DIR / experiment / f"{result.id:03d}_blend.png", blended)
     pngio.write_bgr8(folder / OVERLAY_DIR / experiment / f"{result.id:03d}_edges.png", edges)
+
+
+def write_scan_residuals(folder: Path, experiment: str, result, scan) -> None:
+    """The scan's per-vertex residual after registration to the frame's CT surface:
+    a residual-coloured PLY (in CT mm) and a top-down figure (docs/scan.md)."""
+    if result.scan is None:
+        return
+    from ..scan.residuals import write_residual_figure, write_residual_ply
+
+    reg = result.scan.registration
+    stem = folder / SCAN_DIR / experiment / f"{result.id:03d}"
+    write_residual_ply(stem.with_name(stem.name + "_residual.ply"), scan, reg.ct_from_scan, reg.residual_mm)
+    write_residual_figure(stem.with_name(stem.name + "_residual.png"), scan, reg.ct_from_scan, reg.residual_mm)
 
 
 def write_json(path: Path, doc) -> None:

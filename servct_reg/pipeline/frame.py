@@ -25,6 +25,7 @@ from ..render import SurfaceScene
 from .geometry import FrameGeometry, frame_geometry
 from .inputs import check_manual_alignments, read_rectified_pair
 from .options import BuildOptions
+from .scan_stage import ScanStage, TextureDecision, decide_texture, reference_rgb, scan_stage
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +58,12 @@ class FrameResult:
         What every stage measured (the frame's entry of ``build_report.json``, without its id).
     seconds : dict
         Time per stage (the frame's entry of ``timings.json``).
+    scan : ScanStage or None
+        The case's scan registered to this frame's CT surface (None without a scan).
+    texture : TextureDecision or None
+        Whether the alignment used the scan's texture, and why (None without a scan).
+    reference_rgb : StereoReference or None
+        The reference rendered from the registered scan (``Reference_RGB``).
     """
 
     frame: Frame
@@ -71,6 +78,9 @@ class FrameResult:
     ct_spacing_mm: tuple
     figures: dict
     seconds: dict
+    scan: ScanStage | None = None
+    texture: TextureDecision | None = None
+    reference_rgb: StereoReference | None = None
 
     @property
     def id(self) -> int:
@@ -90,7 +100,7 @@ class _Stopwatch:
         self._t = now
 
 
-def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: BuildOptions):
+def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: BuildOptions, texture=None):
     """The frame's alignments (manual, automatic or both pooled): poses, costs, automatic ones."""
     poses, costs, automatic = [], [], None
     if options.alignment in ("manual", "both"):
@@ -99,7 +109,8 @@ def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: B
         poses += manual
         costs += [photo_score(geometry.scene, p, pyramid[0], options.align.photo).cost for p in manual]
     if options.alignment in ("auto", "both"):
-        automatic = align_multistart(geometry.scene, left, right, stereo, geometry.pose, options.align)
+        automatic = align_multistart(geometry.scene, left, right, stereo, geometry.pose, options.align,
+                                     texture=texture)
         poses += [a.cam_from_ct for a in automatic]
         costs += [a.cost for a in automatic]
     return poses, costs, automatic
@@ -130,8 +141,9 @@ def _figures(geometry: FrameGeometry, poses, costs, cons: Consensus, ref, textur
     )
 
 
-def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions) -> FrameResult:
-    """Run every stage on one frame (paper 2.3-2.8).
+def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
+                scan=None) -> FrameResult:
+    """Run every stage on one frame (paper 2.3-2.8, and 2.6/3 with a scan).
 
     Parameters
     ----------
@@ -141,6 +153,10 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         The case's calibration (rectifies raw images; gives the rig).
     options : BuildOptions
         Usually :func:`~servct_reg.pipeline.case_options` of the frame's case.
+    scan : ScanMesh, optional
+        The case's textured scan (:func:`~servct_reg.scan.read_scan`): registered
+        to the frame's CT surface, it lends its texture to the alignment
+        (``options.texture``) and gives ``Reference_RGB``.
 
     Returns
     -------
@@ -153,21 +169,45 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     left, right = read_rectified_pair(inputs, calibration)
     estimates = {name: compute_disparity(name, left, right, stereo) for name in options.estimates}
     lap("independent estimates")
-    poses, costs, automatic = _alignments(inputs, geometry, left, right, stereo, options)
+    stage = decision = None
+    if scan is not None:
+        stage = scan_stage(scan, geometry, options.registration, options.texture_options)
+        decision = decide_texture(options.texture, stage, geometry, left, right, stereo, options.align.photo)
+        log.info("frame %03d: scan registered (%s, inlier RMSE %.3f mm, overlap %.0f %%); texture %s",
+                 inputs.id, stage.registration.method, stage.registration.inlier_rmse_mm,
+                 100 * stage.registration.overlap_fraction, "on" if decision.used else "off")
+        lap("scan registration")
+    target = stage.target if decision is not None and decision.used else None
+    poses, costs, automatic = _alignments(inputs, geometry, left, right, stereo, options, texture=target)
     lap("alignment")
 
     scene = geometry.scene
     best_view = scene.render_view(poses[int(np.argmin(costs))], stereo.K1, stereo.image_size)
     texture = texture_fraction(left, best_view.hit, options.align.photo)
-    cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus)
+    texture_terms = {}
+    if target is not None and automatic is not None and len(automatic) == len(poses):
+        level = build_pyramid(left, right, stereo, (0,), options.align.photo)[0]
+        texture_terms = {"texture_zncc": [a.texture_zncc for a in automatic],
+                         "scan_support": target.support(poses[int(np.argmin(costs))], level)}
+    cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus, **texture_terms)
     ref = render_reference(scene, cons.cam_from_ct, stereo, options.reference)
+    ref_rgb = None
+    if stage is not None:
+        ref_rgb = reference_rgb(stage, ref, cons.cam_from_ct, stereo, options.reference, options.rgb_beyond_ct_mm)
     lap("averaging and reference")
 
     overlays = overlay_pair(scene, cons.cam_from_ct, stereo, left, right) if options.overlays else None
     figures = _figures(geometry, poses, costs, cons, ref, texture, options)
+    if stage is not None:
+        figures["scan"] = {k: v for k, v in stage.registration.summary().items()}
+        figures["texture"] = decision.summary()
+        figures["coverage_rgb"] = float(np.mean(np.isfinite(ref_rgb.disparity)))
     log.info("frame %03d: %d/%d inlier alignments, spread %.3f px, confidence %s, shift %.2f mm",
              inputs.id, cons.inliers.sum(), len(poses), float(np.max(cons.spread_px[cons.inliers])),
              cons.confidence, figures["final_params"]["shift_mm"])
-    frame = Frame(inputs.id, left, right, stereo, {"CT": ReferenceMaps.from_reference(ref)})
+    references = {"CT": ReferenceMaps.from_reference(ref)}
+    if ref_rgb is not None:
+        references["RGB"] = ReferenceMaps.from_reference(ref_rgb)
+    frame = Frame(inputs.id, left, right, stereo, references)
     return FrameResult(frame, cons, scene, geometry.endoscope, geometry.initial_pose, automatic, overlays, ref,
-                       calibration, geometry.ct_spacing_mm, figures, lap.seconds)
+                       calibration, geometry.ct_spacing_mm, figures, lap.seconds, stage, decision, ref_rgb)

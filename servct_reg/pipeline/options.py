@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 from .. import optioncheck as check
 from ..align.consensus import ConsensusOptions
 from ..align.optimise import AlignOptions
+from ..align.texture import TextureOptions
 from ..baselines import METHODS
 from ..case import Case
 from ..ct.endoscope import EndoscopeOptions
@@ -16,10 +17,12 @@ from ..dataset import NAMINGS
 from ..errors import InputError
 from ..pose import PoseBounds
 from ..reference import ReferenceOptions
+from ..scan.reference import BEYOND_CT_MM
+from ..scan.register import RegistrationOptions
 
 _NESTED = {"segmentation": SegmentationOptions, "surface": SurfaceOptions, "endoscope": EndoscopeOptions,
            "bounds": PoseBounds, "align": AlignOptions, "consensus": ConsensusOptions,
-           "reference": ReferenceOptions}
+           "reference": ReferenceOptions, "registration": RegistrationOptions, "texture_options": TextureOptions}
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,13 @@ class BuildOptions:
     surface_level_hu: float | None = None  # iso-level of the surface; None: the tissue threshold (paper)
     naming: str = "reference"
     overlays: bool = True
+    # The case's textured scan (docs/scan.md): its registration to each frame's CT surface,
+    # whether its texture joins the alignment ("auto": where the view itself lacks texture and
+    # the scan's texture holds it), and Reference_RGB's hole rule.
+    registration: RegistrationOptions = field(default_factory=RegistrationOptions)
+    texture: str = "auto"
+    texture_options: TextureOptions = field(default_factory=TextureOptions)
+    rgb_beyond_ct_mm: float = BEYOND_CT_MM
 
     def __post_init__(self):
         for name, cls in _NESTED.items():
@@ -51,6 +61,8 @@ class BuildOptions:
         check.choice("alignment", self.alignment, ("auto", "manual", "both"))
         check.choice("camera_centre", self.camera_centre, ("tip", "marks"))
         check.choice("naming", self.naming, tuple(NAMINGS))
+        check.choice("texture", self.texture, ("auto", "on", "off"))
+        check.number("rgb_beyond_ct_mm", self.rgb_beyond_ct_mm, 0, strict=True)
         if not isinstance(self.estimates, (tuple, list)):
             raise InputError("estimates", f"must be a tuple of method names, got {self.estimates!r}")
         unknown = [m for m in self.estimates if m not in METHODS]

@@ -13,7 +13,8 @@ from ..dataset import Experiment, write_dataset
 from ..errors import InputError
 from ..outputs import prepare_output
 from ..provenance import case_inputs, manifest
-from .extras import write_json, write_overlays, write_uncertainty
+from ..scan.io import read_scan
+from .extras import write_json, write_overlays, write_scan_residuals, write_uncertainty
 from .frame import FrameResult, build_frame
 from .inputs import check_image_sizes, check_inputs, load_calibration
 from .options import BuildOptions, case_options
@@ -28,6 +29,7 @@ class CaseResult:
     name: str
     calibration: StereoCalibration
     frames: tuple  # of FrameResult, in frame-id order
+    scan: object = None  # the case's ScanMesh (its own frame), or None
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,17 +112,18 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
     cases = _read_cases(case_paths)
     prepare_output(out, inputs=[p for case in cases for p in case_inputs(case)], force=force)
     sizes = check_inputs(cases, options)
+    scans = [read_scan(case.scan) if case.scan is not None else None for case in cases]  # before any CT work
     calibrations = [load_calibration(case) for case in cases]
     for case, calibration in zip(cases, calibrations):
         check_image_sizes(case, sizes[case.name], calibration)
 
     built = []
-    for case, calibration in zip(cases, calibrations):
+    for case, calibration, scan in zip(cases, calibrations, scans):
         frames = []
         for inputs in case.frames:
             log.info("%s frame %03d: %s", case.name, inputs.id, inputs.ct.name)
-            frames.append(build_frame(inputs, calibration, case_options(case, options)))
-        built.append(CaseResult(case.name, calibration, tuple(frames)))
+            frames.append(build_frame(inputs, calibration, case_options(case, options), scan=scan))
+        built.append(CaseResult(case.name, calibration, tuple(frames), scan))
     report = {"cases": [_case_report(c) for c in built]}
     manifests = [manifest(c, options) for c in cases]
     timings = {"frames": {f"{r.id:03d}": r.seconds for c in built for r in c.frames},
@@ -131,6 +134,7 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
             for result in case.frames:
                 write_uncertainty(tmp, case.name, result)
                 write_overlays(tmp, case.name, result)
+                write_scan_residuals(tmp, case.name, result, case.scan)
         write_json(tmp / "build_report.json", report)
         write_json(tmp / "manifest.json", manifests)
         write_json(tmp / "timings.json", timings)

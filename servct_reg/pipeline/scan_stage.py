@@ -1,0 +1,94 @@
+"""The scan's part of a frame (paper sections 2.6 and 3): the textured scan
+registered to the frame's CT surface, the texture it lends the alignment, and
+``Reference_RGB`` (docs/scan.md)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..align.photo import build_pyramid, texture_fraction
+from ..align.texture import TextureOptions, TextureTarget, use_texture
+from ..reference import ReferenceOptions, StereoReference
+from ..scan.mesh import ScanMesh
+from ..scan.reference import render_reference_rgb
+from ..scan.register import RegistrationOptions, ScanRegistration, register_scan
+from .geometry import FrameGeometry
+
+
+@dataclass(frozen=True, eq=False)
+class ScanStage:
+    """The scan registered to one frame's CT surface.
+
+    Attributes
+    ----------
+    registration : ScanRegistration
+        ``ct_from_scan`` with its fitness, inlier RMSE, overlap and per-vertex residual.
+    scan_in_ct : ScanMesh
+        The scan moved into the frame's CT.
+    target : TextureTarget
+        Its ray-casting scene and texture, for the alignment and Reference_RGB.
+    """
+
+    registration: ScanRegistration
+    scan_in_ct: ScanMesh
+    target: TextureTarget
+
+
+@dataclass(frozen=True)
+class TextureDecision:
+    """Whether the frame's alignment uses the scan's texture, and the figures behind it."""
+
+    mode: str
+    used: bool
+    view_texture_fraction: float
+    scan_coverage: float
+    scan_textured_fraction: float
+
+    def summary(self) -> dict:
+        return {"mode": self.mode, "used": self.used, "view_texture_fraction": round(self.view_texture_fraction, 6),
+                "scan_coverage": round(self.scan_coverage, 6),
+                "scan_textured_fraction": round(self.scan_textured_fraction, 6)}
+
+
+def scan_stage(scan: ScanMesh, geometry: FrameGeometry, registration: RegistrationOptions,
+               texture: TextureOptions, landmarks=None) -> ScanStage:
+    """Register the scan to the frame's CT surface (per frame: each CT has its own frame).
+
+    Parameters
+    ----------
+    scan : ScanMesh
+        The case's scan, in its own frame.
+    geometry : FrameGeometry
+        The frame's CT side (its surface is the registration target).
+    registration : RegistrationOptions
+    texture : TextureOptions
+    landmarks : (scan_points, ct_points), optional
+        Landmark pairs replacing the feature-based global step.
+
+    Returns
+    -------
+    ScanStage
+    """
+    surface = geometry.surface
+    reg = register_scan(scan, surface.vertices, surface.triangles, registration, landmarks=landmarks)
+    scan_in_ct = scan.transformed(reg.ct_from_scan)
+    return ScanStage(reg, scan_in_ct, TextureTarget(scan_in_ct, options=texture))
+
+
+def decide_texture(mode: str, stage: ScanStage | None, geometry: FrameGeometry, left, right, stereo,
+                   photo_options) -> TextureDecision:
+    """``build --texture auto|on|off`` for one frame, judged at the initial pose
+    (:func:`~servct_reg.align.texture.use_texture`; docs/alignment.md)."""
+    level = build_pyramid(left, right, stereo, (0,), photo_options)[0]
+    start = geometry.pose.cam_from_ct([0.0, 0.0, 0.0, 0.0])  # the initial pose (the marks)
+    view = geometry.scene.render_view(start, stereo.K1, stereo.image_size, exact=False)
+    fraction = texture_fraction(left, view.hit, photo_options)
+    coverage, textured = stage.target.support(start, level) if stage is not None else (0.0, 0.0)
+    used = use_texture(mode, stage is not None, fraction, coverage, textured)
+    return TextureDecision(mode, used, float(fraction), float(coverage), float(textured))
+
+
+def reference_rgb(stage: ScanStage, ct_reference: StereoReference, cam_from_ct, stereo,
+                  options: ReferenceOptions, beyond_ct_mm: float) -> StereoReference:
+    """The frame's Reference_RGB at its final pose (:func:`~servct_reg.scan.reference.render_reference_rgb`)."""
+    return render_reference_rgb(stage.target.scene, ct_reference, cam_from_ct, stereo, options, beyond_ct_mm)
