@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+import ct_synthetic as S
 from servct_reg import pipeline
 from servct_reg.cli import main
 from servct_reg.errors import InputError
@@ -101,6 +102,34 @@ def test_mixed_image_sizes_across_frames_are_refused_before_any_work(phantom_exp
     mismatch = r"left.png: image is \d+x\d+ but frame 1's left.png is \d+x\d+ \(one calibration"
     with pytest.raises(InputError, match=mismatch):
         build_dataset(case, tmp_path / "out")
+
+
+@pytest.mark.parametrize("how", ["minus8", "half"])
+def test_a_dicom_ct_with_a_cut_slice_in_the_last_frame_is_reported_before_any_work(phantom_expt1, tmp_path, no_work,
+                                                                                   how):
+    folder = tmp_path / "dicom"
+    folder.mkdir()
+    S.write_dicom_series(folder, np.random.default_rng(0).integers(-1000, 1500, (6, 64, 64)).astype(np.int16))
+    victim = folder / "003.dcm"
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2] if how == "half" else data[:-8])
+    case = _case(tmp_path, phantom_expt1, {"ct": folder})
+    with pytest.raises(InputError) as info:
+        build_dataset(case, tmp_path / "out")
+    assert str(info.value).startswith(f"{victim}: unreadable DICOM file"), str(info.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_edits_of_another_size_than_a_dicom_ct_are_refused_before_any_work(phantom_expt1, tmp_path, no_work):
+    folder = tmp_path / "dicom"
+    folder.mkdir()
+    S.write_dicom_series(folder, np.full((6, 16, 24), -1000, np.int16))  # 24 x 16 x 6 voxels
+    edits = phantom_expt1.case.frames[0].segmentation_edits
+    case = _case(tmp_path, phantom_expt1, {"ct": folder})
+    with pytest.raises(InputError) as info:
+        build_dataset(case, tmp_path / "out")
+    assert str(info.value).startswith(f"{edits}: label map is "), str(info.value)
+    assert str(info.value).endswith("but the CT dicom is (24, 16, 6)"), str(info.value)
 
 
 def test_manual_alignments_asked_for_but_not_listed(phantom_expt1, tmp_path, no_work):

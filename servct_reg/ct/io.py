@@ -204,7 +204,18 @@ def from_sitk(image: sitk.Image, source: str = "image") -> CTVolume:
     return CTVolume(array, origin, spacing, direction, source)
 
 
-def _read_dicom_series(folder: Path) -> sitk.Image:
+def dicom_series_files(folder) -> list:
+    """The files of a folder's DICOM series, in slice order, checked complete.
+
+    The largest series is taken when there are several (with a warning).
+
+    Raises
+    ------
+    InputError
+        No series, a single slice, or a visibly incomplete series
+        (:func:`~servct_reg.ct.completeness.check_dicom_series`).
+    """
+    folder = Path(folder)
     reader = sitk.ImageSeriesReader()
     ids = reader.GetGDCMSeriesIDs(str(folder))
     if not ids:
@@ -218,8 +229,46 @@ def _read_dicom_series(folder: Path) -> sitk.Image:
     if len(series[sid]) < 2:
         raise InputError(folder, "the DICOM series has a single slice; a CT volume needs several")
     check_dicom_series(folder, sid, series[sid], [f for files in series.values() for f in files])
-    reader.SetFileNames(series[sid])
+    return list(series[sid])
+
+
+def _read_dicom_series(folder: Path) -> sitk.Image:
+    reader = sitk.ImageSeriesReader()
+    reader.SetFileNames(dicom_series_files(folder))
     return reader.Execute()
+
+
+def volume_size(path) -> tuple:
+    """A CT's (x, y, z) size from its headers, after checking it is complete, without reading voxels.
+
+    For a file, the completeness check of :func:`read_ct` then the header; for a
+    DICOM folder, the series check of :func:`dicom_series_files`, then the first
+    slice's size and the number of slices. Lets a build refuse a bad CT before any work.
+
+    Raises
+    ------
+    InputError
+        Missing, incomplete or unreadable, as in :func:`read_ct`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "no such file or folder")
+    if path.is_dir():
+        files = dicom_series_files(path)
+        first, n = files[0], len(files)
+    else:
+        check_volume_file(path)
+        first, n = os.fspath(path), None
+    reader = sitk.ImageFileReader()
+    reader.SetFileName(first)
+    try:
+        reader.ReadImageInformation()
+    except RuntimeError:
+        raise InputError(first, "cannot read the volume's header") from None
+    size = tuple(int(v) for v in reader.GetSize())
+    if n is not None:
+        size = (size[0], size[1], n)  # one slice per file
+    return size
 
 
 def read_ct(path) -> CTVolume:

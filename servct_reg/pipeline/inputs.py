@@ -1,8 +1,9 @@
 """A build's inputs, checked before any work, and read once the work starts.
 
 :func:`check_inputs` runs first, on every frame of every case: the marks,
-image pairs (readable 8-bit colour PNGs of one size), hand edits and CT files
-(complete, with a readable header) and manual alignments, so that a bad file
+image pairs (readable 8-bit colour PNGs of one size), hand edits and CTs
+(complete, with a readable header; a DICOM folder's series complete; edits of
+the CT's size) and manual alignments, so that a bad file
 in the last frame is reported in seconds, not after the first frames' CT work.
 :func:`check_image_sizes` repeats the size check against each case's
 calibration as soon as it is known, still before any CT is read.
@@ -11,14 +12,11 @@ calibration as soon as it is known, still before any CT is read.
 from __future__ import annotations
 
 import logging
-from pathlib import Path
-
-import SimpleITK as sitk
 
 from .. import pngio
 from ..calibration import CalibrationOptions, StereoCalibration, calibrate_stereo_folder
 from ..case import Case, FrameInputs
-from ..ct.completeness import check_volume_file
+from ..ct.io import volume_size
 from ..errors import InputError
 from ..manual_alignment import parse_manual_alignments
 from ..markups import read_marks
@@ -26,21 +24,6 @@ from ..rectify import rectify_pair
 from .options import BuildOptions
 
 log = logging.getLogger(__name__)
-
-
-def _volume_size(path: Path) -> tuple | None:
-    """(x, y, z) size from a volume file's header, after checking the file is whole;
-    None for a DICOM folder (read in full later)."""
-    if path.is_dir():
-        return None
-    check_volume_file(path)
-    reader = sitk.ImageFileReader()
-    reader.SetFileName(str(path))
-    try:
-        reader.ReadImageInformation()
-    except RuntimeError:
-        raise InputError(path, "cannot read the volume's header") from None
-    return tuple(int(s) for s in reader.GetSize())
 
 
 def _pair_size(inputs: FrameInputs) -> tuple:
@@ -67,10 +50,10 @@ def check_frame_inputs(inputs: FrameInputs, options: BuildOptions, case_path=Non
     if inputs.marks is not None:
         read_marks(inputs.marks)
     size = _pair_size(inputs)
-    ct_size = _volume_size(inputs.ct)
+    ct_size = volume_size(inputs.ct)
     if inputs.segmentation_edits is not None:
-        edits_size = _volume_size(inputs.segmentation_edits)
-        if ct_size is not None and edits_size != ct_size:
+        edits_size = volume_size(inputs.segmentation_edits)
+        if edits_size != ct_size:
             raise InputError(inputs.segmentation_edits, f"label map is {edits_size} voxels but the CT "
                                                         f"{inputs.ct.name} is {ct_size}")
     check_manual_alignments(inputs, options, case_path)
