@@ -671,7 +671,8 @@ def test_calibration_file_cut_by_the_file_size_limit_is_an_error_and_leaves_noth
     calibration.write_json(source)
     out = tmp_path / "out" / "calib.json"
     out.parent.mkdir()
-    code = f"from servct_reg.calibration import StereoCalibration\nStereoCalibration.read_json({str(source)!r}).write_json(OUT)"
+    code = ("from servct_reg.calibration import StereoCalibration\n"
+            f"StereoCalibration.read_json({str(source)!r}).write_json(OUT)")
     done = run_with_file_size_limit(code, out, 4096)
     assert source.stat().st_size > 4096  # so the limit cuts it
     assert done.returncode == 2, done.stderr
