@@ -19,10 +19,13 @@ the same kind of mesh from its true surface, as a range image seen from above:
   and whose depth jump is small become two triangles; a few small loose
   fragments float a few mm off the surface;
 * the grid is the texture parameterisation: the atlas is an orthographic image
-  of the tissue albedo (:func:`.texture.surface_albedo`, the endoscope's
-  material boundaries and micro-relief) lit by the scanner's diffuse light from
-  its viewing direction plus ambient, ``texels_per_spacing`` texels per vertex
-  step; each vertex sits on a texel centre.
+  of the tissue albedo (:func:`.texture.surface_albedo`, with the endoscope's
+  smooth material boundaries) lit by the scanner's diffuse light from its
+  viewing direction plus ambient, ``texels_per_spacing`` texels per vertex step,
+  shaded with the smooth normals (the micro-relief, which only tilts normals by
+  1-4 %, shapes the highlights but is left out of the diffuse atlas) and only
+  where triangles can sample it (black elsewhere); each vertex sits on a texel
+  centre.
 
 The mesh is then moved into the scanner's own frame by a seeded random rigid
 transform; the truth records ``ct_from_scan``. Files (:func:`write_scan`):
@@ -37,7 +40,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt, gaussian_filter
+from scipy.ndimage import binary_dilation, distance_transform_edt, gaussian_filter
 from scipy.spatial.transform import Rotation
 
 from .. import frames, pngio
@@ -166,6 +169,28 @@ def _grid_cells(keep, depth, max_jump):
     return np.concatenate([first, second])
 
 
+def _shading_normals(scene, materials, ids, bary, points_ct, texture_seed, relief: bool):
+    """Material (with the endoscope's smooth boundaries) and unit shading normal at ray hits:
+    interpolated vertex normals, facing like the hit face, optionally with the micro-relief."""
+    bary = np.asarray(bary, dtype=np.float64)
+    fractions, mixed = vertex_material_fractions(scene, materials)
+    mats = _blend_materials(scene, materials, fractions, mixed, ids, bary, points_ct, texture_seed, 0.15)
+    tri = scene.triangles[ids]
+    vn = vertex_normals(scene)
+    normal = ((1 - bary[:, 0] - bary[:, 1])[:, None] * vn[tri[:, 0]] + bary[:, 0:1] * vn[tri[:, 1]]
+              + bary[:, 1:2] * vn[tri[:, 2]])
+    face = scene.face_normals[ids]
+    normal *= np.where(np.einsum("ij,ij->i", normal, face) < 0, -1.0, 1.0)[:, None]
+    length = np.linalg.norm(normal, axis=1)
+    normal = np.where((length > 1e-6)[:, None], normal / np.maximum(length, 1e-12)[:, None], face)
+    if relief:
+        tilt = surface_relief(points_ct, mats, texture_seed).astype(np.float64)
+        tilt -= np.einsum("ij,ij->i", tilt, normal)[:, None] * normal
+        normal = normal + tilt
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    return mats, normal
+
+
 def simulate_scan(anatomy, surface, scene, texture_seed: int, rng: np.random.Generator,
                   options: ScanOptions = ScanOptions()) -> PhantomScan:
     """Scan the phantom's true surface from above (see the module notes).
@@ -204,49 +229,29 @@ def simulate_scan(anatomy, surface, scene, texture_seed: int, rng: np.random.Gen
     xx, zz = np.meshgrid(x, z)
     plane = np.stack([xx, np.full_like(xx, lo[1] - 20.0), zz], axis=-1)
     origins = anatomy.to_ct(plane.reshape(-1, 3)).reshape(n_rows, n_cols, 3)
-    hits = scene.cast(origins, np.broadcast_to(down, origins.shape))
-    hit = hits.hit
-    t = np.where(hit, hits.t, np.nan)
-    points = origins + np.nan_to_num(t)[..., None] * down
-
-    # Shading of every hit texel under the scanner's light.
-    ids, bary = hits.triangle_ids[hit], hits.barycentric[hit].astype(np.float64)
-    pts = points[hit]
-    fractions, mixed = vertex_material_fractions(scene, surface.materials)
-    mats = _blend_materials(scene, surface.materials, fractions, mixed, ids, bary, pts, texture_seed, 0.15)
-    tri = scene.triangles[ids]
-    vn = vertex_normals(scene)
-    normal = ((1 - bary[:, 0] - bary[:, 1])[:, None] * vn[tri[:, 0]] + bary[:, 0:1] * vn[tri[:, 1]]
-              + bary[:, 1:2] * vn[tri[:, 2]])
-    face = scene.face_normals[ids]
-    normal *= np.where(np.einsum("ij,ij->i", normal, face) < 0, -1.0, 1.0)[:, None]
-    length = np.linalg.norm(normal, axis=1)
-    normal = np.where((length > 1e-6)[:, None], normal / np.maximum(length, 1e-12)[:, None], face)
-    relief = surface_relief(pts, mats, texture_seed).astype(np.float64)
-    relief -= np.einsum("ij,ij->i", relief, normal)[:, None] * normal
-    normal = normal + relief
-    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-    albedo = surface_albedo(pts, mats, texture_seed).astype(np.float64)
-    atlas = np.zeros((n_rows, n_cols, 3), dtype=np.uint8)
-    atlas[hit] = _encode(scanner_light(albedo, normal, towards, options.ambient))
-    ks, shininess = surface_specularity(mats)
-    # The scanner's camera looks along its light: the half vector is the light direction.
-    n_dot_l = np.clip(normal @ towards, 0.0, 1.0)
-    highlight = np.zeros(hit.shape)
-    highlight[hit] = ks * (shininess + 8) / 8 * n_dot_l**shininess
-
-    # Vertex grid: every k-th texel.
+    # Vertex grid (every k-th texel) first: what the scanner measures.
     vsel = (slice(0, None, k), slice(0, None, k))
-    v_hit, v_pts, v_t = hit[vsel], points[vsel], t[vsel]
+    v_origins = origins[vsel]
+    hits = scene.cast(v_origins, np.broadcast_to(down, v_origins.shape))
+    v_hit = hits.hit
+    v_t = np.where(v_hit, hits.t, np.nan)
+    v_pts = v_origins + np.nan_to_num(v_t)[..., None] * down
     v_face = np.zeros(v_pts.shape)
-    v_face[v_hit] = scene.face_normals[hits.triangle_ids[vsel][v_hit]]
+    v_face[v_hit] = scene.face_normals[hits.triangle_ids[v_hit]]
     camera = Rotation.from_rotvec(np.radians(options.baseline_deg) * rot[:, 2]).apply(towards)
     cos_max = np.cos(np.radians(options.max_incidence_deg))
     facing = v_hit & (v_face @ towards > cos_max) & (v_face @ camera > cos_max)
     blocked = np.zeros_like(v_hit)
     probe = v_pts[facing] + 0.05 * v_face[facing]
     blocked[facing] = scene.segment_blocked(probe, probe + 400.0 * camera, 0.0)
-    specular = highlight[vsel] > options.specular_limit
+    # The wet film's highlight: the scanner's camera looks along its light, so the
+    # half vector is the light direction; the micro-relief breaks it into spots.
+    mats, normal = _shading_normals(scene, surface.materials, hits.triangle_ids[v_hit],
+                                    hits.barycentric[v_hit], v_pts[v_hit], texture_seed, relief=True)
+    ks, shininess = surface_specularity(mats)
+    highlight = np.zeros(v_hit.shape)
+    highlight[v_hit] = ks * (shininess + 8) / 8 * np.clip(normal @ towards, 0.0, 1.0) ** shininess
+    specular = highlight > options.specular_limit
     # The scanned outline: a superellipse over the footprint with a ragged edge.
     rows, cols = v_hit.shape
     vx, vz = xx[vsel], zz[vsel]
@@ -309,6 +314,22 @@ def simulate_scan(anatomy, surface, scene, texture_seed: int, rng: np.random.Gen
     vertices = np.concatenate(frag_v)
     triangles = np.concatenate(frag_t)
     texel = np.concatenate(frag_texel)
+
+    # The atlas, where triangles can sample it: texels of the cells around used vertices.
+    used_grid = np.zeros((rows, cols), dtype=bool)
+    used_grid[texel[:, 0] // k, texel[:, 1] // k] = True
+    near = binary_dilation(used_grid, np.ones((3, 3), dtype=bool))
+    need = near[np.arange(n_rows) // k][:, np.arange(n_cols) // k]
+    t_hits = scene.cast(origins[need], np.broadcast_to(down, (int(need.sum()), 3)), exact=False)
+    got = t_hits.hit
+    sel = np.flatnonzero(need.ravel())[got]
+    t_pts = origins[need][got] + t_hits.t[got, None] * down
+    mats, normal = _shading_normals(scene, surface.materials, t_hits.triangle_ids[got], t_hits.barycentric[got],
+                                    t_pts, texture_seed, relief=False)
+    albedo = surface_albedo(t_pts, mats, texture_seed).astype(np.float64)
+    atlas = np.zeros((n_rows * n_cols, 3), dtype=np.uint8)
+    atlas[sel] = _encode(scanner_light(albedo, normal, towards, options.ambient))
+    atlas = atlas.reshape(n_rows, n_cols, 3)
     # Face the scanner: flip the winding if the grid's order points away from it.
     e1 = vertices[triangles[:, 1]] - vertices[triangles[:, 0]]
     e2 = vertices[triangles[:, 2]] - vertices[triangles[:, 0]]
