@@ -5,6 +5,7 @@ with plain byte slicing; SimpleITK itself reads every cut NIfTI below as complet
 """
 
 import gzip
+import os
 import struct
 
 import numpy as np
@@ -200,3 +201,37 @@ def test_other_formats_pass_the_check_untouched(tmp_path):
     cut = _cut(path, path.stat().st_size // 2)
     with pytest.raises(InputError, match="cannot read"):  # SimpleITK refuses a short MHA itself
         read_ct(cut)
+
+
+def test_a_verified_file_is_not_decompressed_again_until_it_changes(tmp_path, monkeypatch):
+    """A build checks each CT before any work and again when it reads it: the second check
+    is skipped for the same, unchanged file, but a file changed since is checked afresh."""
+    import servct_reg.ct.completeness as C
+
+    _, img = _volume()
+    path = _write(tmp_path / "ct.nii.gz", img)
+    opened = []
+    real_open = C.gzip.open
+    monkeypatch.setattr(C.gzip, "open", lambda *a, **k: opened.append(a[0]) or real_open(*a, **k))
+    monkeypatch.setattr(C, "_VERIFIED", set())
+    check_volume_file(path)
+    check_volume_file(tmp_path / "." / "ct.nii.gz")  # another spelling of the same file
+    assert len(opened) == 1
+    assert np.array_equal(read_ct(path).array, sitk.GetArrayFromImage(img))
+    assert len(opened) == 1  # read_ct's own check was the remembered one
+    # Same size, same mtime, damaged bytes: the ctime (and inode, when replaced) tell it changed.
+    data = bytearray(path.read_bytes())
+    stat = path.stat()
+    data[-8:] = bytes(8)  # the CRC and length trailer
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    with pytest.raises(InputError, match="corrupt gzip stream|truncated"):
+        check_volume_file(path)
+    assert len(opened) == 2
+    # A failed check is not remembered; cache=False always reads.
+    with pytest.raises(InputError):
+        check_volume_file(path)
+    good = _write(tmp_path / "good.nii.gz", img)
+    check_volume_file(good)
+    check_volume_file(good, cache=False)
+    assert len(opened) == 5

@@ -120,7 +120,19 @@ def is_nifti_name(path) -> bool:
     return name.endswith((".nii", ".nii.gz", ".hdr", ".hdr.gz"))
 
 
-def check_volume_file(path, source=None) -> None:
+#: Files found complete in this process, by :func:`_identity`; a build checks each CT
+#: before any work and again when it reads it, and a CT's gzip stream is the slow part.
+_VERIFIED: set = set()
+_VERIFIED_MAX = 1024
+
+
+def _identity(path: Path) -> tuple:
+    """What changes when a file is replaced or rewritten: resolved path, inode, size, times."""
+    st = os.stat(path)
+    return os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
+def check_volume_file(path, source=None, cache: bool = True) -> None:
     """Raise :class:`InputError` when a volume file is visibly incomplete.
 
     Any gzip-compressed file is decompressed to its end (stream marker, CRC and
@@ -134,25 +146,42 @@ def check_volume_file(path, source=None) -> None:
         The volume file.
     source : str, optional
         Name used in the message (default: the path).
+    cache : bool
+        Skip a file (and its ``.img`` pair) already found complete in this
+        process, unchanged since: same resolved path, inode, size, mtime and ctime.
+        A failed check is never remembered.
     """
     path = Path(path)
     source = os.fspath(path) if source is None else source
     if not (is_nifti_name(path) or path.name.lower().endswith(".gz")):
         return
+    key = _identity(path) if cache else None
+    if key is not None and key in _VERIFIED:
+        return
+    data = _check_complete(path, source)
+    if key is not None:
+        if len(_VERIFIED) >= _VERIFIED_MAX:
+            _VERIFIED.clear()
+        _VERIFIED.add(key if data is None else key + _identity(data))
+
+
+def _check_complete(path: Path, source) -> Path | None:
+    """The checks of :func:`check_volume_file`; returns the separate ``.img`` file, if any."""
     head, length = _head_and_length(path, source)
     if not is_nifti_name(path):
-        return
+        return None
     extent = nifti_data_extent(head)
     if extent is None:
-        return
+        return None
     offset, nbytes, single = extent
+    pair = None
     if single or not path.name.lower().endswith((".hdr", ".hdr.gz")):
         data, data_source, data_length = path, source, length
     else:  # a .hdr/.img pair (NIfTI "ni1"/"ni2", or Analyze 7.5)
         data = _pair_image(path)
         if data is None:
             raise InputError(source, "the header's voxels belong in a .img file beside it, which is missing")
-        data_source = os.fspath(data)
+        data_source, pair = os.fspath(data), data
         _, data_length = _head_and_length(data, data_source, 0)
     need = offset + nbytes
     if data_length < need:
@@ -161,6 +190,7 @@ def check_volume_file(path, source=None) -> None:
             f"truncated: {data_length} bytes of data where the NIfTI header implies {need} "
             f"({nbytes} voxel bytes from offset {offset}); the file is incomplete",
         )
+    return pair
 
 
 def _pair_image(header_path: Path) -> Path | None:

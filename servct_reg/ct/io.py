@@ -363,7 +363,7 @@ def _check_written(tmp: Path, image: sitk.Image, path: Path) -> None:
     size; formats without a size promise we can check cheaply are read back.
     """
     try:
-        check_volume_file(tmp, os.fspath(path))
+        check_volume_file(tmp, os.fspath(path), cache=False)  # a fresh file: always read it
         reader = sitk.ImageFileReader()
         reader.SetFileName(os.fspath(tmp))
         if is_nifti_name(tmp):
