@@ -150,7 +150,7 @@ def truth_figure(phantom_dir: Path, out: Path) -> None:
 
 
 def scan_figure(phantom_dir: Path, out: Path) -> bool:
-    from servct_reg.render import SurfaceScene, pinhole_directions
+    from servct_reg.render import SurfaceScene
     from servct_reg.scan.mesh import ScanMesh
     from servct_reg import frames
 
