@@ -175,6 +175,27 @@ def test_os_error_at_write_time_is_one_line_and_exit_2(ds_est, tmp_path, capsys,
     assert not out.exists()
 
 
+def test_write_cut_by_the_file_size_limit_names_the_output(ds_est, tmp_path):
+    """write() failing with EFBIG carries no filename: the one line still names the output."""
+    import resource
+    import signal
+
+    ds, est = ds_est
+    out = tmp_path / "S3"
+
+    def limit():  # as `ulimit -f 1` (bash counts 1024-byte blocks); SIGXFSZ ignored so write() fails
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1024, resource.RLIM_INFINITY))
+
+    done = subprocess.run([sys.executable, "-m", "servct_reg.cli", "evaluate", str(ds), str(est), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300, preexec_fn=limit)
+    assert done.returncode == 2, done.stderr
+    lines = [ln for ln in done.stderr.splitlines() if not ln.startswith(("INFO ", "DEBUG ", "WARNING "))]
+    assert len(lines) == 1 and lines[0].startswith(f"servct-reg: error: {out}"), done.stderr
+    assert lines[0].endswith(": cannot write: File too large"), done.stderr
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["DS", "EST"]
+
+
 def test_stale_temporary_beside_the_output_is_removed_by_the_next_run(ds_est, tmp_path, capsys, caplog):
     ds, est = ds_est
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
