@@ -3,7 +3,8 @@
 Files and folders are written under a temporary name beside their final place
 and renamed when complete, so an interrupted or failed run leaves nothing
 half-written. Before any work, :func:`prepare_output` checks the output's
-place: an existing output is refused unless ``force`` is given; an output
+place: an existing output is refused unless ``force`` is given, an output
+that is a symbolic link always; an output
 equal to, inside, or containing one of the inputs is refused always (paths
 compared with symlinks resolved); the parent folder must exist and be
 writable. Temporaries are named ``.<NAME>.<pid>.<random>.tmp`` so that one
@@ -33,8 +34,18 @@ def _umask() -> int:
 
 
 def refuse_existing(path, force: bool) -> Path:
-    """Raise :class:`InputError` when ``path`` exists and ``force`` is false."""
+    """Raise :class:`InputError` when ``path`` exists and ``force`` is false, or is a symlink.
+
+    A symbolic link as the output is refused whatever ``force``: replacing the
+    link would leave its target as it was while the command seems to have
+    replaced it, and replacing the target would write wherever the link points
+    (another user's folder, an input reached by a second link). Links in the
+    parent folders are fine: only the last component is replaced.
+    """
     path = Path(path)
+    if os.path.islink(path):
+        raise InputError(path, f"output is a symbolic link (to {os.readlink(path)}); name the place itself "
+                               "(a link is never replaced or written through, even with --force)")
     if os.path.lexists(path) and not force:
         raise InputError(path, "output already exists (use --force to replace it)")
     return path
@@ -156,7 +167,8 @@ def prepare_output(path, inputs=(), force: bool = False) -> Path:
     Raises
     ------
     InputError
-        ``path`` exists and ``force`` is false; ``path`` equals, lies inside or
+        ``path`` exists and ``force`` is false; ``path`` is a symbolic link
+        (whatever ``force``); ``path`` equals, lies inside or
         contains an input (whatever ``force``); the parent folder is missing,
         not a folder, or not writable.
 

@@ -196,6 +196,25 @@ def test_write_cut_by_the_file_size_limit_names_the_output(ds_est, tmp_path):
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["DS", "EST"]
 
 
+@pytest.mark.parametrize("command", ["evaluate", "baseline", "segment"])
+def test_a_symlinked_output_is_refused_by_every_command_even_with_force(ds_est, tmp_path, capsys, command):
+    """Before, evaluate and baseline replaced the link by a folder and segment wrote over its target."""
+    ds, est = ds_est
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / "precious.txt").write_text("keep")
+    link = tmp_path / "out"
+    link.symlink_to(target, target_is_directory=True)
+    ct = tmp_path / "ct.nii.gz"
+    ct.write_bytes(b"not read: refused before any work")
+    argv = {"evaluate": ["evaluate", str(ds), str(est)], "baseline": ["baseline", str(ds), "--method", "sgbm"],
+            "segment": ["segment", str(ct)]}[command]
+    assert cli.main([*argv, "--out", str(link), "--force"]) == 2
+    _one_error_line(capsys, f"{link}: output is a symbolic link (to {target})")
+    assert link.is_symlink() and os.readlink(link) == str(target)
+    assert _snapshot(target) == {"precious.txt": b"keep"}
+
+
 def test_stale_temporary_beside_the_output_is_removed_by_the_next_run(ds_est, tmp_path, capsys, caplog):
     ds, est = ds_est
     proc = subprocess.Popen([sys.executable, "-c", "pass"])

@@ -83,10 +83,34 @@ def test_existing_output_needs_force(tmp_path):
     with pytest.raises(InputError, match="already exists"):
         prepare_output(tmp_path / "out")
     assert prepare_output(tmp_path / "out", force=True) == (tmp_path / "out").resolve()
-    # A dangling symlink is an existing output too.
+
+
+@pytest.mark.parametrize("force", [False, True])
+def test_a_symlinked_output_is_refused_whatever_force(tmp_path, force):
+    """Neither the link nor what it points to is replaced: both would surprise."""
+    target = tmp_path / "target"
+    target.mkdir()
+    (target / "keep.txt").write_text("keep")
+    (tmp_path / "out").symlink_to(target, target_is_directory=True)
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
-    with pytest.raises(InputError, match="already exists"):
-        prepare_output(tmp_path / "dangling")
+    (tmp_path / "file.json").symlink_to(target / "keep.txt")
+    for out in (tmp_path / "out", tmp_path / "dangling"):
+        with pytest.raises(InputError, match=rf"^{out}: output is a symbolic link \(to {tmp_path}/"):
+            prepare_output(out, force=force)
+        with pytest.raises(InputError, match="is a symbolic link"):
+            with atomic_dir(out, force=force):
+                pytest.fail("the body must not run")
+    with pytest.raises(InputError, match="is a symbolic link"):
+        with atomic_file(tmp_path / "file.json", force=force):
+            pytest.fail("the body must not run")
+    assert (tmp_path / "out").is_symlink() and (tmp_path / "file.json").is_symlink()
+    assert _snapshot(target) == {"keep.txt": b"keep"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling", "file.json", "out", "target"]
+    # A link among the parents is fine: only the last component is replaced.
+    (tmp_path / "via").symlink_to(target, target_is_directory=True)
+    with atomic_dir(tmp_path / "via" / "new", force=force) as tmp:
+        (tmp / "x.txt").write_text("x")
+    assert (target / "new" / "x.txt").read_text() == "x"
 
 
 def test_missing_parent_is_refused(tmp_path):

@@ -65,8 +65,9 @@ def run(args) -> int:
     from ..pipeline import ct_stage, write_ct_stage
 
     inputs = [p for p in (args.ct, args.edits, args.marks) if p is not None]
-    out = prepare_output(args.out, inputs=inputs, force=args.force)
+    prepare_output(args.out, inputs=inputs, force=args.force)
     stage = ct_stage(args.ct, args.edits, args.marks, **options_from_args(args))
-    write_ct_stage(stage, out, args.mesh_format, args.propose_marks, force=args.force)
-    logging.getLogger(__name__).info("wrote %s", out)
+    # The path as given, like every command: the written place is the one checked.
+    write_ct_stage(stage, args.out, args.mesh_format, args.propose_marks, force=args.force)
+    logging.getLogger(__name__).info("wrote %s", args.out)
     return 0
