@@ -227,7 +227,7 @@ def _check_frame(experiment: str, frame: Frame, modalities_dir: dict) -> None:
 
 
 def write_dataset(root, experiments, naming: str = "reference", force: bool = False,
-                  extras=None) -> WriteReport:
+                  extras=None, inputs=()) -> WriteReport:
     """Write experiments in the SERV-CT layout (paper section 2.10).
 
     Parameters
@@ -246,6 +246,10 @@ def write_dataset(root, experiments, naming: str = "reference", force: bool = Fa
         Called with the temporary root once the frames are written, to add files
         outside the experiment folders (reports, uncertainty maps) within the
         same all-or-nothing write.
+    inputs : iterable of path, optional
+        The files and folders the dataset was made from: ``root`` equal to,
+        inside or containing one of them is refused, ``force`` or not
+        (:func:`~servct_reg.outputs.atomic_dir`).
 
     Returns
     -------
@@ -282,7 +286,7 @@ def write_dataset(root, experiments, naming: str = "reference", force: bool = Fa
 
     dropped = {kind: pngio.EncodeCounts() for kind in VALUE_KINDS}
     n_frames = 0
-    with atomic_dir(root, force=force) as tmp:
+    with atomic_dir(root, force=force, inputs=inputs) as tmp:
         for exp in experiments:
             for frame in exp.frames:
                 _write_frame(tmp / exp.name, frame, prefix, dropped)

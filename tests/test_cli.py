@@ -73,6 +73,7 @@ def test_library_writers_never_write_over_their_inputs(ds_est, tmp_path):
     from servct_reg import InputError
     from servct_reg.baselines import write_baseline
     from servct_reg.evaluate import evaluate_dataset
+    from servct_reg.pipeline import write_ct_stage
 
     ds, est = ds_est
     before = _snapshot(tmp_path)
@@ -82,6 +83,15 @@ def test_library_writers_never_write_over_their_inputs(ds_est, tmp_path):
     for out in (est, est / "Experiment_1", ds):
         with pytest.raises(InputError, match="input folder"):
             evaluation.write(out, force=True)
+    # write_dataset and write_ct_stage take the inputs too (build_dataset and segment pass theirs).
+    for out in (est, tmp_path):  # the input itself, and a folder holding it
+        with pytest.raises(InputError, match=r"would replace (the input folder|a folder holding)"):
+            write_dataset(out, small_dataset(seed=6), force=True, inputs=[est])
+    ct = tmp_path / "CT"  # a DICOM folder, say; the guard runs before the stage is touched
+    ct.mkdir()
+    with pytest.raises(InputError, match="would go inside the input folder"):
+        write_ct_stage(object(), ct / "seg", force=True, inputs=[ct])
+    ct.rmdir()
     assert _snapshot(tmp_path) == before
 
 

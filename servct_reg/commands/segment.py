@@ -68,6 +68,6 @@ def run(args) -> int:
     prepare_output(args.out, inputs=inputs, force=args.force)
     stage = ct_stage(args.ct, args.edits, args.marks, **options_from_args(args))
     # The path as given, like every command: the written place is the one checked.
-    write_ct_stage(stage, args.out, args.mesh_format, args.propose_marks, force=args.force)
+    write_ct_stage(stage, args.out, args.mesh_format, args.propose_marks, force=args.force, inputs=inputs)
     logging.getLogger(__name__).info("wrote %s", args.out)
     return 0

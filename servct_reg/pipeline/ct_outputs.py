@@ -14,7 +14,7 @@ from .geometry import CTStage
 
 
 def write_ct_stage(stage: CTStage, out, mesh_format: str = "ply", propose_baseline_mm: float | None = None,
-                   force: bool = False) -> Path:
+                   force: bool = False, inputs=()) -> Path:
     """Write a CT stage's masks, surface, endoscope geometry and figures into a new folder.
 
     Parameters
@@ -26,6 +26,9 @@ def write_ct_stage(stage: CTStage, out, mesh_format: str = "ply", propose_baseli
     propose_baseline_mm : float, optional
         Also write ``proposed_marks.mrk.json``: camera marks on the tip face this far apart.
     force : bool
+    inputs : iterable of path, optional
+        The CT, edits and marks the stage was made from: ``out`` equal to, inside
+        or containing one of them is refused, ``force`` or not.
 
     Returns
     -------
@@ -35,7 +38,7 @@ def write_ct_stage(stage: CTStage, out, mesh_format: str = "ply", propose_baseli
         (:meth:`CTStage.summary`) and the proposed marks if asked for.
     """
     out = Path(out)
-    with atomic_dir(out, force=force) as tmp:
+    with atomic_dir(out, force=force, inputs=inputs) as tmp:
         write_volume(stage.segmentation.tissue, stage.ct, tmp / "tissue.nii.gz")
         write_volume(stage.segmentation.endoscope, stage.ct, tmp / "endoscope.nii.gz")
         stage.surface.write(tmp / f"surface.{mesh_format}")

@@ -110,7 +110,8 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
     t0 = time.perf_counter()
     options = BuildOptions() if options is None else options
     cases = _read_cases(case_paths)
-    prepare_output(out, inputs=[p for case in cases for p in case_inputs(case)], force=force)
+    sources = [p for case in cases for p in case_inputs(case)]  # never written over, even with force
+    prepare_output(out, inputs=sources, force=force)
     sizes = check_inputs(cases, options)
     scans = [read_scan(case.scan) if case.scan is not None else None for case in cases]  # before any CT work
     calibrations = [load_calibration(case) for case in cases]
@@ -140,5 +141,5 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
         write_json(tmp / "timings.json", timings)
 
     experiments = [Experiment(c.name, [r.frame for r in c.frames]) for c in built]
-    write_dataset(out, experiments, naming=options.naming, force=force, extras=extras)
+    write_dataset(out, experiments, naming=options.naming, force=force, extras=extras, inputs=sources)
     return BuildResult(Path(out), tuple(built), report, timings)
