@@ -15,6 +15,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from servct_reg import frames, pngio
+from servct_reg.errors import InputError
 from servct_reg.phantom.anatomy import make_anatomy
 from servct_reg.phantom.generate import PhantomOptions, _rng
 from servct_reg.phantom.materials import Material
@@ -71,6 +72,8 @@ def test_experiment_switch_and_case_file(phantom_expt1, phantom_expt2):
     """Truth: the case files and truth.json. Experiment 1 has no scan, Experiment 2 one named by case.toml."""
     assert PhantomOptions(experiment=1).with_scan is False and PhantomOptions(experiment=2).with_scan is True
     assert PhantomOptions(experiment=2, scan=False).with_scan is False
+    with pytest.raises(InputError, match="--scan"):
+        PhantomOptions(experiment=2, scan="yes")
     assert phantom_expt1.case.scan is None and phantom_expt1.truth.scan is None
     assert not (phantom_expt1.result.case_path.parent / "scan").exists()
     assert all(f.ct_from_scan is None for f in phantom_expt1.truth.frames)
