@@ -85,6 +85,10 @@ BAD = [
     (BuildOptions, "camera_centre", "pupil"),
     (BuildOptions, "estimates", ("sgbm", "hsm")),
     (BuildOptions, "estimates", "sgbm"),  # a string, not a tuple of names
+    (BuildOptions, "estimates", ()),  # no independent estimate: the Bad3 rule could not run
+    (BuildOptions, "estimates", []),
+    (BuildOptions, "estimates", ("sgbm", "sgbm")),
+    (BuildOptions, "estimates", (["sgbm"],)),  # not a name (and unhashable)
     (BuildOptions, "surface_level_hu", NAN),
     (BuildOptions, "overlays", "no"),
     (BuildOptions, "segmentation", SurfaceOptions()),
@@ -119,7 +123,15 @@ def test_boundary_values_are_accepted():
     AlignOptions(n_starts=1, levels=(), steps=(), max_evals=(), refine_levels=(0,), start_spread_deg=0)
     EndoscopeOptions(scope_angle_deg=0, tip_near_mm=(1, 2, 3), shaft_diameter_mm=12)
     PoseBounds(rotation_deg=180, shift_mm=0)
-    BuildOptions(naming="ground_truth", estimates=(), surface_level_hu=-500)
+    BuildOptions(naming="ground_truth", estimates=("sgbm",), surface_level_hu=-500)
+
+
+def test_estimates_are_stored_as_a_tuple():
+    options = BuildOptions(estimates=["quasidense", "sgbm"])
+    assert options.estimates == ("quasidense", "sgbm") and isinstance(options.estimates, tuple)
+    assert options == BuildOptions(estimates=("quasidense", "sgbm"))
+    hash(options.estimates)
+    assert replace(options, estimates=["sgbm"]).estimates == ("sgbm",)
 
 
 @pytest.mark.parametrize("field, value", [("frames", 0), ("preset", "bogus"), ("starts", 0), ("seed", -1),

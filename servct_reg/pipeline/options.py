@@ -41,7 +41,7 @@ class BuildOptions:
     align: AlignOptions = field(default_factory=AlignOptions)
     consensus: ConsensusOptions = field(default_factory=ConsensusOptions)
     reference: ReferenceOptions = field(default_factory=ReferenceOptions)
-    estimates: tuple = ("sgbm", "quasidense")  # independent disparities for the outlier rule
+    estimates: tuple = ("sgbm", "quasidense")  # independent disparities for the Bad3 outlier rule (one or more)
     alignment: str = "auto"  # "auto" (multi-start), "manual" (the case's file), or "both" pooled
     camera_centre: str = "tip"  # "tip": pinholes symmetric about the measured tip; "marks": the paper's clicked point
     surface_level_hu: float | None = None  # iso-level of the surface; None: the tissue threshold (paper)
@@ -63,15 +63,31 @@ class BuildOptions:
         check.choice("naming", self.naming, tuple(NAMINGS))
         check.choice("texture", self.texture, ("auto", "on", "off"))
         check.number("rgb_beyond_ct_mm", self.rgb_beyond_ct_mm, 0, strict=True)
-        if not isinstance(self.estimates, (tuple, list)):
-            raise InputError("estimates", f"must be a tuple of method names, got {self.estimates!r}")
-        unknown = [m for m in self.estimates if m not in METHODS]
-        if unknown:
-            raise InputError("estimates", f"must be among {', '.join(METHODS)}, got {unknown}")
+        self._check_estimates()
         if self.surface_level_hu is not None:
             check.number("surface_level_hu", self.surface_level_hu)
         if not isinstance(self.overlays, bool):
             raise InputError("overlays", f"must be True or False, got {self.overlays!r}")
+
+    def _check_estimates(self):
+        # Paper 2.7: alignments are rejected by their Bad3 against the independent
+        # estimates, and a frame no estimate confirms is low-confidence. With none,
+        # neither rule could run and every frame would pass unchecked, so an empty
+        # tuple is refused rather than read as "skip the rule". A list is stored as
+        # a tuple (the options stay hashable and compare equal).
+        if not isinstance(self.estimates, (tuple, list)):
+            raise InputError("estimates", f"must be a tuple of method names, got {self.estimates!r}")
+        names = tuple(self.estimates)
+        if not names:
+            raise InputError("estimates", "must name at least one independent estimate (the Bad3 outlier rule, "
+                                          f"paper section 2.7, needs one): among {', '.join(METHODS)}")
+        unknown = [m for m in names if not isinstance(m, str) or m not in METHODS]
+        if unknown:
+            raise InputError("estimates", f"must be among {', '.join(METHODS)}, got {unknown}")
+        twice = sorted({m for m in names if names.count(m) > 1})
+        if twice:
+            raise InputError("estimates", f"names {', '.join(twice)} more than once")
+        object.__setattr__(self, "estimates", names)
 
 
 def case_options(case: Case, options: BuildOptions) -> BuildOptions:
