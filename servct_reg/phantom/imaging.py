@@ -401,7 +401,7 @@ def vertex_material_fractions(scene: SurfaceScene, triangle_materials):
     return cached[1], cached[2]
 
 
-def _blend_materials(scene, triangle_materials, fractions, mixed, ids, bary, points_ct, texture_seed, jitter):
+def blend_materials(scene, triangle_materials, fractions, mixed, ids, bary, points_ct, texture_seed, jitter):
     """Material of each hit with boundaries that follow the 0.5 iso-line of the
     interpolated vertex fractions (smooth curves, not the triangles' staircase),
     wiggled by a small solid noise so they look organic. ``fractions`` and
@@ -468,7 +468,7 @@ def _scene_sampler(scene, triangle_materials, cam_from_ct, light, texture_seed, 
             good = length > 1e-6
             smooth[good] /= length[good, None]
             smooth[~good] = face_n[~good]
-            hit_mats = _blend_materials(scene, triangle_materials, fractions, mixed, ids, bary, pts_ct, texture_seed,
+            hit_mats = blend_materials(scene, triangle_materials, fractions, mixed, ids, bary, pts_ct, texture_seed,
                                         options.boundary_jitter)
             mats[hit] = hit_mats
             # Micro-relief: tilt the normal by the tangential part of a 3D field.

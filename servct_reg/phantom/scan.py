@@ -47,7 +47,7 @@ from .. import frames, pngio
 from ..errors import InputError
 from ..outputs import atomic_file
 from ..scan.mesh import ScanMesh
-from .imaging import _blend_materials, vertex_material_fractions, vertex_normals
+from .imaging import blend_materials, vertex_material_fractions, vertex_normals
 from .texture import surface_albedo, surface_relief, surface_specularity
 
 SCAN_OBJ, SCAN_MTL, SCAN_TEXTURE, SCAN_PLY = "scan.obj", "scan.mtl", "scan_texture.png", "scan.ply"
@@ -174,7 +174,7 @@ def _shading_normals(scene, materials, ids, bary, points_ct, texture_seed, relie
     interpolated vertex normals, facing like the hit face, optionally with the micro-relief."""
     bary = np.asarray(bary, dtype=np.float64)
     fractions, mixed = vertex_material_fractions(scene, materials)
-    mats = _blend_materials(scene, materials, fractions, mixed, ids, bary, points_ct, texture_seed, 0.15)
+    mats = blend_materials(scene, materials, fractions, mixed, ids, bary, points_ct, texture_seed, 0.15)
     tri = scene.triangles[ids]
     vn = vertex_normals(scene)
     normal = ((1 - bary[:, 0] - bary[:, 1])[:, None] * vn[tri[:, 0]] + bary[:, 0:1] * vn[tri[:, 1]]

@@ -196,10 +196,13 @@ def _liver(lat, p):
     return base
 
 
-def _kidney(lat, p):  # smooth and nearly featureless
+def _kidney(lat, p):
+    # Smooth and specular, so its geometry gives the alignment no hold, but its capsule
+    # shows faint mottling and fine vessels: what the scan's texture can grip (paper 2.6).
     low = fbm(lat, p, 30, 0.04, 2)
-    base = np.broadcast_to(_linear((128, 48, 46)), (len(p), 3))
-    return base * (1 + 0.04 * low[:, None])
+    mottle = fbm(lat, p, 31, 0.3, 2)
+    base = np.broadcast_to(_linear((128, 48, 46)), (len(p), 3)) * (1 + 0.04 * low[:, None] + 0.07 * mottle[:, None])
+    return _mix(base, _linear((92, 22, 30)), 0.5 * vessels(lat, p, 33, 0.1, 0.45, 0.5))
 
 
 def _fascia(lat, p):

@@ -112,7 +112,8 @@ def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: B
         automatic = align_multistart(geometry.scene, left, right, stereo, geometry.pose, options.align,
                                      texture=texture)
         poses += [a.cam_from_ct for a in automatic]
-        costs += [a.cost for a in automatic]
+        # With the scan's texture the alignments minimised the combined objective.
+        costs += [a.cost if a.objective is None else a.objective for a in automatic]
     return poses, costs, automatic
 
 
@@ -186,7 +187,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     texture = texture_fraction(left, best_view.hit, options.align.photo)
     texture_terms = {}
     if target is not None and automatic is not None and len(automatic) == len(poses):
-        level = build_pyramid(left, right, stereo, (0,), options.align.photo)[0]
+        level = build_pyramid(left, right, stereo, (1,), options.align.photo)[1]  # texture_fraction's scale
         texture_terms = {"texture_zncc": [a.texture_zncc for a in automatic],
                          "scan_support": target.support(poses[int(np.argmin(costs))], level)}
     cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus, **texture_terms)

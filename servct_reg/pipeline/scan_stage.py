@@ -79,7 +79,7 @@ def decide_texture(mode: str, stage: ScanStage | None, geometry: FrameGeometry, 
                    photo_options) -> TextureDecision:
     """``build --texture auto|on|off`` for one frame, judged at the initial pose
     (:func:`~servct_reg.align.texture.use_texture`; docs/alignment.md)."""
-    level = build_pyramid(left, right, stereo, (0,), photo_options)[0]
+    level = build_pyramid(left, right, stereo, (1,), photo_options)[1]  # the scale texture_fraction judges at
     start = geometry.pose.cam_from_ct([0.0, 0.0, 0.0, 0.0])  # the initial pose (the marks)
     view = geometry.scene.render_view(start, stereo.K1, stereo.image_size, exact=False)
     fraction = texture_fraction(left, view.hit, photo_options)
