@@ -252,13 +252,25 @@ def check_dicom_series(folder, series_uid, series_files, all_series_files) -> No
     _check_slice_spacing(folder, series_files)
 
 
-def _slice_position(path: str) -> tuple[np.ndarray, np.ndarray] | None:
+def read_header(path, problem: str = "cannot read the volume's header") -> sitk.ImageFileReader:
+    """A reader holding ``path``'s header (size, geometry, metadata), voxels not read.
+
+    Raises
+    ------
+    InputError
+        Naming ``path`` with ``problem`` when SimpleITK cannot read the header.
+    """
     reader = sitk.ImageFileReader()
-    reader.SetFileName(path)
+    reader.SetFileName(os.fspath(path))
     try:
         reader.ReadImageInformation()
     except RuntimeError:
-        raise InputError(path, "unreadable DICOM file (truncated or damaged)") from None
+        raise InputError(path, problem) from None
+    return reader
+
+
+def _slice_position(path: str) -> tuple[np.ndarray, np.ndarray] | None:
+    reader = read_header(path, "unreadable DICOM file (truncated or damaged)")
     keys = set(reader.GetMetaDataKeys())
     if not {"0020|0032", "0020|0037"} <= keys:
         return None

@@ -24,7 +24,7 @@ import SimpleITK as sitk
 
 from ..errors import InputError
 from ..outputs import atomic_file
-from .completeness import check_dicom_series, check_volume_file, is_nifti_name
+from .completeness import check_dicom_series, check_volume_file, is_nifti_name, read_header
 
 log = logging.getLogger(__name__)
 
@@ -259,13 +259,7 @@ def volume_size(path) -> tuple:
     else:
         check_volume_file(path)
         first, n = os.fspath(path), None
-    reader = sitk.ImageFileReader()
-    reader.SetFileName(first)
-    try:
-        reader.ReadImageInformation()
-    except RuntimeError:
-        raise InputError(first, "cannot read the volume's header") from None
-    size = tuple(int(v) for v in reader.GetSize())
+    size = tuple(int(v) for v in read_header(first).GetSize())
     if n is not None:
         size = (size[0], size[1], n)  # one slice per file
     return size
@@ -364,13 +358,10 @@ def _check_written(tmp: Path, image: sitk.Image, path: Path) -> None:
     """
     try:
         check_volume_file(tmp, os.fspath(path), cache=False)  # a fresh file: always read it
-        reader = sitk.ImageFileReader()
-        reader.SetFileName(os.fspath(tmp))
         if is_nifti_name(tmp):
-            reader.ReadImageInformation()
-            size = reader.GetSize()
+            size = read_header(tmp).GetSize()
         else:
-            size = reader.Execute().GetSize()  # NRRD/MHA refuse a short file when read
+            size = sitk.ReadImage(os.fspath(tmp)).GetSize()  # NRRD/MHA refuse a short file when read
     except (InputError, RuntimeError):
         size = None
     if size is None or tuple(size) != tuple(image.GetSize()):
