@@ -51,7 +51,11 @@ class RegistrationOptions:
         fit about equally well (``ambiguity_fitness``) but disagree by more than
         ``ambiguity_deg`` or ``ambiguity_mm`` make the fit ambiguous.
     ransac_iterations : int
-        RANSAC's iteration cap (confidence 0.999).
+        RANSAC's iteration cap (confidence 0.999) when it is ``global_method``.
+    rival_ransac_iterations : int
+        The cap for the rival RANSAC runs (``hypotheses`` beyond the first): a
+        rival only has to find another pose where one fits as well; 30 k keeps
+        it at a third of the cost.
     seed : int
         Seeds Open3D's random generator and the ICP subsample.
     icp_max_distance_mm : float
@@ -83,6 +87,7 @@ class RegistrationOptions:
     global_method: str = "fgr"
     hypotheses: int = 2
     ransac_iterations: int = 100_000
+    rival_ransac_iterations: int = 30_000
     seed: int = 0
     icp_max_distance_mm: float = 1.0
     icp_iterations: int = 30
@@ -114,7 +119,8 @@ class RegistrationOptions:
                                   f"got {self.global_method!r}")
         if self.kernel not in KERNELS:
             raise InputError(src, f"kernel must be one of {', '.join(KERNELS)}, got {self.kernel!r}")
-        for name, low in (("hypotheses", 1), ("ransac_iterations", 1), ("icp_iterations", 1), ("threads", 1),
+        for name, low in (("hypotheses", 1), ("ransac_iterations", 1), ("rival_ransac_iterations", 1),
+                          ("icp_iterations", 1), ("threads", 1),
                           ("subsample", 0), ("seed", 0)):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low:
@@ -334,7 +340,7 @@ def _downsampled(points, normals, options):
     return pc
 
 
-def _global(src, tgt, fs, ft, options, seed, method):
+def _global(src, tgt, fs, ft, options, seed, method, iterations):
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -348,7 +354,7 @@ def _global(src, tgt, fs, ft, options, seed, method):
     checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)]
     res = reg.registration_ransac_based_on_feature_matching(
         src, tgt, fs, ft, True, dist, reg.TransformationEstimationPointToPoint(False), 3, checkers,
-        reg.RANSACConvergenceCriteria(options.ransac_iterations, 0.999))
+        reg.RANSACConvergenceCriteria(int(iterations), 0.999))
     return np.asarray(res.transformation)
 
 
@@ -477,12 +483,13 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
         runs = []
         small = np.asarray(src_small.points)
 
-        def refine(t0):
-            # coarse ICP on the voxel grids, then the voxel copy against the full-resolution CT,
-            # scored by the exact fraction of it within icp_max_distance of the CT triangles
-            # (the voxel grids' own fitness is too lax to tell a turned near-symmetric fit).
-            t1, _, _ = _icp(src_small, tgt_small, t0, coarse_d, 30)
-            t2, _, _ = _icp(src_small, tgt_full, t1, options.voxel_mm, 30)
+        def refine(t0, full=True):
+            # coarse ICP on the voxel grids, then (full) the voxel copy against the full-resolution
+            # CT, scored by the fraction of it within icp_max_distance of the CT surface (the
+            # voxel grids' own fitness is too lax to tell a turned near-symmetric fit).
+            t2, _, _ = _icp(src_small, tgt_small, t0, coarse_d, 30)
+            if full:
+                t2, _, _ = _icp(src_small, tgt_full, t2, options.voxel_mm, 30)
             d = distance(frames.apply(t2, small))
             return t2, float(np.mean(np.abs(d) <= options.icp_max_distance_mm))
 
@@ -490,7 +497,8 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             seed = options.seed + k
             # FGR is deterministic whatever the seed: its rivals are seeded RANSAC runs.
             how = options.global_method if k == 0 else "ransac"
-            t1, fit = refine(_global(src_small, tgt_small, fs, ft, options, seed, how))
+            iterations = options.ransac_iterations if k == 0 else options.rival_ransac_iterations
+            t1, fit = refine(_global(src_small, tgt_small, fs, ft, options, seed, how, iterations))
             runs.append((seed, t1, fit))
         best = max(range(len(runs)), key=lambda i: (runs[i][2], -i))
         coarse, best_fit = runs[best][1], runs[best][2]
@@ -503,7 +511,11 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
         for j in range(3):
             flip = frames.rigid(axes @ np.diag([-1.0 if i != j else 1.0 for i in range(3)]) @ axes.T, np.zeros(3))
             turned = coarse @ frames.rigid(np.eye(3), centre) @ flip @ frames.rigid(np.eye(3), -centre)
-            t1, fit = refine(turned)
+            # voxel grids only: a turned start far from any fit wanders through all its
+            # iterations, and the full-resolution step would triple its cost
+            t1, fit = refine(turned, full=False)
+            if fit >= options.ambiguity_fitness * best_fit:  # a real rival: refine it as the others
+                t1, fit = refine(t1)
             runs.append((f"flip{j}", t1, fit))
         best = max(range(len(runs)), key=lambda i: (runs[i][2], -i))  # a turned start may fit better
         coarse, best_fit = runs[best][1], runs[best][2]
