@@ -86,6 +86,11 @@ def check_writable(folder, source=None) -> Path:
     # Creating and renaming entries needs write and search permission on the folder.
     if not os.access(folder, os.W_OK | os.X_OK):
         raise InputError(source, f"output folder {folder} is not writable")
+    # os.access says yes to root everywhere (a read-only mount, /proc): try for real.
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".servct-reg-probe.", dir=folder))
+    except OSError as exc:
+        raise InputError(source, f"output folder {folder} is not writable ({exc.strerror or exc})") from None
     return folder
 
 
@@ -147,6 +152,15 @@ def remove_stale_temporaries(path) -> list:
     return removed
 
 
+def refuse_working_folder(path) -> None:
+    """Refuse an output that is, or contains, the current working folder: it
+    cannot be renamed into place (or aside) while a process works in it."""
+    resolved = Path(os.path.realpath(path))
+    cwd = Path(os.path.realpath(os.getcwd()))
+    if cwd == resolved or resolved in cwd.parents:
+        raise InputError(path, "output is the current folder or contains it; name a folder beside it")
+
+
 def prepare_output(path, inputs=(), force: bool = False) -> Path:
     """Check an output's place before any work is done; return its resolved path.
 
@@ -178,6 +192,7 @@ def prepare_output(path, inputs=(), force: bool = False) -> Path:
     warning line), so they do not accumulate.
     """
     resolved = refuse_overlap(path, inputs)
+    refuse_working_folder(path)
     check_writable(resolved.parent, source=path)
     remove_stale_temporaries(resolved)  # first: it may put back a previous output left aside
     refuse_existing(path, force)
@@ -185,24 +200,33 @@ def prepare_output(path, inputs=(), force: bool = False) -> Path:
 
 
 @contextlib.contextmanager
-def _naming_write_errors(path: Path):
-    """Re-raise an ``OSError`` that names no file as :class:`InputError` naming ``path``.
+def _naming_write_errors(path: Path, tmp: Path | None = None):
+    """Re-raise an ``OSError`` that names no file, or a file inside the temporary
+    ``tmp``, as :class:`InputError` naming the output (``path``, or the file's place in it).
 
-    ``write()`` failures (disk full, file size limit) carry no filename, so the
-    one-line error would not say which output failed.
+    ``write()`` failures (disk full, file size limit) carry no filename, and a
+    file of the hidden temporary folder is not a name the user knows.
     """
     try:
         yield
     except OSError as exc:
-        if exc.filename is not None:
-            raise
-        raise InputError(path, f"cannot write: {exc.strerror or exc}") from exc
+        name = exc.filename
+        if name is None:
+            raise InputError(path, f"cannot write: {exc.strerror or exc}") from exc
+        if tmp is not None:
+            try:
+                inside = Path(os.fsdecode(name)).relative_to(tmp)
+            except ValueError:
+                raise exc from None
+            raise InputError(path / inside, f"cannot write: {exc.strerror or exc}") from exc
+        raise
 
 
 def _check_place(path, force: bool, inputs, create_parents: bool) -> Path:
     """The checks shared by :func:`atomic_file` and :func:`atomic_dir`."""
     path = Path(path)
     refuse_overlap(path, inputs)
+    refuse_working_folder(path)
     if create_parents:
         # Library convenience: missing parents are made, but the nearest existing
         # ancestor must be writable, checked before any content is produced.
@@ -259,7 +283,7 @@ def atomic_dir(path, force: bool = False, inputs=()):
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent))
     try:
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
-        with _naming_write_errors(path):
+        with _naming_write_errors(path, tmp):
             yield tmp
         if os.path.lexists(path):
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".old", dir=path.parent))
@@ -271,6 +295,8 @@ def atomic_dir(path, force: bool = False, inputs=()):
                 # Interrupted between the two renames: put the previous output back.
                 if os.path.lexists(moved) and not os.path.lexists(path):
                     os.replace(moved, path)
+                if not os.path.lexists(moved):
+                    shutil.rmtree(old, ignore_errors=True)  # nothing was set aside: no debris
                 raise
             shutil.rmtree(old, ignore_errors=True)
         else:

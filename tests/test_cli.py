@@ -175,8 +175,12 @@ def test_os_error_at_write_time_is_one_line_and_exit_2(ds_est, tmp_path, capsys,
     ds, est = ds_est
     out = tmp_path / "scores"
 
-    def disk_full(*args, dir=None, **kwargs):
-        raise OSError(28, "No space left on device", str(dir))
+    real_mkdtemp = tempfile.mkdtemp
+
+    def disk_full(*args, prefix=None, dir=None, **kwargs):
+        if prefix and prefix.startswith(".servct-reg-probe"):  # the check before any work passes
+            return real_mkdtemp(*args, prefix=prefix, dir=dir, **kwargs)
+        raise OSError(28, "No space left on device", str(dir))  # the disk fills up while writing
 
     monkeypatch.setattr(tempfile, "mkdtemp", disk_full)
     assert cli.main(["evaluate", str(ds), str(est), "--out", str(out)]) == 2

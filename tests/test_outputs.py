@@ -378,3 +378,34 @@ def test_write_cut_by_the_file_size_limit_is_an_error_and_leaves_nothing(tmp_pat
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert out.stat().st_size > limit_bytes
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+def test_a_place_where_nothing_can_be_created_is_refused_before_work(tmp_path):
+    # os.access grants root everything; /proc refuses new entries whoever asks.
+    with pytest.raises(InputError, match="^/proc/dataset: output folder /proc is not writable"):
+        prepare_output("/proc/dataset")
+
+
+def test_the_current_folder_or_one_around_it_is_refused_as_output(tmp_path, monkeypatch):
+    inside = tmp_path / "work" / "here"
+    inside.mkdir(parents=True)
+    monkeypatch.chdir(inside)
+    for out in (".", str(inside), str(tmp_path / "work")):
+        with pytest.raises(InputError, match="current folder"):
+            prepare_output(out, force=True)
+        with pytest.raises(InputError, match="current folder"):
+            with atomic_dir(out, force=True):
+                pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["work"]  # no temporary or aside folder left
+
+
+def test_a_failed_write_inside_a_folder_names_the_output_file_not_the_temporary(tmp_path):
+    import errno
+
+    out = tmp_path / "ds"
+    with pytest.raises(InputError) as info:
+        with atomic_dir(out) as tmp:
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp / "Experiment_1" / "001.png"))
+    assert str(info.value) == f"{out / 'Experiment_1' / '001.png'}: cannot write: No space left on device"
+    assert list(tmp_path.iterdir()) == []
