@@ -28,8 +28,13 @@ def sha256(path) -> str:
 
 def case_inputs(case: Case) -> list:
     """Every file and folder a build of ``case`` reads: the case file, its calibration
-    (file or chessboard folder) and each frame's files."""
+    (file or chessboard folder), its textured scan (mesh, materials, texture) and each
+    frame's files."""
     paths = [case.path, case.calibration.file or case.calibration.chessboard_dir]
+    if case.scan is not None:
+        from .scan.io import scan_files
+
+        paths += scan_files(case.scan)
     for f in case.frames:
         paths += [p for p in (f.ct, f.left, f.right, f.marks, f.segmentation_edits, f.manual_alignments)
                   if p is not None]

@@ -226,8 +226,6 @@ def test_tissue_texture_survives_in_the_atlas(scan):
         assert _fine_contrast(scan, region) > 0.03, material
 
 
-@pytest.mark.xfail(strict=True, reason="the phantom's kidney albedo (texture._kidney) is nearly featureless: "
-                   "4% variation over 25 mm, no vessels; the kidney's capsular texture is not modelled yet")
 def test_kidney_texture_has_contrast(scan):
     """Truth: the true surface's materials (the bare kidney's interior, 4 mm in from its outline)."""
     region = _atlas_region(scan, Material.KIDNEY, 4.0)

@@ -108,10 +108,24 @@ def _load_trimesh(path: Path):
     return loaded
 
 
-def _check_obj_materials(path: Path) -> None:
-    """Every ``mtllib`` exists and every ``map_Kd`` it names exists (trimesh only warns)."""
+def scan_files(path) -> list:
+    """The files a scan is read from: the mesh, and for an OBJ its material
+    libraries and the texture images they name (for provenance and the output checks).
+
+    Raises
+    ------
+    InputError
+        A material library or texture image the files name does not exist.
+    """
+    path = Path(path)
+    return [path, *_check_obj_materials(path)] if path.suffix.lower() == ".obj" else [path]
+
+
+def _check_obj_materials(path: Path) -> list:
+    """Every ``mtllib`` exists and every ``map_Kd`` it names exists (trimesh only warns);
+    returns those files."""
     source = str(path)
-    libs = []
+    libs, files = [], []
     try:
         with open(path, encoding="utf-8", errors="replace") as f:
             for line in f:
@@ -123,6 +137,7 @@ def _check_obj_materials(path: Path) -> None:
         mtl = path.parent / lib
         if not mtl.is_file():
             raise InputError(source, f"the material library {lib!r} it names does not exist")
+        files.append(mtl)
         try:
             lines = mtl.read_text(encoding="utf-8", errors="replace").splitlines()
         except OSError as exc:
@@ -133,6 +148,8 @@ def _check_obj_materials(path: Path) -> None:
                 image = parts[-1]  # options such as -s u v come before the file name
                 if not (mtl.parent / image).is_file():
                     raise InputError(str(mtl), f"the texture image {image!r} it names does not exist")
+                files.append(mtl.parent / image)
+    return files
 
 
 def check_scan_scale(scan: ScanMesh, ct_vertices, source=None) -> None:
