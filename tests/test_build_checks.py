@@ -86,12 +86,14 @@ KINDS = ["marks", "marks missing a label", "right image size", "left image not a
 def test_a_bad_file_in_the_last_frame_is_reported_before_any_work(kind, phantom_expt1, tmp_path, no_work):
     key, path, message = _broken(tmp_path, phantom_expt1, kind)
     case = _case(tmp_path, phantom_expt1, {key: path})
-    options = BuildOptions(alignment="both" if key == "manual_alignments" else "auto")
-    with pytest.raises(InputError) as info:
-        build_dataset(case, tmp_path / "out", options)
-    assert str(info.value).startswith(str(path)), str(info.value)
-    assert message in str(info.value) and "\n" not in str(info.value)
-    assert not (tmp_path / "out").exists()
+    # A bad file the case names is refused whatever the alignment mode (the manual
+    # alignments too under the default automatic alignment, which does not use them).
+    for options in (BuildOptions(), BuildOptions(alignment="both")):
+        with pytest.raises(InputError) as info:
+            build_dataset(case, tmp_path / "out", options)
+        assert str(info.value).startswith(str(path)), str(info.value)
+        assert message in str(info.value) and "\n" not in str(info.value)
+        assert not (tmp_path / "out").exists()
 
 
 def test_mixed_image_sizes_across_frames_are_refused_before_any_work(phantom_expt1, tmp_path, no_work):

@@ -61,17 +61,18 @@ def check_frame_inputs(inputs: FrameInputs, options: BuildOptions, case_path=Non
 
 
 def check_manual_alignments(inputs: FrameInputs, options: BuildOptions, case_path=None) -> None:
-    """When ``options`` use manual alignments, the frame must list a parseable file of them.
+    """A frame's manual alignments file, when the case lists one, must parse (whatever
+    ``options.alignment``: a bad file named by the case is an error, not ignored); when
+    ``options`` use manual alignments the frame must list one.
 
     The error for a frame listing none names ``case_path`` (the case file) and the
     frame's id, ``<case.toml> [[frames]] id N``, or just the frame when no path is given.
     """
-    if options.alignment not in ("manual", "both"):
-        return
-    if inputs.manual_alignments is None:
+    if inputs.manual_alignments is not None:
+        parse_manual_alignments(inputs.manual_alignments)
+    elif options.alignment in ("manual", "both"):
         where = f"frame {inputs.id}" if case_path is None else f"{case_path} [[frames]] id {inputs.id}"
         raise InputError(where, "manual alignment asked for but the case lists no manual_alignments")
-    parse_manual_alignments(inputs.manual_alignments)
 
 
 def check_inputs(cases, options: BuildOptions) -> dict:
