@@ -298,8 +298,9 @@ def read_ct(path) -> CTVolume:
     except RuntimeError as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
         detail = next((ln for ln in lines if "ERROR" in ln), lines[-1] if lines else "")
-        detail = re.sub(r"^.*?ERROR:\s*(\w+\(0x[0-9a-fA-F]+\):\s*)?", "", detail)
-        raise InputError(source, f"cannot read the volume: {detail[:200]}") from None
+        detail = re.sub(r"^.*?ERROR:\s*(\w+\(0x[0-9a-fA-F]+\):\s*)?", "", detail).rstrip(" :")
+        raise InputError(source, f"cannot read the volume ({detail[:200] or 'unreadable'}); "
+                                 "is the file complete and of a supported format?") from None
     ct = from_sitk(image, source)
     log.info("%s", ct.describe())
     if ct.array.min() >= 0:
