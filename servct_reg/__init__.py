@@ -40,6 +40,9 @@ _API = {
                            "ReferenceMaps"),
     "servct_reg.baselines": ("compute_disparity", "write_baseline", "SGBMOptions"),
     "servct_reg.evaluate": ("evaluate_dataset", "Evaluation"),
+    "servct_reg.scan": ("ScanMesh", "read_scan", "register_scan", "RegistrationOptions", "ScanRegistration",
+                        "render_reference_rgb"),
+    "servct_reg.align.texture": ("TextureOptions",),
 }
 
 _LOCATION = {name: module for module, names in _API.items() for name in names}

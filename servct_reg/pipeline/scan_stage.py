@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from ..align.photo import build_pyramid, texture_fraction
 from ..align.texture import TextureOptions, TextureTarget, use_texture
 from ..reference import ReferenceOptions, StereoReference
+from ..scan.io import check_scan_scale
 from ..scan.mesh import ScanMesh
 from ..scan.reference import render_reference_rgb
 from ..scan.register import RegistrationOptions, ScanRegistration, register_scan
@@ -70,6 +71,7 @@ def scan_stage(scan: ScanMesh, geometry: FrameGeometry, registration: Registrati
     ScanStage
     """
     surface = geometry.surface
+    check_scan_scale(scan, surface.vertices, source=scan.source)  # a scan in metres is refused, not misfit
     reg = register_scan(scan, surface.vertices, surface.triangles, registration, landmarks=landmarks)
     scan_in_ct = scan.transformed(reg.ct_from_scan)
     return ScanStage(reg, scan_in_ct, TextureTarget(scan_in_ct, options=texture))
