@@ -47,6 +47,7 @@ class FrameInputs:
     marks: Path | None = None
     segmentation_edits: Path | None = None
     manual_alignments: Path | None = None
+    scan_landmarks: Path | None = None  # the [scan] landmarks' labels picked in this frame's CT
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,7 @@ class Case:
     calibration: CalibrationSource
     scan: Path | None
     frames: tuple
+    scan_landmarks: Path | None = None  # labelled points picked on the scan (its own frame)
 
     @property
     def folder(self) -> Path:
@@ -68,8 +70,9 @@ class Case:
 #: The keys each table of ``case.toml`` may hold (docs/case-format.md).
 TOP_KEYS = ("name", "experiment", "scope_angle_deg", "endoscope_diameter_mm", "calibration", "scan", "frames")
 CALIBRATION_KEYS = ("file", "chessboard_dir", "board", "square_mm")
-SCAN_KEYS = ("mesh",)
-FRAME_KEYS = ("id", "ct", "left", "right", "images", "marks", "segmentation_edits", "manual_alignments")
+SCAN_KEYS = ("mesh", "landmarks")
+FRAME_KEYS = ("id", "ct", "left", "right", "images", "marks", "segmentation_edits", "manual_alignments",
+              "scan_landmarks")
 
 #: Forward-viewing (0) up to side-viewing scopes; the tip face normal makes this angle with
 #: the shaft (ct/endoscope.py: 0 forces the normal onto the axis, others only check the bevel).
@@ -251,6 +254,8 @@ def read_case(path) -> Case:
         if not isinstance(doc["scan"], dict) or "mesh" not in doc["scan"]:
             raise InputError(src, "[scan] must be a table with mesh = \"path\"")
         scan = _path(base, doc["scan"]["mesh"], src, "scan mesh")
+    scan_landmarks = _path(base, doc["scan"]["landmarks"], src, "scan landmarks") \
+        if scan is not None and "landmarks" in doc["scan"] else None
 
     raw_frames = doc.get("frames")
     if not isinstance(raw_frames, list) or not raw_frames:
@@ -273,10 +278,12 @@ def read_case(path) -> Case:
         if images not in ("raw", "rectified"):
             raise InputError(where, f"images must be 'raw' or 'rectified', got {images!r}")
         optional = {k: _path(base, f[k], where, k)
-                    for k in ("marks", "segmentation_edits", "manual_alignments") if k in f}
+                    for k in ("marks", "segmentation_edits", "manual_alignments", "scan_landmarks") if k in f}
+        if "scan_landmarks" in f and scan_landmarks is None:
+            raise InputError(where, "scan_landmarks needs [scan] landmarks (the same labels picked on the scan)")
         frames.append(FrameInputs(
             id=fid, ct=_path(base, f["ct"], where, "ct"), left=_path(base, f["left"], where, "left"),
             right=_path(base, f["right"], where, "right"), images=images, **optional))
     return Case(path, name, experiment, None if angle is None else float(angle),
                 None if diameter is None else float(diameter), calibration, scan,
-                tuple(sorted(frames, key=lambda fr: fr.id)))
+                tuple(sorted(frames, key=lambda fr: fr.id)), scan_landmarks)

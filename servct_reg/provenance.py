@@ -35,9 +35,11 @@ def case_inputs(case: Case) -> list:
         from .scan.io import scan_files
 
         paths += scan_files(case.scan)
+        if case.scan_landmarks is not None:
+            paths.append(case.scan_landmarks)
     for f in case.frames:
-        paths += [p for p in (f.ct, f.left, f.right, f.marks, f.segmentation_edits, f.manual_alignments)
-                  if p is not None]
+        paths += [p for p in (f.ct, f.left, f.right, f.marks, f.segmentation_edits, f.manual_alignments,
+                              f.scan_landmarks) if p is not None]
     return paths
 
 

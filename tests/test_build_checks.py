@@ -182,3 +182,37 @@ def test_an_impossible_option_is_refused_before_any_work(phantom_expt1, tmp_path
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "n_starts: must be >= 1" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_scan_landmark_pairs_are_read_and_checked_before_any_work(phantom_expt2, tmp_path, no_work):
+    """Landmarks picked on the scan and on the frame's CT (ground truth: the phantom's
+    ct_from_scan maps the scan's picks to the CT's)."""
+    from servct_reg import frames
+    from servct_reg.case import read_case
+    from servct_reg.markups import write_mrk_json
+    from servct_reg.pipeline import scan_landmark_pairs
+    from servct_reg.scan.io import read_scan
+
+    case, truth = phantom_expt2.case, phantom_expt2.truth
+    scan = read_scan(case.scan)
+    picks = {f"L{k}": scan.vertices[i] for k, i in enumerate(np.linspace(0, scan.n_vertices - 1, 4).astype(int))}
+    ct_from_scan = truth.frames[0].ct_from_scan
+    write_mrk_json(tmp_path / "on_scan.mrk.json", picks)
+    write_mrk_json(tmp_path / "on_ct.mrk.json", {k: frames.apply(ct_from_scan, p) for k, p in picks.items()})
+    f = case.frames[0]
+    cal = case.calibration
+    lines = ['name = "Experiment_2"', "[calibration]", f'chessboard_dir = "{cal.chessboard_dir}"', 'board = "9x6"',
+             "square_mm = 2.5", "[scan]", f'mesh = "{case.scan}"', f'landmarks = "{tmp_path / "on_scan.mrk.json"}"',
+             "[[frames]]", f"id = {f.id}", 'images = "raw"', f'ct = "{f.ct}"', f'left = "{f.left}"',
+             f'right = "{f.right}"', f'marks = "{f.marks}"', f'scan_landmarks = "{tmp_path / "on_ct.mrk.json"}"']
+    (tmp_path / "case.toml").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    lm_case = read_case(tmp_path / "case.toml")
+    scan_points, ct_points = scan_landmark_pairs(lm_case, lm_case.frames[0])
+    np.testing.assert_allclose(frames.apply(ct_from_scan, scan_points), ct_points, atol=1e-3)
+
+    # a label picked on the CT only: refused before any CT or calibration work
+    write_mrk_json(tmp_path / "on_ct.mrk.json", {**{k: frames.apply(ct_from_scan, p) for k, p in picks.items()},
+                                                 "extra": [0.0, 0.0, 0.0]}, force=True)
+    with pytest.raises(InputError, match="extra"):
+        build_dataset(tmp_path / "case.toml", tmp_path / "out")
+    assert not (tmp_path / "out").exists()

@@ -82,7 +82,7 @@ def test_misspelled_top_level_key_is_refused(tmp_path):
 @pytest.mark.parametrize("where, kwargs, key, table, hint", [
     ("calibration", dict(calibration='file = "calib.json"\nsquares_mm = 2'), "squares_mm", "[calibration]",
      "did you mean square_mm?"),
-    ("scan", dict(scan='mesh = "scan.obj"\ntexture = "t.png"'), "texture", "[scan]", "known keys: mesh"),
+    ("scan", dict(scan='mesh = "scan.obj"\ntexture = "t.png"'), "texture", "[scan]", "known keys: mesh, landmarks"),
     ("frame", dict(frame2='manual_alignment = "a.json"'), "manual_alignment", "[[frames]] #2",
      "did you mean manual_alignments?"),
 ])
@@ -161,3 +161,22 @@ def test_parse_board():
     for bad in ("9y6", "2x6", "9x", 96, None):
         with pytest.raises(InputError, match=r"^--board: board must be COLSxROWS"):
             parse_board(bad, "--board")
+
+
+def test_scan_landmarks_are_read_with_their_table(tmp_path):
+    """The [scan] landmarks (picked on the scan) and a frame's scan_landmarks (the same labels
+    in its CT) are paths like the others; a frame's without the scan's is refused."""
+    from servct_reg.case import read_case
+
+    for name in ("scan.obj", "lm_scan.mrk.json", "lm_ct.mrk.json", "ct.nii.gz", "l.png", "r.png", "cal.json"):
+        (tmp_path / name).write_text("x")
+    frame = 'id = 1\nct = "ct.nii.gz"\nleft = "l.png"\nright = "r.png"\nscan_landmarks = "lm_ct.mrk.json"\n'
+    text = ('name = "Experiment_2"\n[calibration]\nfile = "cal.json"\n[scan]\nmesh = "scan.obj"\n'
+            'landmarks = "lm_scan.mrk.json"\n[[frames]]\n' + frame)
+    (tmp_path / "case.toml").write_text(text)
+    case = read_case(tmp_path / "case.toml")
+    assert case.scan_landmarks == tmp_path / "lm_scan.mrk.json"
+    assert case.frames[0].scan_landmarks == tmp_path / "lm_ct.mrk.json"
+    (tmp_path / "case.toml").write_text(text.replace('landmarks = "lm_scan.mrk.json"\n', ""))
+    with pytest.raises(InputError, match="scan_landmarks needs \\[scan\\] landmarks"):
+        read_case(tmp_path / "case.toml")

@@ -8,12 +8,14 @@ to the stereo view with only the rotations about the left camera and the shift
 along the shaft free (2.6, automated and repeated from several starts, or the
 user's manual alignments), reject outliers and average the rest (2.7), render
 the reference maps (2.8) and write the dataset (2.10), with the per-pixel
-uncertainty, overlay images and a report beside the SERV-CT folders.
+uncertainty, overlay images and a report beside the SERV-CT folders. With a
+textured scan (docs/scan.md) each frame also registers the scan to its CT
+surface, may align with the scan's texture, and gets ``Reference_RGB``.
 
 Modules: :mod:`.options` (:class:`BuildOptions`), :mod:`.inputs` (checks
 before any work, calibration, image pairs), :mod:`.geometry` (the CT stage,
 shared with ``servct-reg segment``, which writes it with :mod:`.ct_outputs`),
-:mod:`.frame` (one frame),
+:mod:`.frame` (one frame), :mod:`.scan_stage` (the scan's part of a frame),
 :mod:`.extras` (what is written beside the SERV-CT folders) and :mod:`.run`
 (:func:`build_dataset`); manual alignments are read by
 :mod:`servct_reg.manual_alignment` and the manifest made by
@@ -23,7 +25,7 @@ shared with ``servct-reg segment``, which writes it with :mod:`.ct_outputs`),
 from ..manual_alignment import parse_manual_alignments, read_manual_alignments
 from ..provenance import manifest
 from .ct_outputs import write_ct_stage
-from .extras import OVERLAY_DIR, UNCERTAINTY_DIR
+from .extras import OVERLAY_DIR, SCAN_DIR, UNCERTAINTY_DIR
 from .frame import FrameResult, build_frame
 from .geometry import CTStage, FrameGeometry, ct_stage, frame_geometry
 from .inputs import (
@@ -33,13 +35,16 @@ from .inputs import (
     check_manual_alignments,
     load_calibration,
     read_rectified_pair,
+    scan_landmark_pairs,
 )
 from .options import BuildOptions, case_options
 from .run import BuildResult, CaseResult, build_dataset
+from .scan_stage import ScanStage, TextureDecision, decide_texture, scan_stage
 
 __all__ = [
     "BuildOptions", "BuildResult", "CTStage", "CaseResult", "FrameGeometry", "FrameResult", "OVERLAY_DIR",
     "UNCERTAINTY_DIR", "build_dataset", "build_frame", "case_options", "check_frame_inputs", "check_image_sizes",
     "check_inputs", "check_manual_alignments", "ct_stage", "frame_geometry", "load_calibration", "manifest",
     "parse_manual_alignments", "read_manual_alignments", "read_rectified_pair", "write_ct_stage",
+    "SCAN_DIR", "ScanStage", "TextureDecision", "decide_texture", "scan_landmark_pairs", "scan_stage",
 ]

@@ -143,7 +143,7 @@ def _figures(geometry: FrameGeometry, poses, costs, cons: Consensus, ref, textur
 
 
 def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
-                scan=None) -> FrameResult:
+                scan=None, scan_landmarks=None) -> FrameResult:
     """Run every stage on one frame (paper 2.3-2.8, and 2.6/3 with a scan).
 
     Parameters
@@ -158,6 +158,9 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         The case's textured scan (:func:`~servct_reg.scan.read_scan`): registered
         to the frame's CT surface, it lends its texture to the alignment
         (``options.texture``) and gives ``Reference_RGB``.
+    scan_landmarks : (scan_points, ct_points), optional
+        Landmark pairs for this frame's registration, replacing its feature-based
+        global step (:func:`~servct_reg.pipeline.scan_landmark_pairs`).
 
     Returns
     -------
@@ -172,7 +175,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     lap("independent estimates")
     stage = decision = None
     if scan is not None:
-        stage = scan_stage(scan, geometry, options.registration, options.texture_options)
+        stage = scan_stage(scan, geometry, options.registration, options.texture_options, scan_landmarks)
         decision = decide_texture(options.texture, stage, geometry, left, right, stereo, options.align.photo)
         log.info("frame %03d: scan registered (%s, inlier RMSE %.3f mm, overlap %.0f %%); texture %s",
                  inputs.id, stage.registration.method, stage.registration.inlier_rmse_mm,

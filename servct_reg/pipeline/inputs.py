@@ -89,6 +89,8 @@ def check_inputs(cases, options: BuildOptions) -> dict:
         seen = {}  # image kind -> (size, the first frame of that size)
         for inputs in case.frames:
             size = check_frame_inputs(inputs, options, case.path)
+            if inputs.scan_landmarks is not None:
+                scan_landmark_pairs(case, inputs)  # both files read, labels matched
             first_size, first = seen.setdefault(inputs.images, (size, inputs))
             if size != first_size:
                 raise InputError(inputs.left, f"image is {size[0]}x{size[1]} but frame {first.id}'s "
@@ -96,6 +98,16 @@ def check_inputs(cases, options: BuildOptions) -> dict:
                                               "(one calibration serves the case)")
         sizes[case.name] = {kind: size for kind, (size, _) in seen.items()}
     return sizes
+
+
+def scan_landmark_pairs(case: Case, inputs: FrameInputs):
+    """The frame's scan landmark pairs ``(scan_points, ct_points)``, or None without them
+    (:func:`~servct_reg.scan.register.read_landmark_pairs`)."""
+    if inputs.scan_landmarks is None:
+        return None
+    from ..scan.register import read_landmark_pairs
+
+    return read_landmark_pairs(case.scan_landmarks, inputs.scan_landmarks)
 
 
 def check_image_sizes(case: Case, sizes: dict, calibration: StereoCalibration) -> None:

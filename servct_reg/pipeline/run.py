@@ -16,7 +16,7 @@ from ..provenance import case_inputs, manifest
 from ..scan.io import read_scan
 from .extras import write_json, write_overlays, write_scan_residuals, write_uncertainty
 from .frame import FrameResult, build_frame
-from .inputs import check_image_sizes, check_inputs, load_calibration
+from .inputs import check_image_sizes, check_inputs, load_calibration, scan_landmark_pairs
 from .options import BuildOptions, case_options
 
 log = logging.getLogger(__name__)
@@ -123,7 +123,8 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
         frames = []
         for inputs in case.frames:
             log.info("%s frame %03d: %s", case.name, inputs.id, inputs.ct.name)
-            frames.append(build_frame(inputs, calibration, case_options(case, options), scan=scan))
+            frames.append(build_frame(inputs, calibration, case_options(case, options), scan=scan,
+                                      scan_landmarks=scan_landmark_pairs(case, inputs)))
         built.append(CaseResult(case.name, calibration, tuple(frames), scan))
     report = {"cases": [_case_report(c) for c in built]}
     manifests = [manifest(c, options) for c in cases]
