@@ -202,7 +202,7 @@ def test_write_cut_by_the_file_size_limit_names_the_output(ds_est, tmp_path):
         resource.setrlimit(resource.RLIMIT_FSIZE, (1024, resource.RLIM_INFINITY))
 
     done = subprocess.run([sys.executable, "-m", "servct_reg.cli", "evaluate", str(ds), str(est), "--out", str(out)],
-                          capture_output=True, text=True, timeout=300, preexec_fn=limit)
+                          capture_output=True, text=True, encoding="utf-8", timeout=300, preexec_fn=limit)
     assert done.returncode == 2, done.stderr
     lines = [ln for ln in done.stderr.splitlines() if not ln.startswith(("INFO ", "DEBUG ", "WARNING "))]
     assert len(lines) == 1 and lines[0].startswith(f"servct-reg: error: {out}"), done.stderr

@@ -363,7 +363,9 @@ def test_tissue_appearance():
     assert mean[Material.KIDNEY_FASCIA].mean() > mean[Material.KIDNEY].mean()  # fascia paler
     cv = {m: lum[m].std() / lum[m].mean() for m in Material}
     textured = (Material.CAVITY_WALL, Material.LIVER, Material.BOWEL, Material.FAT)
-    assert cv[Material.KIDNEY] < 0.3 * min(cv[m] for m in textured)  # featureless
+    # The kidney: the least textured tissue, yet with faint mottling and vessels (what the
+    # textured scan grips where its smooth geometry gives no hold).
+    assert 0.03 < cv[Material.KIDNEY] < 0.9 * min(cv[m] for m in textured)
     # Vessels: a minority of clearly darker points on bowel and cavity wall.
     for m in (Material.BOWEL, Material.CAVITY_WALL):
         dark = lum[m] < 0.6 * np.median(lum[m])
