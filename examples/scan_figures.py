@@ -9,20 +9,24 @@ in a temporary folder and builds its dataset twice with the library
 texture left out of the alignment (``BuildOptions(texture="off")``) and once with it
 (``texture="on"``). It writes the table ``scan_texture`` (per frame: ``ct_from_scan``
 against the truth; texture off against on: the pose-only and whole-image error of
-Reference_CT and the whole-image error of Reference_RGB, confidence) and saves, at 40 %
-size, for the first frame of the texture-on build:
+Reference_CT and the whole-image error of Reference_RGB, confidence; what ``--texture
+auto`` would decide; the build times) and saves, for the first frame of the texture-on
+build:
 
-``scan_texture_overlay.png``: the registered scan's texture rendered into the rectified
-left view and blended half and half over the endoscope image, at the initial pose (from
-the clicked marks, left) and at the final pose (right); the endoscope image alone where
-the scan has no surface.
+``scan_texture_overlay.png`` (half size): the registered scan's texture rendered into the
+rectified left view at the initial pose (from the clicked marks, left) and at the final
+pose (right). Top row: blended half and half over the endoscope image (the image alone
+where the scan has no surface). Bottom row: the thin dark lines (vessels, black-hat
+filter) of the endoscope image in magenta and of the rendered scan texture in green over
+the grey image, white where they coincide; away from the scan's border and the image's
+specular highlights.
 
-``scan_references.png``: top row Reference_CT's disparity, Reference_RGB's disparity (one
-colour scale, the true disparity's 1st to 99th percentile; black: no disparity) and the
-scale bar's range in the image; middle row their left occlusion maps (SERV-CT colours:
-black valid, red occluded, yellow outside the right view, blue no reference); bottom row
-the signed disparity error of each against the phantom's truth on the pixels valid in
-both (blue -1 px to red +1 px; black: not valid) and the left image.
+``scan_references.png`` (30 % size): top row Reference_CT's disparity, Reference_RGB's
+disparity (one colour scale, the true disparity's 1st to 99th percentile; black: no
+disparity) and the scale; middle row their left occlusion maps (SERV-CT colours) and the
+left image; bottom row the signed disparity error of each against the phantom's truth on
+the pixels valid in both (blue -1 px to red +1 px; black: not valid) and the occlusion
+colours' legend.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import cv2
 import numpy as np
 
 from servct_reg.align.optimise import AlignOptions
+from servct_reg.align.texture import use_texture
 from servct_reg.case import read_case
 from servct_reg.demo import scan_registration_error
 from servct_reg.phantom.generate import PhantomOptions, generate_phantom
@@ -49,17 +54,40 @@ import _common
 from alignment_figures import save, shrink, signed_error_image
 
 
+def _vessels(grey, mask):
+    """Thin dark lines (vessels): the black-hat of the grey image, 0-1 between its 90th and
+    99.5th percentile inside ``mask`` (so the image's noise stays dark)."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (11, 11))
+    hat = cv2.morphologyEx(cv2.GaussianBlur(grey, (0, 0), 1.0), cv2.MORPH_BLACKHAT, kernel).astype(np.float32)
+    hat[~mask] = 0
+    lo, hi = np.percentile(hat[mask], [90, 99.5]) if mask.any() else (0.0, 1.0)
+    return np.clip((hat - lo) / max(hi - lo, 1e-6), 0, 1)
+
+
 def texture_overlay(result, cam_from_ct):
-    """The registered scan's texture in the left rectified view, blended over the image."""
+    """The registered scan's texture in the left rectified view at ``cam_from_ct``:
+    (blended half and half over the image, vessel lines: the image's magenta, the scan's
+    green, white where they coincide)."""
     stereo = result.calibration.rectified
     stage = result.scan
     rgb = render_texture(stage.scan_in_ct, stage.target.scene, cam_from_ct, stereo.K1, stereo.image_size)
-    left = result.frame.left_bgr.astype(np.float32)
+    left = result.frame.left_bgr
     hit = np.isfinite(rgb[..., 0])
     tex = np.nan_to_num(rgb[..., ::-1]) * 255.0  # RGB [0, 1] -> BGR 0-255
-    out = left.copy()
-    out[hit] = 0.5 * left[hit] + 0.5 * tex[hit]
-    return np.clip(out, 0, 255).astype(np.uint8)
+    blend = left.astype(np.float32)
+    blend[hit] = 0.5 * blend[hit] + 0.5 * tex[hit]
+    # Lines away from the scan's border and the image's highlights (their edges are not texture).
+    grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
+    inner = cv2.erode(hit.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    inner &= ~cv2.dilate((grey > 200).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    tex_grey = cv2.cvtColor(np.clip(tex, 0, 255).astype(np.uint8), cv2.COLOR_BGR2GRAY)
+    image_lines, scan_lines = _vessels(grey, inner), _vessels(tex_grey, inner)
+    lines = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR).astype(np.float32) * 0.5
+    lines[hit] += 25
+    lines[..., 0] += 255 * image_lines
+    lines[..., 2] += 255 * image_lines
+    lines[..., 1] += 255 * scan_lines
+    return [np.clip(img, 0, 255).astype(np.uint8) for img in (blend, lines)]
 
 
 def label(img, text):
@@ -109,7 +137,7 @@ def _e(error):
     return f"{error.median_abs_disparity_px:.2f} / {error.rms_disparity_px:.2f} / {error.bad3_pct:.1f}"
 
 
-def texture_table(rows) -> str:
+def texture_table(rows, notes=()) -> str:
     """Markdown: one row per frame and build (texture off / on)."""
     lines = ["| frame | texture | `ct_from_scan` RMS mm / deg | Reference_CT pose-only | Reference_CT whole image "
              "| Reference_RGB whole image | confidence |",
@@ -123,7 +151,8 @@ def texture_table(rows) -> str:
     lines.append("Errors against the phantom's truth as median |error| px / RMS px / Bad3 %; pose-only on the "
                  "scored pixels (the CT surface within a voxel of the true one, away from depth edges), whole "
                  "image on every pixel valid in both the reference and the truth.")
-    return "\n".join(lines)
+    lines += ["", *notes]
+    return "\n".join(lines).strip()
 
 
 def references_figure(result, tm):
@@ -140,7 +169,14 @@ def references_figure(result, tm):
     for name, r in (("CT", ct), ("RGB", rgb)):
         valid = (r.occlusion_left == Occlusion.VALID) & np.isfinite(r.disparity) & np.isfinite(tm.disparity)
         bottom.append(label(signed_error_image(r.disparity - tm.disparity, valid, 1.0), f"{name} - truth, +-1 px"))
-    bottom.append(np.full_like(result.frame.left_bgr, 40))
+    legend = np.full_like(result.frame.left_bgr, 40)
+    for i, (text, colour) in enumerate((("valid", (0, 0, 0)), ("occluded in the right view", (0, 0, 255)),
+                                        ("outside the right view", (0, 255, 255)), ("no reference", (255, 0, 0)))):
+        y = 40 + 90 * i
+        cv2.rectangle(legend, (20, y), (80, y + 60), colour, -1)
+        cv2.rectangle(legend, (20, y), (80, y + 60), (200, 200, 200), 2)
+        cv2.putText(legend, text, (100, y + 48), cv2.FONT_HERSHEY_SIMPLEX, 1.5, (255, 255, 255), 4, cv2.LINE_AA)
+    bottom.append(legend)
     return np.vstack([np.hstack(top), np.hstack(middle), np.hstack(bottom)])
 
 
@@ -174,16 +210,29 @@ def main(argv=None):
                 result = builds[mode].frame(inputs.id)
                 tm = maps.setdefault(inputs.id, true_maps(truth, ft, result.calibration))
                 rows.append((inputs.id, mode, frame_figures(result, ft, tm)))
-        table = texture_table(rows)
+        notes = []
+        for inputs in case.frames:
+            d = builds["on"].frame(inputs.id).texture
+            auto = use_texture("auto", True, d.view_texture_fraction, d.scan_coverage, d.scan_textured_fraction)
+            notes.append(f"Frame {inputs.id:03d} at the initial pose: the view's texture fraction "
+                         f"{d.view_texture_fraction:.2f}, the scan covers {d.scan_coverage:.0%} of the view, "
+                         f"{d.scan_textured_fraction:.0%} of that textured: `--texture auto` would "
+                         f"{'use' if auto else 'not use'} the texture.")
+        seconds = {mode: b.timings["total_seconds"] for mode, b in builds.items()}
+        notes.append("Build time (every frame, this machine, shared with other jobs): texture off "
+                     f"{seconds['off']:.0f} s, on {seconds['on']:.0f} s.")
+        table = texture_table(rows, notes)
         print(table)
         extra = ["--frames", str(args.frames), "--starts", str(args.starts)]
         _common.publish_table(args, "scan.md", "scan_texture", table,
                               _common.command("scan_figures.py", args, *extra))
 
         first = builds["on"].frame(case.frames[0].id)
-        overlays = [label(texture_overlay(first, first.initial_pose.cam_from_ct), "initial pose (marks)"),
-                    label(texture_overlay(first, first.consensus.cam_from_ct), "final pose")]
-        save(out / "scan_texture_overlay.png", shrink(np.hstack(overlays)))
+        (b0, l0), (b1, l1) = (texture_overlay(first, pose) for pose in (first.initial_pose.cam_from_ct,
+                                                                          first.consensus.cam_from_ct))
+        overlays = np.vstack([np.hstack([label(b0, "initial pose (marks)"), label(b1, "final pose")]),
+                              np.hstack([label(l0, "initial: vessel lines"), label(l1, "final: vessel lines")])])
+        save(out / "scan_texture_overlay.png", shrink(overlays, 0.5))
         save(out / "scan_references.png", shrink(references_figure(first, maps[first.id]), 0.3))
     print(f"wrote {out / 'scan_texture_overlay.png'} and {out / 'scan_references.png'}")
 
