@@ -60,7 +60,7 @@ examples: setup
 	$(PY) examples/calibration_figures.py --out $(EXAMPLES_OUT)/calibration --preset small
 	$(PY) examples/ct_figures.py --out $(EXAMPLES_OUT)/ct --phantom $(EXAMPLES_OUT)/expt1
 	$(PY) examples/alignment_figures.py --out $(EXAMPLES_OUT)/alignment --phantom $(EXAMPLES_OUT)/expt1
-	$(PY) examples/scan_figures.py --out $(EXAMPLES_OUT)/scan --phantom $(EXAMPLES_OUT)/expt2 --starts 1
+	$(PY) examples/scan_figures.py --out $(EXAMPLES_OUT)/scan --phantom $(EXAMPLES_OUT)/expt2
 	$(PY) examples/reference_accuracy.py --out $(EXAMPLES_OUT)/accuracy --preset small --starts 3 \
 		--phantom $(EXAMPLES_OUT)/expt1 --phantom $(EXAMPLES_OUT)/expt2
 	$(PY) examples/evaluation_example.py --out $(EXAMPLES_OUT)/evaluation
