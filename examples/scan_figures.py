@@ -182,7 +182,8 @@ def references_figure(result, tm):
 
 def main(argv=None):
     p = _common.parser(__doc__, phantom=True)
-    p.add_argument("--frames", type=int, default=1, help="frames of the generated phantom (default 1)")
+    p.add_argument("--frames", type=int, default=1,
+                   help="frames of the generated phantom (default 1; ignored with --phantom)")
     p.add_argument("--starts", type=int, default=2, help="alignment starts per frame (default 2)")
     args = p.parse_args(argv)
     out = Path(args.out)
