@@ -32,7 +32,11 @@ def test_layout_and_report(built, phantom_expt2):
         assert (built / name).is_file(), name
     f = json.loads((built / "build_report.json").read_text())["cases"][0]["frames"][0]
     assert f["scan"]["overlap_fraction"] > 0.9 and f["scan"]["inlier_rmse_mm"] < 0.3
-    assert f["texture"]["mode"] == "auto" and isinstance(f["texture"]["used"], bool)
+    # auto: the bare kidney view lacks texture, but the small preset's scan has contrast on only a
+    # few % of it at the window's scale (0.7 mm vertices), so the texture is not used.
+    t = f["texture"]
+    assert t["mode"] == "auto" and t["view_texture_fraction"] < 0.25 and t["scan_textured_fraction"] < 0.25
+    assert t["used"] is False
     manifest = json.loads((built / "manifest.json").read_text())[0]
     assert {"scan/scan.obj", "scan/scan.mtl", "scan/scan_texture.png"} <= set(manifest["inputs_sha256"])
 
@@ -76,5 +80,10 @@ def test_evaluate_scores_against_both_references(built):
     for f in ds[0].frames:  # the CT reference itself as the estimate: exact against CT, not against RGB
         encoded, _ = pngio.encode_subpixel(f.references["CT"].disparity)
         pngio.write_uint16(est / f"{f.name}.png", encoded)
-    table = evaluate_dataset(built, est.parent).text_table()
-    assert "Experiment_2 - CT" in table and "Experiment_2 - RGB" in table
+    evaluation = evaluate_dataset(built, est.parent)
+    rows = {(r.modality, r.include_occlusions): r for r in evaluation.summary()}
+    assert {m for m, _ in rows} == {"CT", "RGB"}
+    ct, rgb = rows[("CT", False)], rows[("RGB", False)]
+    assert ct.mean["RMS"] < 0.01 and ct.mean["Bad3"] == 0.0  # the estimate is the CT reference (16-bit steps)
+    assert rgb.mean["RMS"] > 0.05  # and differs from the scan's reference, as two references do
+    assert "Experiment_2 - RGB" in evaluation.text_table()

@@ -111,3 +111,42 @@ def test_bad_tolerance_and_size_are_refused():
     ct_ref = render_reference(ct_scene, cam_from_ct, stereo)
     with pytest.raises(InputError, match="beyond_ct_mm"):
         render_reference_rgb(scan_scene, ct_ref, cam_from_ct, stereo, beyond_ct_mm=0.0)
+
+
+@pytest.mark.parametrize("gap, kept", [(0.97, True), (1.05, False)])
+def test_the_hole_rule_holds_at_its_tolerance_on_oblique_rays(gap, kept):
+    # The scan 0.97 mm (within the 1 mm tolerance) or 1.05 mm (beyond it) behind the CT plane
+    # along z. The corner rays are 24 degrees off axis, where 0.97 mm of z-depth is 1.06 mm of
+    # ray length: a rule comparing ray lengths would drop those pixels.
+    stereo = rig()
+    ct_from_cam = ct_from_cam_example()
+    cam_from_ct = frames.invert(ct_from_cam)
+    ct_scene = SurfaceScene(*to_ct(plane(Z_FRONT), ct_from_cam), source="ct")
+    scan_scene = SurfaceScene(*to_ct(plane(Z_FRONT + gap), ct_from_cam), source="scan")
+    ct_ref = render_reference(ct_scene, cam_from_ct, stereo)
+    rgb = render_reference_rgb(scan_scene, ct_ref, cam_from_ct, stereo)
+    inside = rgb.occlusion_left != Occlusion.OUTSIDE
+    if kept:
+        assert np.all(rgb.occlusion_left[inside] == Occlusion.VALID)
+        assert np.max(np.abs(rgb.depth_left[inside] - (Z_FRONT + gap))) < 1e-6
+    else:
+        assert np.all(rgb.occlusion_left[inside] == Occlusion.NO_REFERENCE)
+
+
+def test_an_inward_wound_scan_is_turned_to_face_the_air():
+    """Ground truth: the analytic scan scene (a bumpy ellipsoid and a scan of its cap, both
+    wound outward): the same scan with its winding reversed is detected and flipped back."""
+    from types import SimpleNamespace
+
+    import scan_analytic as A
+    from servct_reg.align.texture import TextureOptions
+    from servct_reg.pipeline.scan_stage import faces_like, scan_stage
+    from servct_reg.scan.register import RegistrationOptions
+
+    ct_v, ct_t = A.ct_surface(nt=60, nphi=120)
+    scan, ct_from_scan, _ = A.scan_of(nt=150, nphi=300, seed=1)
+    assert faces_like(scan.transformed(ct_from_scan), ct_v, ct_t)
+    assert not faces_like(scan.flipped().transformed(ct_from_scan), ct_v, ct_t)
+    geometry = SimpleNamespace(surface=SimpleNamespace(vertices=ct_v, triangles=ct_t))
+    stage = scan_stage(scan.flipped(), geometry, RegistrationOptions(), TextureOptions())
+    np.testing.assert_array_equal(stage.scan_in_ct.triangles, scan.triangles)

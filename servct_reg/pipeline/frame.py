@@ -101,20 +101,31 @@ class _Stopwatch:
 
 
 def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: BuildOptions, texture=None):
-    """The frame's alignments (manual, automatic or both pooled): poses, costs, automatic ones."""
-    poses, costs, automatic = [], [], None
+    """The frame's alignments (manual, automatic or both pooled): poses, costs, the
+    automatic ones, and each pose's scan-texture ZNCC (None without texture).
+
+    With the scan's texture every pose is costed by the combined objective at full
+    resolution (what the automatic alignments minimised), manual ones included, so
+    that pooled costs compare like with like."""
+    poses, costs, zncc, automatic = [], [], [], None
     if options.alignment in ("manual", "both"):
         manual = read_manual_alignments(inputs.manual_alignments, geometry.pose)
-        pyramid = build_pyramid(left, right, stereo, (0,), options.align.photo)
-        poses += manual
-        costs += [photo_score(geometry.scene, p, pyramid[0], options.align.photo).cost for p in manual]
+        level = build_pyramid(left, right, stereo, (0,), options.align.photo)[0]
+        for p in manual:
+            cost = photo_score(geometry.scene, p, level, options.align.photo).cost
+            if texture is not None:
+                tex = texture.score(p, level)
+                cost += options.align.texture_weight * tex.cost
+                zncc.append(tex.zncc)
+            poses.append(p)
+            costs.append(cost)
     if options.alignment in ("auto", "both"):
         automatic = align_multistart(geometry.scene, left, right, stereo, geometry.pose, options.align,
                                      texture=texture)
         poses += [a.cam_from_ct for a in automatic]
-        # With the scan's texture the alignments minimised the combined objective.
         costs += [a.cost if a.objective is None else a.objective for a in automatic]
-    return poses, costs, automatic
+        zncc += [a.texture_zncc for a in automatic]
+    return poses, costs, automatic, (zncc if texture is not None else None)
 
 
 def _params(pose: ConstrainedPose, cam_from_ct) -> dict:
@@ -176,22 +187,24 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     stage = decision = None
     if scan is not None:
         stage = scan_stage(scan, geometry, options.registration, options.texture_options, scan_landmarks)
-        decision = decide_texture(options.texture, stage, geometry, left, right, stereo, options.align.photo)
+        decision = decide_texture(options.texture, stage, geometry, left, right, stereo, options.align.photo,
+                                  options.consensus)
         log.info("frame %03d: scan registered (%s, inlier RMSE %.3f mm, overlap %.0f %%); texture %s",
                  inputs.id, stage.registration.method, stage.registration.inlier_rmse_mm,
                  100 * stage.registration.overlap_fraction, "on" if decision.used else "off")
         lap("scan registration")
     target = stage.target if decision is not None and decision.used else None
-    poses, costs, automatic = _alignments(inputs, geometry, left, right, stereo, options, texture=target)
+    poses, costs, automatic, texture_zncc = _alignments(inputs, geometry, left, right, stereo, options,
+                                                        texture=target)
     lap("alignment")
 
     scene = geometry.scene
     best_view = scene.render_view(poses[int(np.argmin(costs))], stereo.K1, stereo.image_size)
     texture = texture_fraction(left, best_view.hit, options.align.photo)
     texture_terms = {}
-    if target is not None and automatic is not None and len(automatic) == len(poses):
+    if target is not None:
         level = build_pyramid(left, right, stereo, (1,), options.align.photo)[1]  # texture_fraction's scale
-        texture_terms = {"texture_zncc": [a.texture_zncc for a in automatic],
+        texture_terms = {"texture_zncc": texture_zncc,
                          "scan_support": target.support(poses[int(np.argmin(costs))], level)}
     cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus, **texture_terms)
     ref = render_reference(scene, cons.cam_from_ct, stereo, options.reference)

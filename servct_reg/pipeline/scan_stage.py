@@ -4,7 +4,11 @@ registered to the frame's CT surface, the texture it lends the alignment, and
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
 
 from ..align.photo import build_pyramid, texture_fraction
 from ..align.texture import TextureOptions, TextureTarget, use_texture
@@ -14,6 +18,8 @@ from ..scan.mesh import ScanMesh
 from ..scan.reference import render_reference_rgb
 from ..scan.register import RegistrationOptions, ScanRegistration, register_scan
 from .geometry import FrameGeometry
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,19 +80,46 @@ def scan_stage(scan: ScanMesh, geometry: FrameGeometry, registration: Registrati
     check_scan_scale(scan, surface.vertices, source=scan.source)  # a scan in metres is refused, not misfit
     reg = register_scan(scan, surface.vertices, surface.triangles, registration, landmarks=landmarks)
     scan_in_ct = scan.transformed(reg.ct_from_scan)
+    if not faces_like(scan_in_ct, surface.vertices, surface.triangles):
+        # Exporters differ in winding; the references need the scan's triangles to face the air.
+        log.warning("%s: the scan's triangles face into the tissue; their winding is reversed", scan.source)
+        scan_in_ct = scan_in_ct.flipped()
     return ScanStage(reg, scan_in_ct, TextureTarget(scan_in_ct, options=texture))
 
 
+def _face_normals(vertices, triangles):
+    v0, v1, v2 = (vertices[triangles[:, k]] for k in range(3))
+    n = np.cross(v1 - v0, v2 - v0)
+    return (v0 + v1 + v2) / 3.0, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def faces_like(scan_in_ct: ScanMesh, ct_vertices, ct_triangles, n_samples: int = 20_000) -> bool:
+    """Whether the registered scan's triangles face the way the CT surface's do (out
+    into the air): the median cosine between a scan triangle's normal and the nearest
+    CT triangle's is positive. Evenly spaced triangles are sampled (deterministic)."""
+    step = max(1, scan_in_ct.n_triangles // n_samples)
+    centres, normals = _face_normals(scan_in_ct.vertices, scan_in_ct.triangles[::step])
+    ct_centres, ct_normals = _face_normals(np.asarray(ct_vertices, float), np.asarray(ct_triangles))
+    _, nearest = cKDTree(ct_centres).query(centres)
+    return bool(np.median(np.einsum("ij,ij->i", normals, ct_normals[nearest])) > 0)
+
+
 def decide_texture(mode: str, stage: ScanStage | None, geometry: FrameGeometry, left, right, stereo,
-                   photo_options) -> TextureDecision:
+                   photo_options, consensus_options) -> TextureDecision:
     """``build --texture auto|on|off`` for one frame, judged at the initial pose
-    (:func:`~servct_reg.align.texture.use_texture`; docs/alignment.md)."""
+    (:func:`~servct_reg.align.texture.use_texture`; docs/alignment.md) with the
+    consensus's thresholds, so that the texture is used exactly where it could lift
+    the low-texture reason."""
+    if mode == "off" or stage is None:
+        return TextureDecision(mode, False, float("nan"), float("nan"), float("nan"))
     level = build_pyramid(left, right, stereo, (1,), photo_options)[1]  # the scale texture_fraction judges at
     start = geometry.pose.cam_from_ct([0.0, 0.0, 0.0, 0.0])  # the initial pose (the marks)
     view = geometry.scene.render_view(start, stereo.K1, stereo.image_size, exact=False)
     fraction = texture_fraction(left, view.hit, photo_options)
-    coverage, textured = stage.target.support(start, level) if stage is not None else (0.0, 0.0)
-    used = use_texture(mode, stage is not None, fraction, coverage, textured)
+    coverage, textured = stage.target.support(start, level)
+    c = consensus_options
+    used = use_texture(mode, True, fraction, coverage, textured, min_texture_fraction=c.min_texture_fraction,
+                       min_coverage=c.min_scan_coverage, min_scan_textured=c.min_scan_textured)
     return TextureDecision(mode, used, float(fraction), float(coverage), float(textured))
 
 

@@ -91,6 +91,11 @@ class ScanMesh:
         return ScanMesh(frames.apply(to_from_scan, self.vertices), self.triangles, self.triangle_uvs,
                         self.texture, self.vertex_colors, self.source)
 
+    def flipped(self) -> ScanMesh:
+        """The same scan with every triangle's winding reversed (its normals flipped)."""
+        uvs = None if self.triangle_uvs is None else self.triangle_uvs[:, ::-1]
+        return ScanMesh(self.vertices, self.triangles[:, ::-1], uvs, self.texture, self.vertex_colors, self.source)
+
     def colour_at(self, triangle_ids, barycentric) -> np.ndarray:
         """RGB in [0, 1] at surface points given by triangle and barycentric coordinates.
 

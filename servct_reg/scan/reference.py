@@ -8,7 +8,8 @@ rules for what a partial surface cannot know by itself (docs/scan.md):
 - **Holes.** Where the scan has no surface (a crevice, a specular spot, its border),
   a ray can pass through and hit scan surface further back, which is not what the
   camera saw. A hit more than ``beyond_ct_mm`` behind the CT surface's depth at that
-  pixel is therefore no reference (blue), not a reference.
+  pixel is therefore no reference (blue), not a reference; so is scan surface under a
+  layer the CT shows and the scan does not (tissue removed between the two scans).
 - **Occluders the scan never saw** (the underside of an overhang, the anterior wall).
   Where the scan and the CT agree in depth (within ``beyond_ct_mm``) and the CT
   reference marks the pixel as hidden from the other camera, the RGB reference marks
@@ -23,10 +24,11 @@ from ..errors import InputError
 from ..reference import Occlusion, ReferenceOptions, StereoReference, render_reference
 from ..render import SurfaceScene
 
-#: Default tolerance between the scan's and the CT's depth (mm): several times the CT
-#: surface's own offset from the true surface (0.1-0.3 mm on the phantom) and the
-#: registration's RMS, well under the depth step of a real hole.
-BEYOND_CT_MM = 2.0
+#: Default tolerance between the scan's and the CT's depth (mm): three or more times the
+#: CT surface's own offset from the true surface (0.1-0.3 mm on the phantom) and the
+#: registration's RMS (0.15-0.36 mm), and under a thin layer that the scan and the CT
+#: disagree on (a 1.6 mm renal fascia present in one and removed in the other).
+BEYOND_CT_MM = 1.0
 
 
 def _agree(depth, ct_depth, tolerance):
