@@ -245,10 +245,7 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
     if texture is not None:
         return _align_with_texture(scene, pyramid, pose, start_params, options, texture)
     t0 = time.perf_counter()
-    scales = pixel_scales(scene, pose, pyramid[min(pyramid)].stereo) * 2.0 ** min(pyramid)
-    lo, hi = pose.lower_upper()
-    bounds = list(zip(_to_x(lo, scales), _to_x(hi, scales)))
-    x = np.clip(_to_x(start_params, scales), _to_x(lo, scales), _to_x(hi, scales))
+    scales, bounds, x = _search_space(scene, pyramid, pose, start_params)
     level_costs, n_evals, render_s = {}, 0, 0.0
     for level, step, max_evals in zip(options.levels, options.steps, options.max_evals):
         fn = _Counted(scene, pose, pyramid[level], options.photo, scales)
@@ -276,13 +273,18 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
                      score.usable_fraction, level_costs, n_evals, time.perf_counter() - t0, render_s)
 
 
-def _align_with_texture(scene, pyramid, pose, start_params, options, texture) -> Alignment:
-    """:func:`align_once` with the scan-texture term (see there)."""
-    t0 = time.perf_counter()
+def _search_space(scene, pyramid, pose: ConstrainedPose, start_params):
+    """The optimiser's pixel-scaled parameters: their scales, bounds and the clipped start."""
     scales = pixel_scales(scene, pose, pyramid[min(pyramid)].stereo) * 2.0 ** min(pyramid)
     lo, hi = pose.lower_upper()
     bounds = list(zip(_to_x(lo, scales), _to_x(hi, scales)))
-    x = np.clip(_to_x(start_params, scales), _to_x(lo, scales), _to_x(hi, scales))
+    return scales, bounds, np.clip(_to_x(start_params, scales), _to_x(lo, scales), _to_x(hi, scales))
+
+
+def _align_with_texture(scene, pyramid, pose, start_params, options, texture) -> Alignment:
+    """:func:`align_once` with the scan-texture term (see there)."""
+    t0 = time.perf_counter()
+    scales, bounds, x = _search_space(scene, pyramid, pose, start_params)
     level_costs, n_evals, render_s = {}, 0, 0.0
     finish = [(lv, options.texture_finish_step * 0.5**i, options.texture_finish_evals)
               for i, lv in enumerate(options.refine_levels)]
