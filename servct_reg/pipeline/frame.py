@@ -216,7 +216,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     overlays = overlay_pair(scene, cons.cam_from_ct, stereo, left, right) if options.overlays else None
     figures = _figures(geometry, poses, costs, cons, ref, texture, options)
     if stage is not None:
-        figures["scan"] = {k: v for k, v in stage.registration.summary().items()}
+        figures["scan"] = stage.registration.summary()
         figures["texture"] = decision.summary()
         figures["coverage_rgb"] = float(np.mean(np.isfinite(ref_rgb.disparity)))
     log.info("frame %03d: %d/%d inlier alignments, spread %.3f px, confidence %s, shift %.2f mm",
