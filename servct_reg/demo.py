@@ -31,6 +31,7 @@ from .phantom.scoring import reference_error, scoring_mask, true_maps
 from .phantom.truth import load_truth
 from .pipeline import BuildOptions, build_dataset
 from .reference import render_reference
+from .scan.register import rotation_angle_deg
 
 log = logging.getLogger(__name__)
 
@@ -106,9 +107,7 @@ def scan_registration_error(ct_from_scan, true_ct_from_scan, scan_in_ct_vertices
     """RMS over the scan's vertices (mm) and rotation (degrees) of a registration against the truth."""
     true_points = frames.apply(true_ct_from_scan @ frames.invert(ct_from_scan), scan_in_ct_vertices)
     rms = float(np.sqrt(np.mean(np.sum((true_points - scan_in_ct_vertices) ** 2, axis=1))))
-    rotation = ct_from_scan[:3, :3] @ np.asarray(true_ct_from_scan)[:3, :3].T
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0))))
-    return {"rms_mm": rms, "rotation_deg": angle}
+    return {"rms_mm": rms, "rotation_deg": rotation_angle_deg(ct_from_scan, true_ct_from_scan)}
 
 
 def _figures(error) -> dict:

@@ -214,7 +214,8 @@ class TextureTarget:
             grey-level standard deviation of at least ``min_std`` (the
             threshold of :func:`~servct_reg.align.photo.texture_fraction`).
         """
-        grey = self.render(cam_from_ct, level)[0]
+        rig = level.stereo  # the left view only, and none of the score's image features
+        grey = _grey(render_texture(self.scan, self.scene, cam_from_ct, rig.K1, rig.image_size, level.directions))
         hit = np.isfinite(grey)
         if not hit.any():
             return 0.0, 0.0

@@ -184,10 +184,12 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     left, right = read_rectified_pair(inputs, calibration)
     estimates = {name: compute_disparity(name, left, right, stereo) for name in options.estimates}
     lap("independent estimates")
-    stage = decision = None
+    stage = decision = half = None
     if scan is not None:
         stage = scan_stage(scan, geometry, options.registration, options.texture_options, scan_landmarks)
-        decision = decide_texture(options.texture, stage, geometry, left, right, stereo, options.align.photo,
+        if options.texture != "off":  # texture_fraction's scale, for the scan's support
+            half = build_pyramid(left, right, stereo, (1,), options.align.photo)[1]
+        decision = decide_texture(options.texture, stage, geometry, left, half, stereo, options.align.photo,
                                   options.consensus)
         log.info("frame %03d: scan registered (%s, inlier RMSE %.3f mm, overlap %.0f %%); texture %s",
                  inputs.id, stage.registration.method, stage.registration.inlier_rmse_mm,
@@ -199,13 +201,11 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     lap("alignment")
 
     scene = geometry.scene
-    best_view = scene.render_view(poses[int(np.argmin(costs))], stereo.K1, stereo.image_size)
-    texture = texture_fraction(left, best_view.hit, options.align.photo)
+    best = poses[int(np.argmin(costs))]
+    texture = texture_fraction(left, scene.render_view(best, stereo.K1, stereo.image_size).hit, options.align.photo)
     texture_terms = {}
     if target is not None:
-        level = build_pyramid(left, right, stereo, (1,), options.align.photo)[1]  # texture_fraction's scale
-        texture_terms = {"texture_zncc": texture_zncc,
-                         "scan_support": target.support(poses[int(np.argmin(costs))], level)}
+        texture_terms = {"texture_zncc": texture_zncc, "scan_support": target.support(best, half)}
     cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus, **texture_terms)
     ref = render_reference(scene, cons.cam_from_ct, stereo, options.reference)
     ref_rgb = None

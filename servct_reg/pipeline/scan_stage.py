@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..align.photo import build_pyramid, texture_fraction
+from ..align.photo import texture_fraction
 from ..align.texture import TextureOptions, TextureTarget, use_texture
 from ..reference import ReferenceOptions, StereoReference
 from ..scan.io import check_scan_scale
@@ -104,15 +104,15 @@ def faces_like(scan_in_ct: ScanMesh, ct_vertices, ct_triangles, n_samples: int =
     return bool(np.median(np.einsum("ij,ij->i", normals, ct_normals[nearest])) > 0)
 
 
-def decide_texture(mode: str, stage: ScanStage | None, geometry: FrameGeometry, left, right, stereo,
+def decide_texture(mode: str, stage: ScanStage | None, geometry: FrameGeometry, left, level, stereo,
                    photo_options, consensus_options) -> TextureDecision:
     """``build --texture auto|on|off`` for one frame, judged at the initial pose
     (:func:`~servct_reg.align.texture.use_texture`; docs/alignment.md) with the
     consensus's thresholds, so that the texture is used exactly where it could lift
-    the low-texture reason."""
+    the low-texture reason. ``level`` is the pair's half-resolution pyramid level
+    (the scale :func:`~servct_reg.align.photo.texture_fraction` judges at)."""
     if mode == "off" or stage is None:
         return TextureDecision(mode, False, float("nan"), float("nan"), float("nan"))
-    level = build_pyramid(left, right, stereo, (1,), photo_options)[1]  # the scale texture_fraction judges at
     start = geometry.pose.cam_from_ct([0.0, 0.0, 0.0, 0.0])  # the initial pose (the marks)
     view = geometry.scene.render_view(start, stereo.K1, stereo.image_size, exact=False)
     fraction = texture_fraction(left, view.hit, photo_options)
