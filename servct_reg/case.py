@@ -155,6 +155,30 @@ def _refuse_unknown_keys(doc: dict, text: str, src: str) -> None:
         for i, frame in enumerate(doc["frames"]):
             if isinstance(frame, dict):
                 checks.append((("frames", i), f"[[frames]] #{i + 1}", frame, FRAME_KEYS))
+    refuse_unknown_keys(text, src, checks, lines)
+
+
+def refuse_unknown_keys(text: str, src: str, checks, lines: dict | None = None) -> None:
+    """Raise :class:`InputError` for the first key of a TOML file that its table does not know.
+
+    The one unknown-key check of the project's TOML files (``case.toml``, the
+    calibration check's ``CHECK.toml``): the error names the file, the key's line,
+    its table and the closest known key.
+
+    Parameters
+    ----------
+    text : str
+        The file's text (tomllib keeps no line numbers; they are found here).
+    src : str
+        The file, named in the error.
+    checks : iterable of (tuple, str, dict, tuple)
+        ``(table, where, values, known)``: the table's key path as the line scan
+        records it (``()`` the top level, ``("calibration",)``, ``("frames", i)`` the
+        i-th ``[[frames]]``), how the error names it, its parsed keys and the known ones.
+    lines : dict, optional
+        The key lines, when already scanned.
+    """
+    lines = _key_lines(text) if lines is None else lines
     for table, where, values, known in checks:
         for key in values:
             if key in known:
@@ -176,6 +200,59 @@ def _path(base: Path, value, source, what, must_exist=True) -> Path:
     if must_exist and not p.exists():
         raise InputError(source, f"{what} not found: {value}")
     return p
+
+
+def input_path(base: Path, value, source, what, must_exist=True) -> Path:
+    """``value`` (a path string from a TOML file) resolved against ``base``; checked to exist.
+
+    Raises :class:`InputError` naming ``source`` when ``value`` is not a non-empty
+    string or (with ``must_exist``) the path does not exist.
+    """
+    return _path(base, value, source, what, must_exist)
+
+
+def read_calibration_table(cal, base: Path, src) -> CalibrationSource:
+    """The ``[calibration]`` table of a case (or CHECK.toml): a file, or chessboards.
+
+    Parameters
+    ----------
+    cal : dict or None
+        The parsed table (``file``, or ``chessboard_dir`` + ``board`` + ``square_mm``).
+    base : pathlib.Path
+        The folder its paths are relative to.
+    src : str
+        The file, named in errors.
+
+    Returns
+    -------
+    CalibrationSource
+
+    Raises
+    ------
+    InputError
+        A missing table, both or neither of file and chessboard_dir, board or
+        square_mm with a file, a bad board or square size, a missing path.
+    """
+    if not isinstance(cal, dict):
+        raise InputError(src, "missing [calibration] table")
+    if "file" in cal and "chessboard_dir" in cal:
+        raise InputError(src, "[calibration] takes file or chessboard_dir, not both")
+    if "file" in cal:
+        extra = [k for k in ("board", "square_mm") if k in cal]
+        if extra:
+            raise InputError(src, f"[calibration] {' and '.join(extra)} apply only with chessboard_dir, not file")
+        return CalibrationSource(file=_path(base, cal["file"], src, "calibration file"))
+    elif "chessboard_dir" in cal:
+        if "square_mm" not in cal or "board" not in cal:
+            raise InputError(src, "[calibration] with chessboard_dir needs board and square_mm")
+        square = cal["square_mm"]
+        if not (_number(square) and square > 0):
+            raise InputError(src, f"square_mm must be a positive number, got {square!r}")
+        return CalibrationSource(
+            chessboard_dir=_path(base, cal["chessboard_dir"], src, "chessboard_dir"),
+            board=parse_board(cal["board"], src), square_mm=float(square))
+    else:
+        raise InputError(src, "[calibration] needs file or chessboard_dir")
 
 
 def read_case(path) -> Case:
@@ -226,27 +303,7 @@ def read_case(path) -> Case:
     if diameter is not None and not (_number(diameter) and diameter > 0):
         raise InputError(src, f"endoscope_diameter_mm must be a positive number, got {diameter!r}")
 
-    cal = doc.get("calibration")
-    if not isinstance(cal, dict):
-        raise InputError(src, "missing [calibration] table")
-    if "file" in cal and "chessboard_dir" in cal:
-        raise InputError(src, "[calibration] takes file or chessboard_dir, not both")
-    if "file" in cal:
-        extra = [k for k in ("board", "square_mm") if k in cal]
-        if extra:
-            raise InputError(src, f"[calibration] {' and '.join(extra)} apply only with chessboard_dir, not file")
-        calibration = CalibrationSource(file=_path(base, cal["file"], src, "calibration file"))
-    elif "chessboard_dir" in cal:
-        if "square_mm" not in cal or "board" not in cal:
-            raise InputError(src, "[calibration] with chessboard_dir needs board and square_mm")
-        square = cal["square_mm"]
-        if not (_number(square) and square > 0):
-            raise InputError(src, f"square_mm must be a positive number, got {square!r}")
-        calibration = CalibrationSource(
-            chessboard_dir=_path(base, cal["chessboard_dir"], src, "chessboard_dir"),
-            board=parse_board(cal["board"], src), square_mm=float(square))
-    else:
-        raise InputError(src, "[calibration] needs file or chessboard_dir")
+    calibration = read_calibration_table(doc.get("calibration"), base, src)
 
     # [scan] is read by the scan module (textured scan registration); checked here with the rest.
     scan = None
