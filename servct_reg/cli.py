@@ -125,20 +125,30 @@ def main(argv=None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    return run_guarded("servct-reg", lambda: args._run(args))
+
+
+def run_guarded(prog: str, command) -> int:
+    """Run ``command()`` as a command line does and return its exit status.
+
+    The statuses and one-line messages of the module docstring, with ``prog`` as the
+    line's prefix (``calibration-check`` uses it too): SIGINT, SIGTERM and SIGHUP become
+    exceptions for the duration, so the temporaries of unfinished outputs are removed.
+    """
     with _signals_as_exceptions():
         try:
-            return int(args._run(args) or 0)
+            return int(command() or 0)
         except InputError as exc:
-            print(f"servct-reg: error: {exc}", file=sys.stderr)
+            print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
         except OSError as exc:  # a write (or read) the OS refused: disk full, permissions, ...
-            print(f"servct-reg: error: {_os_error_line(exc)}", file=sys.stderr)
+            print(f"{prog}: error: {_os_error_line(exc)}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            print("servct-reg: interrupted", file=sys.stderr)
+            print(f"{prog}: interrupted", file=sys.stderr)
             return 130
         except Terminated as exc:
-            print(f"servct-reg: terminated ({exc})", file=sys.stderr)
+            print(f"{prog}: terminated ({exc})", file=sys.stderr)
             return 128 + exc.signum
 
 
