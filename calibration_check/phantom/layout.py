@@ -3,7 +3,7 @@
 A 9x6 printed chessboard of 3.5 mm squares (35 x 24.5 mm: it fills most of the
 endoscope's 40 degree view at 50-80 mm) glued on a 4 mm plastic plate, and six
 4 mm ceramic beads of distinct colours on plastic posts around the print, at six
-different heights (5-20 mm above the printed face) and at irregular positions so
+different heights (5-18.5 mm above the printed face) and at irregular positions so
 that no rotation or reflection maps the layout near onto itself.
 
 Board frame (:mod:`calibration_check.object`): corner ``(i, j)`` at ``(i s, j s, 0)``,
@@ -25,12 +25,12 @@ POST_INSET = 0.5
 
 # name, sRGB, (x, y) mm on the plate, height of the centre above the printed face (mm)
 _BEADS = (
-    ("red", (215, 35, 30), (-13.0, -11.0), 8.0),
-    ("green", (40, 170, 55), (19.0, -15.0), 14.0),
-    ("blue", (35, 65, 215), (44.0, 3.0), 10.5),
-    ("yellow", (235, 205, 30), (41.0, 31.5), 19.0),
-    ("magenta", (205, 40, 180), (6.0, 33.0), 5.5),
-    ("cyan", (30, 195, 205), (-16.0, 17.0), 12.0),
+    ("red", (215, 35, 30), (-13.0, -12.0), 8.0),
+    ("green", (40, 170, 55), (19.0, -17.0), 10.5),
+    ("blue", (35, 65, 215), (46.0, 2.0), 15.5),
+    ("yellow", (235, 205, 30), (43.0, 34.0), 18.5),
+    ("magenta", (205, 40, 180), (6.0, 33.0), 5.0),
+    ("cyan", (30, 195, 205), (-17.0, 17.0), 13.0),
 )
 
 
@@ -40,10 +40,10 @@ def default_object() -> CalibrationObject:
     Returns
     -------
     CalibrationObject
-        9x6 inner corners of 3.5 mm, a 72 x 60 x 4 mm plate, six 4 mm beads.
+        9x6 inner corners of 3.5 mm, a 74 x 60 x 4 mm plate, six 4 mm beads.
     """
     beads = tuple(Bead(name, rgb, (x, y, -h), 4.0) for name, rgb, (x, y), h in _BEADS)
-    return CalibrationObject(board=(9, 6), square_mm=3.5, plate_mm=(72.0, 60.0, 4.0),
+    return CalibrationObject(board=(9, 6), square_mm=3.5, plate_mm=(74.0, 60.0, 4.0),
                              plate_origin_mm=(-24.0, -21.0), beads=beads)
 
 

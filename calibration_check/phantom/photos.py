@@ -139,7 +139,7 @@ def plan_photos(obj: CalibrationObject, n: int, size, seed: int) -> list:
     extent = geom.extent_points()
     step = 2 * np.pi / n
     start = rng.uniform(0, 2 * np.pi)
-    rings = (40.0, 55.0, 70.0)
+    rings = (42.0, 56.0, 70.0)
     shots = []
     for k in range(n):
         azimuth = start + k * step + rng.uniform(-0.25, 0.25) * step
@@ -149,9 +149,9 @@ def plan_photos(obj: CalibrationObject, n: int, size, seed: int) -> list:
         direction = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
                               -np.sin(elevation)])
         dist = 80.0
-        while not _fits(K, look_at(target + dist * direction, target, roll), size, extent, 0.08):
+        while not _fits(K, look_at(target + dist * direction, target, roll), size, extent, 0.05):
             dist *= 1.04
-        dist *= rng.uniform(1.0, 1.3)
+        dist *= rng.uniform(1.0, 1.12)
         pose = look_at(target + dist * direction, target, roll)
         shaken = rng.uniform() < 0.25
         shots.append(PhotoShot(
@@ -290,21 +290,41 @@ def render_shot(obj: CalibrationObject, shot: PhotoShot, texture) -> np.ndarray:
     centre = -R.T @ t
     Kinv = np.linalg.inv(shot.K)
     light = _LIGHT / np.linalg.norm(_LIGHT)
-    offsets = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
-    radiance = np.zeros((h, w, 3))
-    rows_per_chunk = max(1, 250_000 // w)
-    uu = np.arange(w, dtype=np.float64)
-    for r0 in range(0, h, rows_per_chunk):
-        vv = np.arange(r0, min(h, r0 + rows_per_chunk), dtype=np.float64)
-        u, v = np.meshgrid(uu, vv)
-        acc = np.zeros(u.shape + (3,))
-        for du, dv in offsets:
-            pix = np.stack([u.ravel() + du, v.ravel() + dv, np.ones(u.size)], axis=1)
-            dirs = pix @ (R.T @ Kinv).T
+    # One ray through each pixel centre, then 2 x 2 rays wherever a pixel's neighbours
+    # see another surface or another square (edges), averaged: anti-aliased where it matters.
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    uv = np.stack([u.ravel(), v.ravel()], axis=1)
+
+    def trace(pix):
+        out = np.empty((len(pix), 3))
+        labels = np.empty(len(pix), dtype=np.int64)
+        for a in range(0, len(pix), 400_000):
+            q = pix[a:a + 400_000]
+            dirs = np.c_[q, np.ones(len(q))] @ (R.T @ Kinv).T
             dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
             tt, kind, index, normal = cast(geom, centre, dirs, table=True)
-            acc += shade_hits(geom, centre, dirs, tt, kind, index, normal, light, texture).reshape(acc.shape)
-        radiance[r0:r0 + len(vv)] = acc / len(offsets)
+            out[a:a + len(q)] = shade_hits(geom, centre, dirs, tt, kind, index, normal, light, texture)
+            lab = kind * 16 + index + 1
+            on_print = kind == PRINT
+            if on_print.any():
+                xy = centre[:2] + tt[on_print, None] * dirs[on_print, :2]
+                lab[on_print] += 8 * (print_albedo(geom, xy) < 0.5)
+            labels[a:a + len(q)] = lab
+        return out, labels
+
+    radiance, labels = trace(uv)
+    labels = labels.reshape(h, w)
+    edge = np.zeros((h, w), dtype=bool)
+    edge[:, 1:] |= labels[:, 1:] != labels[:, :-1]
+    edge[1:, :] |= labels[1:, :] != labels[:-1, :]
+    edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool).ravel()
+    sel = np.flatnonzero(edge)
+    if len(sel):
+        acc = np.zeros((len(sel), 3))
+        for du, dv in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
+            acc += trace(uv[sel] + (du, dv))[0]
+        radiance[sel] = acc / 4.0
+    radiance = radiance.reshape(h, w, 3)
     # Auto exposure puts the paper's white near 0.8, then the photo's own variation.
     white = 0.85 * (_AMBIENT + _DIFFUSE * max(0.0, -light[2]))
     gain = 0.8 / white * shot.exposure

@@ -101,6 +101,24 @@ def cast(geom: Solid, origins, dirs, table: bool = True):
         best[upd], kind[upd] = tt[upd], TABLE
         normal[upd] = (0.0, 0.0, -1.0)
 
+    # Only rays that enter the object's bounding box can hit the plate, posts or beads.
+    lo, hi = bounds(geom)
+    inside = np.all((o > lo) & (o < hi), axis=1)
+    near = np.flatnonzero(np.isfinite(_box(o, d, lo, hi)[0]) | inside)
+    parts = _object_hits(geom, o[near], d[near], best[near], kind[near], index[near], normal[near])
+    for full, part in zip((best, kind, index, normal), parts):
+        full[near] = part
+    return best, kind, index, normal
+
+
+def bounds(geom: Solid):
+    """(lo, hi) corners of a box around the plate, posts and beads."""
+    lo = np.minimum(geom.plate_lo, (geom.bead_centres - geom.bead_radii[:, None]).min(axis=0)) - 1e-3
+    hi = np.maximum(geom.plate_hi, (geom.bead_centres + geom.bead_radii[:, None]).max(axis=0)) + 1e-3
+    return lo, hi
+
+
+def _object_hits(geom, o, d, best, kind, index, normal):
     tb, axis = _box(o, d, geom.plate_lo, geom.plate_hi)
     upd = tb < best
     best[upd], kind[upd] = tb[upd], PLATE
@@ -140,9 +158,15 @@ def shadowed(geom: Solid, points, to_light) -> np.ndarray:
     d = np.broadcast_to(np.asarray(to_light, dtype=np.float64), p.shape)
     o = p + 1e-4 * d
     blocked = np.zeros(len(p), dtype=bool)
+    lo, hi = bounds(geom)
+    inside = np.all((o > lo) & (o < hi), axis=1)
+    near = np.flatnonzero(np.isfinite(_box(o, d, lo, hi)[0]) | inside)
+    o, d = o[near], d[near]
+    hit = np.zeros(len(near), dtype=bool)
     for k in range(len(geom.bead_radii)):
-        blocked |= np.isfinite(_sphere(o, d, geom.bead_centres[k], geom.bead_radii[k]))
-        blocked |= np.isfinite(_post(o, d, geom.post_xy[k], geom.post_radius, geom.post_top_z[k]))
+        hit |= np.isfinite(_sphere(o, d, geom.bead_centres[k], geom.bead_radii[k]))
+        hit |= np.isfinite(_post(o, d, geom.post_xy[k], geom.post_radius, geom.post_top_z[k]))
+    blocked[near] = hit
     return blocked
 
 
