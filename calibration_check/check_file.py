@@ -26,7 +26,7 @@ from .object import Bead, CalibrationObject
 #: The keys each table of ``CHECK.toml`` may hold.
 TOP_KEYS = ("name", "experiment", "scope_angle_deg", "endoscope_diameter_mm", "ct", "photos", "marks",
             "calibration", "endoscope", "board", "beads")
-ENDOSCOPE_KEYS = ("left", "right", "images")
+ENDOSCOPE_KEYS = ("left", "right")
 BOARD_KEYS = ("corners", "square_mm", "plate_mm", "plate_origin_mm")
 BEAD_KEYS = ("name", "rgb", "diameter_mm", "centre_mm")
 CALIBRATION_KEYS = ("file", "chessboard_dir", "board", "square_mm")
@@ -57,9 +57,7 @@ class CheckSpec:
         ``left_camera``, ``right_camera`` and ``target`` marks in that CT (as a case's).
     calibration : servct_reg.case.CalibrationSource
     left, right : pathlib.Path
-        The endoscope's pair of the board.
-    images : str
-        ``"raw"`` (rectified with the calibration) or ``"rectified"``.
+        The endoscope's raw pair of the board (rectified here with the calibration).
     object : CalibrationObject
         Board, square, plate and beads; a bead's ``centre_mm`` is its design position
         when given, else NaN (the photogrammetry measures it).
@@ -76,7 +74,6 @@ class CheckSpec:
     calibration: CalibrationSource
     left: Path
     right: Path
-    images: str
     object: CalibrationObject
     scope_angle_deg: float | None = None
     endoscope_diameter_mm: float | None = None
@@ -242,15 +239,12 @@ def read_check(path) -> CheckSpec:
     for key in ("left", "right"):
         if key not in endo:
             raise InputError(f"{src} [endoscope]", f"missing {key}")
-    images = endo.get("images", "raw")
-    if images not in ("raw", "rectified"):
-        raise InputError(f"{src} [endoscope]", f"images must be 'raw' or 'rectified', got {images!r}")
     left = input_path(base, endo["left"], f"{src} [endoscope]", "left")
     right = input_path(base, endo["right"], f"{src} [endoscope]", "right")
 
     obj = _board(_table(doc, "board", src), _beads(doc.get("beads"), src), src)
     spec = CheckSpec(path=path, name=name, experiment=experiment, ct=ct, photos=photos, marks=marks,
-                     calibration=calibration, left=left, right=right, images=images, object=obj,
+                     calibration=calibration, left=left, right=right, object=obj,
                      scope_angle_deg=None if angle is None else float(angle),
                      endoscope_diameter_mm=None if diameter is None else float(diameter))
     if not spec.photo_files:
@@ -266,7 +260,7 @@ def format_check(spec_like: dict) -> str:
     spec_like : dict
         ``name``, ``experiment``, optional ``scope_angle_deg`` / ``endoscope_diameter_mm``,
         ``ct``, ``photos``, ``marks`` (paths relative to the file), ``calibration``
-        (``{"file": ...}``), ``endoscope`` (``{"left": ..., "right": ..., "images": ...}``),
+        (``{"file": ...}``), ``endoscope`` (``{"left": ..., "right": ...}``),
         ``board`` (``{"corners": "9x6", "square_mm": ..., ...}``) and ``beads`` (a list
         of ``{"name", "rgb", "diameter_mm"[, "centre_mm"]}``).
 
