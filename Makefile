@@ -23,6 +23,7 @@ lint: setup
 
 demo: setup
 	$(VENV)/bin/servct-reg demo --out demo-output --force
+	$(VENV)/bin/calibration-check demo --out demo-output/calibration_check --preset full --force
 
 # Reports into bench-output/ only; bench-docs also writes the tables the pages show
 # (docs/rendering.md, ct.md, alignment.md; the alignment benchmark generates a full-preset

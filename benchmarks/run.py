@@ -26,7 +26,8 @@ sys.path.insert(0, str(HERE.parent / "examples"))
 import _common  # noqa: E402
 
 # benchmark -> the page (in --docs) whose table it measures; the table's marker name is the benchmark's
-PAGES = {"bench_render": "rendering.md", "bench_ct": "ct.md", "bench_align": "alignment.md"}
+PAGES = {"bench_render": "rendering.md", "bench_ct": "ct.md", "bench_align": "alignment.md",
+         "bench_check": "calibration_check.md"}
 REGENERATE = "python benchmarks/run.py --docs docs"
 
 

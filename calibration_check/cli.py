@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 
 PROG = "calibration-check"
 #: Literal copies of the phantom's presets and the matching modes (``--help`` imports nothing).
@@ -37,10 +38,10 @@ def _phantom(args) -> int:
     from .phantom import CheckPhantomOptions, generate_check_phantom
 
     prepare_output(args.out, force=args.force)  # checked before any rendering
-    result = generate_check_phantom(args.out, CheckPhantomOptions(experiment=args.experiment, seed=args.seed,
-                                                                  preset=args.preset), force=args.force)
-    print(f"check: {result.check_path}")
-    print(f"truth: {result.truth_dir}")
+    generate_check_phantom(args.out, CheckPhantomOptions(experiment=args.experiment, seed=args.seed,
+                                                         preset=args.preset), force=args.force)
+    print(f"check: {Path(args.out) / 'check' / 'check.toml'}")
+    print(f"truth: {Path(args.out) / 'truth'}")
     return 0
 
 
@@ -74,9 +75,84 @@ def _run(args) -> int:
     return 0
 
 
-def _demo(args) -> int:
-    from .demo import run_demo
+def truth_errors(summary: dict, truth) -> dict:
+    """The check's findings against the phantom's truth (``truth_error.json`` of the demo).
 
+    Parameters
+    ----------
+    summary : dict
+        ``report.json``'s content.
+    truth : calibration_check.phantom.CheckTruth
+    """
+    import numpy as np
+
+    from servct_reg import frames
+
+    true_beads = {b.name: np.asarray(b.centre_mm, float) for b in truth.object.beads}
+    measured = summary["photogrammetry"]["beads_board_mm"]
+    bead_err = {n: float(np.linalg.norm(np.asarray(v) - true_beads[n])) for n, v in measured.items()}
+    corners = truth.object.corner_points()
+    ct_from_board = np.asarray(summary["registration"]["ct_from_board"], float)
+    mapped = frames.apply(ct_from_board, corners)
+    true_ct = frames.apply(np.asarray(truth.ct_from_board, float), corners)
+    corner_err = np.linalg.norm(mapped - true_ct, axis=1)
+    offset = summary["endoscope"]["pinhole_offset_mm"]
+    return {
+        "meaning": "the check's findings against the phantom's truth (mm)",
+        "beads_in_photos_mm": {"per_bead": bead_err, "max": max(bead_err.values())},
+        "corners_mapped_to_ct_mm": {"rms": float(np.sqrt(np.mean(corner_err ** 2))), "max": float(corner_err.max())},
+        "pinhole_offset_mm": {"measured": offset, "true": float(truth.pinhole_offset_mm),
+                              "error": offset - float(truth.pinhole_offset_mm),
+                              "std": summary["endoscope"]["pinhole_offset_std_mm"]},
+    }
+
+
+def truth_lines(errors: dict) -> list:
+    b, c, p = errors["beads_in_photos_mm"], errors["corners_mapped_to_ct_mm"], errors["pinhole_offset_mm"]
+    return [f"beads vs truth           {b['max']:.3f} mm at most (board coordinates, from the photos)",
+            f"corners in CT vs truth   {c['rms']:.3f} mm RMS (max {c['max']:.3f})",
+            f"pinhole offset vs truth  {p['measured']:.3f} mm measured, {p['true']:.3f} mm true "
+            f"(error {p['error']:+.3f}, std {p['std']:.3f})"]
+
+
+def run_demo(out, preset: str = "small", experiment: int = 1, seed: int = 0, options=None,
+             force: bool = False) -> str:
+    """The synthetic calibration object and its check, into ``out``; returns the printed report.
+
+    ``out/phantom/`` holds the phantom (``check/``, ``truth/``), ``out/check/`` the check's
+    output, ``out/truth_error.json`` the findings against the truth and
+    ``out/demo_report.txt`` what is printed.
+    """
+    import json
+
+    from servct_reg.jsonio import to_jsonable
+    from servct_reg.outputs import atomic_dir, prepare_output
+
+    from .check_file import read_check
+    from .phantom import CheckPhantomOptions, generate_check_phantom, load_check_truth
+    from .run import CheckOptions, run_check
+
+    out = Path(out)
+    prepare_output(out, force=force)
+    phantom_options = CheckPhantomOptions(experiment=experiment, seed=seed, preset=preset)
+    options = CheckOptions() if options is None else options
+    with atomic_dir(out, force=force) as tmp:
+        generate_check_phantom(tmp / "phantom", phantom_options)
+        report = run_check(read_check(tmp / "phantom" / "check" / "check.toml"), tmp / "check", options)
+        errors = truth_errors(report.summary, load_check_truth(tmp / "phantom" / "truth"))
+        (tmp / "truth_error.json").write_text(json.dumps(to_jsonable(errors), indent=2) + "\n", encoding="utf-8")
+        stages = report.seconds["stages"]
+        lines = [f"Calibration check on the phantom (Experiment {experiment}, {preset} preset, seed {seed}):",
+                 *key_figures(report.summary), *truth_lines(errors),
+                 "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+                 + f"; total {report.seconds['total_seconds']:.0f}",
+                 f"report: {out / 'check' / 'report.md'}"]
+        text = "\n".join(lines) + "\n"
+        (tmp / "demo_report.txt").write_text(text, encoding="utf-8")
+    return text
+
+
+def _demo(args) -> int:
     print(run_demo(args.out, preset=args.preset, experiment=args.experiment, seed=args.seed,
                    options=_check_options(args), force=args.force), end="")
     return 0

@@ -204,6 +204,9 @@ def draw_model(obj, beads_board, camera_centres, sparse_points=None, corners_boa
         for u, v in pts(sp).astype(int):
             if 0 <= u < w and 0 <= v < h:
                 img[v, u] = (200, 200, 200)
+    target = pts(np.mean(design, axis=0))[0]
+    for c2 in pts(cams):  # sight lines first: the object is drawn over them
+        cv2.line(img, tuple(int(x) for x in c2), tuple(int(x) for x in target), (240, 222, 200), 1, cv2.LINE_AA)
     cv2.fillPoly(img, [pts(plate).astype(np.int32)], (235, 225, 215), cv2.LINE_AA)
     cv2.polylines(img, [pts(plate).astype(np.int32)], True, _GREY, 1, cv2.LINE_AA)
     cols, rows = obj.board
@@ -214,9 +217,6 @@ def draw_model(obj, beads_board, camera_centres, sparse_points=None, corners_boa
         cv2.polylines(img, [grid[:, c].astype(np.int32)], False, (120, 120, 120), 1, cv2.LINE_AA)
     for u, v in pts(corners):
         cv2.circle(img, (int(round(u)), int(round(v))), 2, _BLACK, -1, cv2.LINE_AA)
-    target = pts(np.mean(design, axis=0))[0]
-    for c2 in pts(cams):
-        cv2.line(img, tuple(int(x) for x in c2), tuple(int(x) for x in target), (235, 210, 180), 1, cv2.LINE_AA)
     for c2 in pts(cams):
         u, v = int(round(c2[0])), int(round(c2[1]))
         tri = np.array([[u, v - 7], [u - 6, v + 5], [u + 6, v + 5]], np.int32)
@@ -298,7 +298,7 @@ def draw_ct(ct, plane, corners_ct, beads_ct, mapped_beads_ct=None, slab_mm=None,
         return np.c_[u, v]
 
     for u, v in to_px(corners_ct):
-        cv2.drawMarker(img, (int(round(u)), int(round(v))), (0, 200, 255), cv2.MARKER_CROSS, 9, 1, cv2.LINE_AA)
+        cv2.drawMarker(img, (int(round(u)), int(round(v))), (0, 170, 255), cv2.MARKER_CROSS, 11, 2, cv2.LINE_AA)
     ring = max(6, int(round(bead_radius_mm * scale)) + 3)
     for u, v in to_px(beads_ct):
         cv2.circle(img, (int(round(u)), int(round(v))), ring, _RED, 2, cv2.LINE_AA)
@@ -317,7 +317,7 @@ def _residual_panel(res_board, corners_board, cols_rows, title, magnify, across_
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
     xy = np.asarray(corners_board, float)[:, :2]
-    project = _fit(xy, w, h, 70, top=60)
+    project = _fit(xy, w, h, 80, top=60)
     p = project(xy)
     s = (project(np.array([[1.0, 0.0]])) - project(np.array([[0.0, 0.0]])))[0, 0]  # px per board mm
     cols, rows = cols_rows
@@ -351,7 +351,7 @@ def draw_endoscope(res_before, res_after, corners_board, cols_rows, rms_before, 
     largest = float(np.percentile(np.linalg.norm(both[:, :2], axis=1), 95)) or 1e-3
     cols, rows = cols_rows
     spacing = float(np.linalg.norm(np.asarray(corners_board)[1] - np.asarray(corners_board)[0]))
-    magnify = float(max(1, round(0.8 * spacing / largest)))  # the longest arrow about one square
+    magnify = float(max(1, round(0.5 * spacing / largest)))  # the long arrows about half a square
     across = max(float(np.percentile(np.abs(both[:, 2]), 95)), 1e-3)
     left = _residual_panel(res_before, corners_board, cols_rows, "before the fit (CT endoscope tip + marks)",
                            magnify, across, size)
