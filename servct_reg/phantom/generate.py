@@ -185,6 +185,26 @@ def _seed(*key) -> int:
     return int(np.random.SeedSequence([int(k) for k in key]).generate_state(1, dtype=np.uint32)[0] >> 1)
 
 
+def phantom_rig(experiment: int, seed: int):
+    """The raw stereo rig of the phantom of ``experiment`` and ``seed`` (what
+    :func:`generate_phantom` images with; the calibration check reuses it)."""
+    return da_vinci_rig(experiment, _rng(seed, experiment, 1))
+
+
+def pinhole_offset(experiment: int, seed: int) -> float:
+    """The phantom's effective pinhole depth behind the pupils along the shaft (mm, 2-4.5)."""
+    return float(_rng(seed, experiment, 2).uniform(2.0, 4.5))
+
+
+def calibration_chessboards(experiment: int, seed: int, n_pairs: int | None = None,
+                            imaging: ImagingOptions = ImagingOptions()) -> list:
+    """The chessboard pairs of the phantom's ``case/calibration`` folder (paper 2.2):
+    the same images :func:`generate_phantom` writes for these arguments."""
+    n = int(n_pairs or CALIBRATION_PAIRS[experiment])
+    return render_chessboard_pairs(phantom_rig(experiment, seed), BOARD, SQUARE_MM, n,
+                                   seed=_seed(seed, experiment, 11), options=imaging)
+
+
 def simulated_alignments(cam_from_ct, axis_ct, rng, n: int, bias_deg=0.3, spread_deg=0.4,
                          bias_mm=0.3, spread_mm=0.3):
     """Repeated manual alignments (paper section 2.6.1): the true rectified pose
@@ -246,11 +266,11 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
         timings[name] = timings.get(name, 0.0) + now - clock
         clock = now
 
-    rig = da_vinci_rig(exp, _rng(seed, exp, 1))
+    rig = phantom_rig(exp, seed)
     rect = rig.rectify(alpha=RECTIFY_ALPHA, flags=RECTIFY_FLAGS)
     anatomy = make_anatomy(exp, seed)
     grid = ct_grid(anatomy, ct_geometry, seed, exp, oblique=options.oblique)
-    offset = float(_rng(seed, exp, 2).uniform(2.0, 4.5))
+    offset = pinhole_offset(exp, seed)
     scope = Endoscope(SCOPE_ANGLE_DEG[exp], diameter_mm=12.0, pinhole_offset_mm=offset)
     model = options.ct_model
     texture_seed = _seed(seed, exp, 5)
@@ -375,8 +395,7 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                      stats["spacing_mm"], 100 * stats["hole_fraction"], scan.stats["seconds"])
             lap("scan")
 
-        pairs = render_chessboard_pairs(rig, BOARD, SQUARE_MM, options.n_calibration_pairs,
-                                        seed=_seed(seed, exp, 11), options=options.imaging)
+        pairs = calibration_chessboards(exp, seed, options.n_calibration_pairs, options.imaging)
         board_poses = []
         for k, pair in enumerate(pairs, start=1):
             pngio.write_bgr8(case_dir / "calibration" / "left" / f"{k:02d}.png", pair.left_bgr)
