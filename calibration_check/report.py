@@ -70,7 +70,6 @@ def residuals_board(cam_from_ct, corners_cam, corners_ct, ct_from_board) -> np.n
 def summary(result, options) -> dict:
     """``report.json``'s content: what every stage measured (no times, same bytes every run)."""
     spec, model, beads, reg, chk = result.spec, result.photo_model, result.ct_beads, result.registration, result.check
-    names = [name for name, _ in reg.pairs]
     order = [n for n in spec.object.bead_names if n in model.beads_board_mm]
     photo = {
         "n_photos": int(model.n_photos), "n_registered": int(model.n_registered),
@@ -108,11 +107,7 @@ def summary(result, options) -> dict:
         "ct_beads": {"n_found": int(len(beads.centres_mm)), "centres_mm": beads.centres_mm,
                      "radii_mm": beads.radii_mm, "fit_rms_mm": beads.fit_rms_mm},
         "board_plane": result.plane.summary(),
-        "registration": {"pairs": [[n, int(i)] for n, i in reg.pairs], "fre_mm": float(reg.fre_mm),
-                         "residuals_mm": {n: float(r) for n, r in zip(names, reg.residuals_mm)},
-                         "similarity_scale": float(reg.similarity_scale),
-                         "margin": getattr(reg, "margin", None), "fle_mm": result.fle_mm,
-                         "ct_from_board": reg.ct_from_board},
+        "registration": {**reg.summary(), "fle_mm": result.fle_mm},
         "tre_mm": {"rms_over_corners": _rms(result.tre_mm), "max": float(np.max(result.tre_mm)),
                    "per_corner": result.tre_mm},
         "chessboard_to_ct_plane_mm": {"rms": _rms(dist), "mean": float(np.mean(dist)),
@@ -420,7 +415,8 @@ def _markdown(doc, seconds) -> str:
              f"| pinhole offset (behind the tip face, along the shaft) | {e['pinhole_offset_mm']:.3f} "
              f"+/- {e['pinhole_offset_std_mm']:.3f} mm |",
              "", "Bead residuals after the registration (mm): "
-             + ", ".join(f"{n} {v:.3f}" for n, v in r["residuals_mm"].items()) + ".", "",
+             + ", ".join(f"{n} {v:.3f}" if v is not None else f"{n} unmatched" for n, v in r["residuals_mm"].items())
+             + ".", "",
              f"`{doc['pinhole_offset_file']}` holds the offset for `pinhole_offset = ` in a case.toml "
              "(docs/case-format.md).", ""]
     for key, caption in (("a", "(a) the photogrammetric model with beads, corners and cameras"),

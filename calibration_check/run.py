@@ -24,6 +24,7 @@ bytes, except ``timings.json`` (the seconds per stage).
 
 from __future__ import annotations
 
+import json
 import logging
 import tempfile
 import time
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from servct_reg import frames, optioncheck
+from servct_reg import optioncheck
 from servct_reg.errors import InputError
 from servct_reg.outputs import atomic_dir, prepare_output
 from servct_reg.pose import ConstrainedPose, PoseBounds
@@ -47,8 +48,8 @@ log = logging.getLogger(__name__)
 SCALE_TOLERANCE = 0.02
 
 #: The stages, in the order they run (keys of ``timings.json``).
-STAGES = ("calibration and CT", "endoscope in CT", "photogrammetry", "beads in CT", "registration and TRE",
-          "chessboard in CT", "endoscope check", "report")
+STAGES = ("calibration and CT", "endoscope in CT", "beads in CT", "endoscope pair", "photogrammetry",
+          "registration and TRE", "chessboard in CT", "endoscope fit", "report")
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ class CheckResult:
     tre_mm : (N,) ndarray
         Predicted RMS TRE at each chessboard corner.
     fle_mm : float
-        The FLE the TRE is predicted from (from the FRE: FLE^2 = FRE^2 N / (N - 2)).
+        The FLE the TRE is predicted from (from the FRE: <FLE^2> = <FRE^2> / (1 - 2/N)).
     corners_ct : (N, 3) ndarray
         The chessboard corners mapped to the CT by the registration.
     plane_distance_mm : (N,) ndarray
@@ -203,14 +204,6 @@ def endoscope_pose(spec: CheckSpec, ct, marks, calibration, bounds: PoseBounds):
     return geometry, pose
 
 
-def fle_from_fre(fre_mm: float, n: int) -> float:
-    """The fiducial localisation error's RMS from the fiducial registration error's
-    (Fitzpatrick, West and Maurer 1998: <FRE^2> = (1 - 2/N) <FLE^2> for a rigid fit in 3D)."""
-    if n <= 2:
-        raise InputError("bead registration", f"{n} beads: the FLE needs at least 3")
-    return float(fre_mm) * float(np.sqrt(n / (n - 2.0)))
-
-
 def _registered_beads(model, spec: CheckSpec):
     """The beads the photos found, in the object's order: (names, (K, 3) board mm)."""
     names = [n for n in spec.object.bead_names if n in model.beads_board_mm]
@@ -231,8 +224,12 @@ def _check_scale(registration, spec: CheckSpec) -> None:
                                     f"{SCALE_TOLERANCE:.0%}); is the square size right?")
 
 
-def measure(spec: CheckSpec, options: CheckOptions, work_dir, lap) -> CheckResult:
-    """Run every stage of the check (no output written); ``lap(name)`` after each."""
+def measure(spec: CheckSpec, options: CheckOptions, work_dir, lap, sfm=None) -> CheckResult:
+    """Run every stage of the check (no output written); ``lap(name)`` after each.
+
+    The CT and the endoscope pair are measured before the photos, so that a CT without
+    beads or a pair without the board is refused in seconds, not after COLMAP's minutes.
+    """
     from servct_reg.ct.io import read_ct
     from servct_reg.markups import read_marks
     from servct_reg.pngio import read_bgr8
@@ -249,37 +246,42 @@ def measure(spec: CheckSpec, options: CheckOptions, work_dir, lap) -> CheckResul
     geometry, pose = endoscope_pose(spec, ct, marks, calibration, options.bounds)
     lap("endoscope in CT")
 
-    sfm = SfMOptions(matching=options.matching, threads=options.threads, seed=options.seed)
-    model = photo_points.measure_object(spec.photos, spec.object, work_dir, sfm)
-    lap("photogrammetry")
-
     diameter = float(np.median([b.diameter_mm for b in spec.object.beads]))
     beads = ct_beads.find_ct_beads(ct, n_expected=spec.n_beads, diameter_mm=diameter)
     plane = ct_beads.board_plane(ct, beads)
     lap("beads in CT")
 
-    names, board_beads = _registered_beads(model, spec)
-    registration = landmarks.register_beads(board_beads, names, beads.centres_mm)
-    _check_scale(registration, spec)
-    corners_board = spec.object.corner_points()
-    fle = fle_from_fre(registration.fre_mm, len(names))
-    tre_mm = tre.predicted_tre(board_beads, corners_board, fle)
-    lap("registration and TRE")
-
-    corners_ct = frames.apply(registration.ct_from_board, corners_board)
-    distance = plane.signed_distance(corners_ct)
-    lap("chessboard in CT")
-
     corners_cam = endoscope_check.stereo_corners(left, right, calibration, spec.object.board,
                                                  sources=(str(spec.left), str(spec.right))).points
+    lap("endoscope pair")
+
+    sfm_options = SfMOptions(matching=options.matching, threads=options.threads, seed=options.seed)
+    model = photo_points.measure_object(spec.photos, spec.object, work_dir, sfm_options, sfm=sfm)
+    lap("photogrammetry")
+
+    names, board_beads = _registered_beads(model, spec)
+    registration = landmarks.register_beads(board_beads, names, beads.centres_mm,
+                                            source=f"{spec.ct} (beads) and {spec.photos}")
+    _check_scale(registration, spec)
+    corners_board = spec.object.corner_points()
+    matched = [names.index(n) for n, _ in registration.pairs]  # the fiducials the fit used
+    fle = tre.fle_from_fre(registration.fre_mm, len(matched))
+    tre_mm = tre.predicted_tre(board_beads[matched], corners_board, fle)
+    lap("registration and TRE")
+
+    on_plane = landmarks.board_on_plane(registration, corners_board, plane)
+    corners_ct, distance = on_plane.points_ct, on_plane.distances_mm
+    lap("chessboard in CT")
+
     check = endoscope_check.check_endoscope(corners_cam, corners_ct, pose)
-    lap("endoscope check")
+    lap("endoscope fit")
     return CheckResult(spec, calibration, ct, geometry, pose, model, beads, plane, registration,
                        np.asarray(tre_mm, dtype=np.float64), fle, corners_ct, distance,
                        np.asarray(corners_cam, dtype=np.float64), check, {})
 
 
-def run_check(spec: CheckSpec, out, options: CheckOptions | None = None, force: bool = False) -> CheckReport:
+def run_check(spec: CheckSpec, out, options: CheckOptions | None = None, force: bool = False,
+              sfm=None) -> CheckReport:
     """Run the calibration check of paper 2.5 on ``spec`` and write its report to ``out``.
 
     Parameters
@@ -293,6 +295,8 @@ def run_check(spec: CheckSpec, out, options: CheckOptions | None = None, force: 
     options : CheckOptions, optional
     force : bool
         Replace an existing ``out`` (never an input).
+    sfm : calibration_check.photogrammetry.SfMResult, optional
+        A COLMAP model of these photos already built (not rebuilt; tests share one).
 
     Returns
     -------
@@ -315,16 +319,13 @@ def run_check(spec: CheckSpec, out, options: CheckOptions | None = None, force: 
     lap = _Stopwatch()
     # COLMAP's database and models are work files: kept out of the output (not byte-stable).
     with tempfile.TemporaryDirectory(prefix="calibration-check-colmap.") as work:
-        result = measure(spec, options, Path(work), lap)
+        result = measure(spec, options, Path(work), lap, sfm=sfm)
     with atomic_dir(out, force=force, inputs=spec.inputs()) as tmp:
-        summary = write_report(tmp, result, options)
+        # report.md carries the seconds (like timings.json it differs between runs; report.json does not).
+        summary = write_report(tmp, result, options, seconds=dict(lap.seconds))
         lap("report")
-        seconds = {"stages": dict(lap.seconds), "total_seconds": round(time.perf_counter() - t0, 2)}
-        photo_seconds = getattr(result.photo_model, "seconds", None)
-        if photo_seconds:
-            seconds["photogrammetry"] = dict(photo_seconds)
-        from servct_reg.pipeline.extras import write_json
-
-        write_json(tmp / "timings.json", seconds)
+        seconds = {"stages": dict(lap.seconds), "total_seconds": round(time.perf_counter() - t0, 2),
+                   "photogrammetry": {k: round(float(v), 3) for k, v in result.photo_model.seconds.items()}}
+        (tmp / "timings.json").write_text(json.dumps(seconds, indent=2) + "\n", encoding="utf-8")
     result = replace(result, seconds=dict(lap.seconds))
     return CheckReport(out, summary, seconds, result)
