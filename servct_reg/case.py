@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import InputError
+from .pinhole import read_pinhole_offset
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,7 @@ class Case:
     scan: Path | None
     frames: tuple
     scan_landmarks: Path | None = None  # labelled points picked on the scan (its own frame)
+    pinhole_offset: Path | None = None  # the calibration check's pinhole offset JSON (servct_reg.pinhole)
 
     @property
     def folder(self) -> Path:
@@ -68,7 +70,8 @@ class Case:
 
 
 #: The keys each table of ``case.toml`` may hold (docs/case-format.md).
-TOP_KEYS = ("name", "experiment", "scope_angle_deg", "endoscope_diameter_mm", "calibration", "scan", "frames")
+TOP_KEYS = ("name", "experiment", "scope_angle_deg", "endoscope_diameter_mm", "calibration", "scan", "frames",
+            "pinhole_offset")
 CALIBRATION_KEYS = ("file", "chessboard_dir", "board", "square_mm")
 SCAN_KEYS = ("mesh", "landmarks")
 FRAME_KEYS = ("id", "ct", "left", "right", "images", "marks", "segmentation_edits", "manual_alignments",
@@ -314,6 +317,12 @@ def read_case(path) -> Case:
     scan_landmarks = _path(base, doc["scan"]["landmarks"], src, "scan landmarks") \
         if scan is not None and "landmarks" in doc["scan"] else None
 
+    # The measured pinhole offset (servct_reg.pinhole): read here so a bad file stops the build before any work.
+    pinhole = None
+    if "pinhole_offset" in doc:
+        pinhole = _path(base, doc["pinhole_offset"], src, "pinhole_offset file")
+        read_pinhole_offset(pinhole)
+
     raw_frames = doc.get("frames")
     if not isinstance(raw_frames, list) or not raw_frames:
         raise InputError(src, "no [[frames]] listed")
@@ -343,4 +352,4 @@ def read_case(path) -> Case:
             right=_path(base, f["right"], where, "right"), images=images, **optional))
     return Case(path, name, experiment, None if angle is None else float(angle),
                 None if diameter is None else float(diameter), calibration, scan,
-                tuple(sorted(frames, key=lambda fr: fr.id)), scan_landmarks)
+                tuple(sorted(frames, key=lambda fr: fr.id)), scan_landmarks, pinhole)

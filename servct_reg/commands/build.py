@@ -29,6 +29,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--texture", choices=("auto", "on", "off"), default=None,
                         help="use the case's textured scan in the alignment: auto (default: where the view "
                              "itself lacks texture and the scan's texture covers it), on, or off")
+    parser.add_argument("--pinhole-offset", choices=("start", "hold"), default=None, dest="pinhole_offset",
+                        help="with a case that names a pinhole_offset file (the calibration check's): start the "
+                             "shift along the shaft there and search about it (default), or hold it there")
 
 
 def _given(**values) -> dict:
@@ -48,7 +51,7 @@ def options_from_args(args):
         align=replace(options.align, **_given(n_starts=args.starts, seed=args.seed)),
         reference=replace(options.reference, **_given(visibility=args.visibility)),
         **_given(naming=args.naming, alignment=args.alignment, overlays=False if args.no_overlays else None,
-                 texture=args.texture),
+                 texture=args.texture, pinhole_offset_mode=args.pinhole_offset),
     )
 
 

@@ -15,6 +15,8 @@ import logging
 import os
 from dataclasses import dataclass, replace
 
+import numpy as np
+
 from ..calibration import StereoCalibration
 from ..case import FrameInputs
 from ..ct.endoscope import EndoscopeGeometry, EndoscopeOptions, locate_endoscope
@@ -134,6 +136,39 @@ def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptio
     return CTStage(ct, seg, mesh, geometry, marks, None if edits is None else os.fspath(edits))
 
 
+def tip_pose(initial_cam_from_ct, endoscope: EndoscopeGeometry, baseline_mm: float,
+             options: BuildOptions) -> ConstrainedPose:
+    """The constrained pose of the "tip" camera-centre rule, its shift counted from the pinhole offset.
+
+    With ``options.pinhole_offset_mm`` (the calibration check's measurement, paper
+    2.5) the shift's origin moves from the tip face to that depth behind it along
+    the shaft: the alignment starts there and its bounds are about it
+    (``pinhole_offset_mode`` "start"), or the shift is held there ("hold": zero
+    shift bounds). The pose's ``shift`` parameter is then the correction to the
+    measured offset.
+
+    Parameters
+    ----------
+    initial_cam_from_ct : (4, 4) array_like
+        The initial pose (its rotation is used).
+    endoscope : EndoscopeGeometry
+        The measured shaft axis and tip face centre.
+    baseline_mm : float
+        The calibrated baseline.
+    options : BuildOptions
+
+    Returns
+    -------
+    ConstrainedPose
+    """
+    offset = options.pinhole_offset_mm or 0.0
+    bounds = options.bounds
+    if options.pinhole_offset_mm is not None and options.pinhole_offset_mode == "hold":
+        bounds = replace(bounds, shift_mm=0.0)
+    tip = np.asarray(endoscope.tip_face_centre, dtype=np.float64) - offset * np.asarray(endoscope.axis)
+    return ConstrainedPose(initial_cam_from_ct, endoscope.axis, bounds, tip_centre=tip, baseline_mm=baseline_mm)
+
+
 @dataclass(frozen=True, eq=False)
 class FrameGeometry:
     """The CT side of one frame: what the alignment starts from (paper 2.3-2.4)."""
@@ -176,8 +211,7 @@ def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options:
         log.warning("frame %03d: no marks; camera points proposed from the tip geometry", inputs.id)
     init = initial_pose(marks)
     if options.camera_centre == "tip":
-        pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds,
-                               tip_centre=endoscope.tip_face_centre, baseline_mm=stereo.baseline)
+        pose = tip_pose(init.cam_from_ct, endoscope, stereo.baseline, options)
     else:  # "marks"
         pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds)
     lap("endoscope and marks")

@@ -15,6 +15,7 @@ from ..ct.segment import SegmentationOptions
 from ..ct.surface import SurfaceOptions
 from ..dataset import NAMINGS
 from ..errors import InputError
+from ..pinhole import MAX_OFFSET_MM, read_pinhole_offset
 from ..pose import PoseBounds
 from ..reference import ReferenceOptions
 from ..scan.reference import BEYOND_CT_MM
@@ -44,6 +45,12 @@ class BuildOptions:
     estimates: tuple = ("sgbm", "quasidense")  # independent disparities for the Bad3 outlier rule (one or more)
     alignment: str = "auto"  # "auto" (multi-start), "manual" (the case's file), or "both" pooled
     camera_centre: str = "tip"  # "tip": pinholes symmetric about the measured tip; "marks": the paper's clicked point
+    # The measured depth of the pinholes behind the tip face (the "tip" rule's axial shift, mm;
+    # docs/alignment.md): None keeps the shift's origin at the tip face; a case's
+    # ``pinhole_offset`` file fills it in (:func:`case_options`). "start": the alignment's
+    # shift is searched about it; "hold": the shift is held there.
+    pinhole_offset_mm: float | None = None
+    pinhole_offset_mode: str = "start"
     surface_level_hu: float | None = None  # iso-level of the surface; None: the tissue threshold (paper)
     naming: str = "reference"
     overlays: bool = True
@@ -60,6 +67,12 @@ class BuildOptions:
             check.instance(name, getattr(self, name), cls)
         check.choice("alignment", self.alignment, ("auto", "manual", "both"))
         check.choice("camera_centre", self.camera_centre, ("tip", "marks"))
+        check.choice("pinhole_offset_mode", self.pinhole_offset_mode, ("start", "hold"))
+        if self.pinhole_offset_mm is not None:
+            check.number("pinhole_offset_mm", self.pinhole_offset_mm, -MAX_OFFSET_MM, MAX_OFFSET_MM)
+            if self.camera_centre != "tip":
+                raise InputError("pinhole_offset_mm", "is counted from the measured tip face and applies only with "
+                                                      "camera_centre 'tip'")
         check.choice("naming", self.naming, tuple(NAMINGS))
         check.choice("texture", self.texture, ("auto", "on", "off"))
         check.number("rgb_beyond_ct_mm", self.rgb_beyond_ct_mm, 0, strict=True)
@@ -92,10 +105,30 @@ class BuildOptions:
 
 def case_options(case: Case, options: BuildOptions) -> BuildOptions:
     """``options`` with what the case file says about its endoscope (scope angle,
-    shaft diameter) filled in where the options leave it open."""
+    shaft diameter, the measured pinhole offset) filled in where the options leave it open.
+
+    Raises
+    ------
+    InputError
+        The case names a pinhole offset but the options use the "marks" camera-centre
+        rule (the offset is counted from the measured tip face, which that rule does
+        not use); or the options hold the shift at a pinhole offset that neither they
+        nor the case give.
+    """
     endo = options.endoscope
     if endo.scope_angle_deg is None and case.scope_angle_deg is not None:
         endo = replace(endo, scope_angle_deg=case.scope_angle_deg)
     if endo.shaft_diameter_mm is None and case.endoscope_diameter_mm is not None:
         endo = replace(endo, shaft_diameter_mm=case.endoscope_diameter_mm)
-    return replace(options, endoscope=endo)
+    offset = options.pinhole_offset_mm
+    if case.pinhole_offset is not None:
+        if options.camera_centre != "tip":
+            raise InputError(case.path, f"pinhole_offset {case.pinhole_offset.name} is the depth of the pinholes "
+                                        "behind the measured tip face; it applies only with camera_centre 'tip', "
+                                        f"not {options.camera_centre!r} (which keeps the clicked left-camera mark)")
+        if offset is None:
+            offset = read_pinhole_offset(case.pinhole_offset).offset_mm
+    if options.pinhole_offset_mode == "hold" and offset is None:
+        raise InputError(case.path, "holding the shift at the pinhole offset needs one: the case names no "
+                                    "pinhole_offset file")
+    return replace(options, endoscope=endo, pinhole_offset_mm=offset)
