@@ -23,12 +23,10 @@ from servct_reg.errors import InputError
 
 from ..object import CalibrationObject
 from .layout import Solid, solid
-from .raycast import BEAD, MISS, PLATE, POST, PRINT, TABLE, cast, print_albedo, shadowed
+from .raycast import MISS, PRINT, TABLE, cast, materials, print_albedo, shadowed
 
 TEXTURE_MM_PER_PX = 0.25
 TEXTURE_PX = 2048  # 512 mm of table, repeated beyond
-_PLASTIC = np.array([0.60, 0.62, 0.64])  # the plate (linear reflectance)
-_POST = np.array([0.75, 0.74, 0.70])
 _LIGHT = np.array([0.35, -0.45, -0.82])  # towards the room light (board frame: -z is up)
 _AMBIENT, _DIFFUSE = 0.35, 0.75
 
@@ -207,11 +205,6 @@ def sample_texture(texture, uv) -> np.ndarray:
     return out.reshape(-1, 3)[:n].astype(np.float64)
 
 
-def _srgb_to_linear(c):
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
 def _linear_to_srgb(c):
     c = np.clip(c, 0.0, 1.0)
     return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
@@ -236,25 +229,12 @@ def shade_hits(geom: Solid, origins, dirs, t, kind, index, normal, light_dir, te
     o = np.broadcast_to(np.asarray(origins, dtype=np.float64), d.shape)
     hit = kind != MISS
     p = o + np.where(hit, t, 0.0)[:, None] * d
-    albedo = np.zeros((n, 3))
-    spec = np.zeros(n)
-    shin = np.full(n, 20.0)
+    albedo, spec, shin = materials(geom, p, kind, index)
+    albedo = albedo[:, ::-1].copy()  # BGR
     m = kind == TABLE
     if m.any() and texture is not None:
         albedo[m] = sample_texture(texture, p[m, :2] / TEXTURE_MM_PER_PX)
         spec[m] = 0.03
-    m = kind == PLATE
-    albedo[m] = _PLASTIC[::-1]
-    spec[m] = 0.08
-    m = kind == PRINT
-    albedo[m] = print_albedo(geom, p[m, :2])[:, None] * np.array([0.97, 1.0, 1.0])
-    spec[m] = 0.04
-    m = kind == POST
-    albedo[m] = _POST[::-1]
-    spec[m] = 0.1
-    m = kind == BEAD
-    albedo[m] = _srgb_to_linear(geom.bead_rgb[index[m]][:, ::-1])
-    spec[m], shin[m] = 0.5, 60.0  # glazed ceramic
 
     light = np.broadcast_to(np.asarray(light_dir, dtype=np.float64), (n, 3))
     lambert = np.clip(np.einsum("ij,ij->i", normal, light), 0.0, None)

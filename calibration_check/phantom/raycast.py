@@ -170,6 +170,37 @@ def shadowed(geom: Solid, points, to_light) -> np.ndarray:
     return blocked
 
 
+# Linear RGB reflectance of the plastics (the beads' colours are their own).
+PLATE_RGB = np.array([0.64, 0.62, 0.60])
+POST_RGB = np.array([0.70, 0.74, 0.75])
+PAPER_RGB = np.array([1.0, 1.0, 0.97])
+
+
+def srgb_to_linear(c):
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def materials(geom: Solid, points, kind, index):
+    """Linear RGB albedo (N, 3), specular strength (N,) and Blinn-Phong exponent (N,)
+    of hits on the object (the table's texture is the caller's)."""
+    n = len(kind)
+    albedo = np.zeros((n, 3))
+    spec = np.zeros(n)
+    shin = np.full(n, 20.0)
+    m = kind == PLATE
+    albedo[m], spec[m] = PLATE_RGB, 0.08
+    m = kind == PRINT
+    albedo[m] = print_albedo(geom, points[m, :2])[:, None] * PAPER_RGB
+    spec[m] = 0.04
+    m = kind == POST
+    albedo[m], spec[m] = POST_RGB, 0.1
+    m = kind == BEAD
+    albedo[m] = srgb_to_linear(geom.bead_rgb[index[m]])
+    spec[m], shin[m] = 0.5, 60.0  # glazed ceramic
+    return albedo, spec, shin
+
+
 def print_albedo(geom: Solid, xy) -> np.ndarray:
     """Reflectance of the printed sheet at board (x, y): black squares, white paper."""
     s = geom.square_mm
