@@ -30,3 +30,65 @@ def phantom_expt1(tmp_path_factory):
 def phantom_expt2(tmp_path_factory):
     out = tmp_path_factory.mktemp("phantom_expt2") / "expt2"
     return PhantomCase(generate_phantom(out, PhantomOptions(experiment=2, frames=1, seed=0, preset="small")))
+
+
+class CheckSfM:
+    """Small-preset photos of the calibration object, their COLMAP model and the beads measured.
+
+    Attributes: ``photo_dir``, ``obj``, ``truth`` ({photo: (K, cam_from_board)}), ``sfm``
+    (SfMResult), ``model`` (PhotoModel), ``options`` (PhotoOptions).
+    """
+
+    def __init__(self, photo_dir, obj, truth, sfm, model, options):
+        self.photo_dir, self.obj, self.truth = photo_dir, obj, truth
+        self.sfm, self.model, self.options = sfm, model, options
+
+
+@pytest.fixture(scope="session")
+def check_sfm(tmp_path_factory):
+    """One pycolmap run per session (about 10 photos at 800x600; SIFT from full size)."""
+    import cv2
+
+    from calibration_check.phantom import default_object, render_photos
+    from calibration_check.photo_points import PhotoOptions, measure_object
+    from calibration_check.photogrammetry import SfMOptions, reconstruct
+
+    root = tmp_path_factory.mktemp("check_sfm")
+    photo_dir = root / "photos"
+    photo_dir.mkdir()
+    obj = default_object()
+    truth = {}
+    for name, bgr, K, cam_from_board in render_photos(obj, 10, (800, 600), seed=0):
+        ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        (photo_dir / name).write_bytes(data.tobytes())
+        truth[name] = (K, cam_from_board)
+    options = PhotoOptions(sfm=SfMOptions(first_octave=0, max_features=4096))
+    sfm = reconstruct(photo_dir, root / "colmap", options.sfm)
+    model = measure_object(photo_dir, obj, root / "colmap", options, sfm=sfm)
+    return CheckSfM(photo_dir, obj, truth, sfm, model, options)
+
+
+class CheckPhantom:
+    """The small-preset calibration-check phantom (Experiment 1, seed 0).
+
+    Attributes: ``result`` (CheckPhantomResult), ``root``, ``check_dir``, ``spec`` (the
+    CheckSpec of its check.toml), ``truth`` (CheckTruth).
+    """
+
+    def __init__(self, result):
+        from calibration_check.check_file import read_check
+        from calibration_check.phantom import load_check_truth
+
+        self.result, self.root = result, result.root
+        self.check_dir = result.root / "check"
+        self.spec = read_check(result.check_toml)
+        self.truth = load_check_truth(result.truth_dir)
+
+
+@pytest.fixture(scope="session")
+def check_phantom(tmp_path_factory):
+    """One calibration-check phantom per session (small preset: 10 photos at 800x600, ~1 mm CT)."""
+    from calibration_check.phantom import CheckPhantomOptions, generate_check_phantom
+
+    out = tmp_path_factory.mktemp("check_phantom") / "phantom"
+    return CheckPhantom(generate_check_phantom(out, CheckPhantomOptions(experiment=1, seed=0, preset="small")))
