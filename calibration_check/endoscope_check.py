@@ -33,7 +33,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from servct_reg import frames
-from servct_reg.calibration.corners import detect_chessboard, match_corner_order
+from servct_reg.calibration.corners import _grid_symmetries, detect_chessboard, match_corner_order
 from servct_reg.errors import InputError
 from servct_reg.jsonio import to_jsonable
 from servct_reg.outputs import atomic_file
@@ -202,6 +202,9 @@ class EndoscopeCheck:
     residuals_before_mm, residuals_after_mm : (N, 3) ndarray
         Per corner, stereo corner mapped to CT minus CT corner (CT mm).
     n_corners : int
+    corner_order : (N,) ndarray of int
+        The stereo corners' rows matched to the CT corners (``corners_cam[corner_order]``):
+        a detector may number the grid from another corner (see :func:`check_endoscope`).
     """
 
     rms_before_mm: float
@@ -223,6 +226,7 @@ class EndoscopeCheck:
     residuals_before_mm: np.ndarray
     residuals_after_mm: np.ndarray
     n_corners: int
+    corner_order: np.ndarray
 
     @property
     def distances_before_mm(self) -> np.ndarray:
@@ -243,6 +247,7 @@ class EndoscopeCheck:
         out = {k: to_jsonable(getattr(self, k)) for k in keys}
         out["rotation_deg_xyz"] = np.rad2deg(self.params[:3]).round(6).tolist()
         out["max_after_mm"] = float(self.distances_after_mm.max())
+        out["corners_renumbered"] = bool(np.any(self.corner_order != np.arange(self.n_corners)))
         out["distances_before_mm"] = self.distances_before_mm.round(6).tolist()
         out["distances_after_mm"] = self.distances_after_mm.round(6).tolist()
         return out
@@ -274,8 +279,18 @@ def _rms(residual_flat) -> float:
     return float(np.sqrt(np.mean(np.sum(residual_flat.reshape(-1, 3) ** 2, axis=1))))
 
 
+def _orders(n, board):
+    """Candidate numberings of the grid: its symmetries with the board's shape, else as given or reversed."""
+    if board is None:
+        return [np.arange(n), np.arange(n)[::-1]]  # a 180 degree turn of any grid reverses the order
+    cols, rows = (int(v) for v in board)
+    if cols * rows != n:
+        raise InputError("stereo corners", f"{n} corners, but a {cols}x{rows} board has {cols * rows}")
+    return _grid_symmetries((cols, rows))
+
+
 def check_endoscope(corners_cam, corners_ct, constrained: ConstrainedPose, bootstrap: int = BOOTSTRAP,
-                    seed: int = 0) -> EndoscopeCheck:
+                    seed: int = 0, board=None) -> EndoscopeCheck:
     """Compare the endoscope's reconstruction of the board with the CT, and fit the pinhole offset (paper 2.5).
 
     Parameters
@@ -292,6 +307,12 @@ def check_endoscope(corners_cam, corners_ct, constrained: ConstrainedPose, boots
         Bootstrap resamples of the corners for the offset's uncertainty (0: none).
     seed : int
         Seed of the bootstrap.
+    board : (int, int), optional
+        Inner corners (columns, rows). The chessboard detector may number the grid from
+        another corner than the board frame's origin (a planar grid looks the same turned
+        by 180 degrees or flipped over, so no rigid fit can tell); the numbering whose
+        rotations-only fit from the pose is best is used. Without ``board`` the order as
+        given and its reverse (the 180 degree turn) are tried.
 
     Returns
     -------
@@ -315,9 +336,11 @@ def check_endoscope(corners_cam, corners_ct, constrained: ConstrainedPose, boots
     lo, hi = constrained.lower_upper()
     zero = np.zeros(4)
     before = constrained.cam_from_ct(zero)
-    r_before = (frames.apply(frames.invert(before), cam) - ct)
 
-    rot_only = _fit(constrained, cam, ct, zero, lo, hi, free=3)  # the rotations alone, shift 0
+    fits = [(_fit(constrained, cam[order], ct, zero, lo, hi, free=3), order) for order in _orders(len(cam), board)]
+    rot_only, order = min(fits, key=lambda f: f[0].cost)  # the rotations alone, shift 0
+    cam = cam[order]
+    r_before = frames.apply(frames.invert(before), cam) - ct
     fit = _fit(constrained, cam, ct, rot_only.x, lo, hi)
     params = fit.x
     after = constrained.cam_from_ct(params)
@@ -348,7 +371,8 @@ def check_endoscope(corners_cam, corners_ct, constrained: ConstrainedPose, boots
         pinhole_offset_std_jacobian_mm=std_jac, pinhole_offset_std_bootstrap_mm=std_boot,
         params=params, rotation_deg=float(np.rad2deg(np.linalg.norm(params[:3]))), at_bound=at_bound,
         cam_from_ct_before=before, cam_from_ct_after=after,
-        residuals_before_mm=r_before, residuals_after_mm=fit.fun.reshape(-1, 3), n_corners=len(cam))
+        residuals_before_mm=r_before, residuals_after_mm=fit.fun.reshape(-1, 3), n_corners=len(cam),
+        corner_order=np.asarray(order))
 
 
 def write_pinhole_offset(path, check: EndoscopeCheck, force: bool = True, inputs=(), **provenance):

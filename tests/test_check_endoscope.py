@@ -85,6 +85,18 @@ def test_fit_recovers_a_known_pinhole_offset(shift_mm):
     assert not check.at_bound
 
 
+def test_a_grid_numbered_from_another_corner_is_renumbered():
+    cam, ct, pose, _, _ = _scene(3.0, seed=5)
+    grid = np.arange(54).reshape(6, 9)
+    for order, board in ((grid[::-1, ::-1].ravel(), None), (grid[:, ::-1].ravel(), (9, 6))):
+        check = check_endoscope(cam[order], ct, pose, bootstrap=0, board=board)
+        assert abs(check.pinhole_offset_mm - 3.0) < 0.05 and check.rms_after_mm < 0.05
+        assert np.array_equal(np.asarray(order)[check.corner_order], np.arange(54))
+        assert check.summary()["corners_renumbered"]
+    with pytest.raises(InputError, match="a 8x6 board has 48"):
+        check_endoscope(cam, ct, pose, board=(8, 6))
+
+
 def test_the_offset_uncertainty_grows_with_the_corner_noise():
     quiet = check_endoscope(*_scene(3.0, seed=2, noise_px=0.02)[:3], bootstrap=40)
     noisy = check_endoscope(*_scene(3.0, seed=2, noise_px=0.2)[:3], bootstrap=40)
@@ -137,3 +149,31 @@ def test_stereo_corners_refuses_a_pair_without_the_board():
 
     with pytest.raises(InputError, match="left.png: no 9x6 chessboard"):
         stereo_corners(blank, blank, _Cal(), (9, 6), sources=("left.png", "right.png"), rectified=True)
+
+
+def test_stereo_corners_on_rendered_pairs(phantom_expt1):
+    """The image path on real renders: the phantom's calibration chessboards (raw pairs through
+    its distorted rig), rectified with the case's own calibration, against the true board poses."""
+    from servct_reg.pipeline import load_calibration
+    from servct_reg.pngio import read_bgr8
+
+    case, truth_dir = phantom_expt1.case, phantom_expt1.result.truth_dir
+    calibration = load_calibration(case)
+    doc = json.loads((truth_dir / "truth.json").read_text())["calibration"]
+    board = tuple(int(n) for n in doc["board"].split("x"))
+    j, i = np.mgrid[0:board[1], 0:board[0]]
+    points = np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], 1) * doc["square_mm"]
+    folder = case.calibration.chessboard_dir
+    for k in (0, 5):
+        name = sorted(p.name for p in (folder / "left").iterdir())[k]
+        found = stereo_corners(read_bgr8(folder / "left" / name), read_bgr8(folder / "right" / name),
+                               calibration, board)
+        true = frames.apply(frames.rigid(calibration.R1, np.zeros(3)) @ np.asarray(doc["left_raw_from_board"][k]),
+                            points)
+        # the detector numbers this board from its far corner (a 180 degree turn of the grid)
+        err = min(np.sqrt(np.mean(np.sum((found.points[order] - true) ** 2, 1)))
+                  for order in (np.arange(len(true)), np.arange(len(true))[::-1]))
+        # measured 0.05-0.12 mm at 50-90 mm (a half-pixel slip of one eye would be ~0.4 mm)
+        assert err < 0.2
+        assert abs(similarity(true, found.points)[0] - 1) < 0.003
+        assert np.abs(found.row_error_px).max() < 0.5
