@@ -78,6 +78,11 @@ class CTBeadOptions:
         Largest RMS of the kept edge points about the sphere, as a fraction of the radius.
     min_inlier_fraction : float
         At least this fraction of a bead's edge points must fit the sphere.
+    streak_sigmas, streak_fraction : float
+        An edge point is streaked, and left out, when the CT two voxels outside the
+        sphere differs from the bead's background (or two voxels inside, from its
+        plateau) by more than ``streak_sigmas`` noise standard deviations and more
+        than ``streak_fraction`` of the bead's contrast.
     """
 
     threshold_hu: float | None = None
@@ -89,10 +94,12 @@ class CTBeadOptions:
     outlier_sigmas: float = 3.0
     max_fit_rms: float = 0.1
     min_inlier_fraction: float = 0.6
+    streak_sigmas: float = 4.0
+    streak_fraction: float = 0.05
 
     def __post_init__(self):
         for name in ("floor_hu", "diameter_tolerance", "min_diameter_mm", "max_diameter_mm", "max_elongation",
-                     "outlier_sigmas", "max_fit_rms", "min_inlier_fraction"):
+                     "outlier_sigmas", "max_fit_rms", "min_inlier_fraction", "streak_sigmas", "streak_fraction"):
             if not np.isfinite(getattr(self, name)):
                 raise InputError(name, "must be finite")
         if self.threshold_hu is not None and not np.isfinite(self.threshold_hu):
@@ -101,6 +108,8 @@ class CTBeadOptions:
             raise InputError("min_diameter_mm", "must be positive and below max_diameter_mm")
         if not 0 < self.diameter_tolerance < 1 or not 0 < self.min_inlier_fraction <= 1:
             raise InputError("diameter_tolerance", "diameter_tolerance and min_inlier_fraction must be in (0, 1)")
+        if self.streak_sigmas <= 0 or self.streak_fraction <= 0:
+            raise InputError("streak_sigmas", "streak_sigmas and streak_fraction must be > 0")
         if self.max_elongation < 1 or self.outlier_sigmas <= 0 or self.max_fit_rms <= 0:
             raise InputError("max_elongation", "max_elongation >= 1, outlier_sigmas and max_fit_rms > 0")
 
@@ -120,7 +129,9 @@ class CTBeads:
     centroids_mm : (K, 3) ndarray
         Intensity-weighted centroids (a diagnostic: streaks pull them).
     n_points, n_rejected : (K,) ndarray of int
-        Edge points kept and dropped as outliers.
+        Edge points kept and dropped (as streaked or as outliers of the fit).
+    n_streaked : (K,) ndarray of int
+        Edge points dropped as streaked.
     level_hu, peak_hu, background_hu : (K,) ndarray
         Each bead's half-maximum level, plateau and local background.
     threshold_hu : float
@@ -138,6 +149,7 @@ class CTBeads:
     centroids_mm: np.ndarray
     n_points: np.ndarray
     n_rejected: np.ndarray
+    n_streaked: np.ndarray
     level_hu: np.ndarray
     peak_hu: np.ndarray
     background_hu: np.ndarray
@@ -157,11 +169,11 @@ class CTBeads:
             "n_components": int(self.n_components),
             "beads": [
                 {"centre_mm": c.tolist(), "radius_mm": float(r), "fit_rms_mm": float(f),
-                 "centroid_mm": m.tolist(), "n_points": int(n), "n_rejected": int(x),
+                 "centroid_mm": m.tolist(), "n_points": int(n), "n_rejected": int(x), "n_streaked": int(st),
                  "level_hu": float(lv), "peak_hu": float(p), "background_hu": float(b)}
-                for c, r, f, m, n, x, lv, p, b in zip(
+                for c, r, f, m, n, x, st, lv, p, b in zip(
                     self.centres_mm, self.radii_mm, self.fit_rms_mm, self.centroids_mm, self.n_points,
-                    self.n_rejected, self.level_hu, self.peak_hu, self.background_hu)
+                    self.n_rejected, self.n_streaked, self.level_hu, self.peak_hu, self.background_hu)
             ],
             "rejected": [dict(r) for r in self.rejected],
         }
@@ -335,6 +347,12 @@ def _physical_positions(ct: CTVolume, zyx) -> np.ndarray:
     return ct.zyx_to_physical(zyx)
 
 
+def _sample(ct: CTVolume, roi, offset, points) -> np.ndarray:
+    """Trilinear CT values of a box (array ``roi`` starting at ``offset`` zyx) at LPS points."""
+    zyx = ct.physical_to_zyx(points) - offset
+    return ndimage.map_coordinates(roi, zyx.T, order=1, mode="nearest")
+
+
 def _box_around(ct: CTVolume, centre_mm, radius_mm):
     """Array slices (z, y, x) of the index box holding a ball; and whether it was clipped."""
     ijk = ct.physical_to_index(np.asarray(centre_mm, dtype=np.float64))
@@ -463,7 +481,8 @@ def find_ct_beads(image, n_expected=None, diameter_mm=None, options: CTBeadOptio
     return CTBeads(
         centres_mm=cols["centre"].reshape(-1, 3), radii_mm=cols["radius"], fit_rms_mm=cols["rms"],
         centroids_mm=cols["centroid"].reshape(-1, 3), n_points=cols["n_points"].astype(int),
-        n_rejected=cols["n_rejected"].astype(int), level_hu=cols["level"], peak_hu=cols["peak"],
+        n_rejected=cols["n_rejected"].astype(int), n_streaked=cols["n_streaked"].astype(int),
+        level_hu=cols["level"], peak_hu=cols["peak"],
         background_hu=cols["background"], threshold_hu=threshold, n_components=int(n),
         rejected=tuple(rejected), source=str(source),
     )
@@ -493,7 +512,8 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
     shell = (dist > r_guess + 2.0 * h_max) & ~others
     background = float(np.median(roi[shell]))
     core = (dist <= r_guess - 1.5 * h_max) & ~others
-    peak = float(np.median(roi[core])) if core.any() else float(roi[labels[box] == lab].max())
+    # The plateau: a low quantile of the core, which a bright streak through part of it does not lift.
+    peak = float(np.quantile(roi[core], 0.25)) if core.any() else float(roi[labels[box] == lab].max())
     if peak <= background:
         return "no plateau above its background"
     level = 0.5 * (background + peak)
@@ -506,6 +526,27 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
     pts = _physical_positions(ct, zyx + offset)
     centre, radius, rms, keep = fit_sphere(pts, options.outlier_sigmas, floor_mm=0.05 * h_min)
 
+    # Streaks: an edge point whose CT just outside (or inside) the sphere is not the
+    # bead's background (or plateau) sits where a streak crosses; its level crossing
+    # is shifted, so it is left out of the fit (keeping at least half of the points).
+    noise = _robust_sigma(roi[shell])
+    tolerance = max(options.streak_sigmas * noise, options.streak_fraction * (peak - background))
+    u = pts - centre
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    step = 2.0 * h_max
+    inner = np.maximum(radius - step, 0.5 * radius)
+    outside = _sample(ct, roi, offset, centre + u * (radius + step))
+    inside = _sample(ct, roi, offset, centre + u * inner)
+    disturbance = np.maximum(np.abs(outside - background), np.abs(inside - peak))
+    clean = disturbance <= tolerance
+    if clean.sum() < 0.5 * len(pts):
+        clean = disturbance <= np.quantile(disturbance, 0.5)
+    n_streaked = int((~clean).sum())
+    if n_streaked:
+        centre, radius, rms, kept = fit_sphere(pts[clean], options.outlier_sigmas, floor_mm=0.05 * h_min)
+        keep = np.zeros(len(pts), dtype=bool)
+        keep[np.flatnonzero(clean)[kept]] = True
+
     if diameter_mm is not None:
         tol = max(options.diameter_tolerance * diameter_mm, h_max)
         if abs(2.0 * radius - diameter_mm) > tol:
@@ -516,15 +557,17 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
         return "sphere fit left the component"
     if rms > options.max_fit_rms * radius + 0.05 * h_min:
         return f"not spherical (fit rms {rms:.2f} mm for radius {radius:.2f} mm)"
-    if keep.mean() < options.min_inlier_fraction:
-        return f"only {keep.mean():.0%} of its edge fits a sphere"
+    fits = keep.sum() / max(len(pts) - n_streaked, 1)  # of the points the streaks left
+    if fits < options.min_inlier_fraction:
+        return f"only {fits:.0%} of its edge fits a sphere"
 
     # The intensity-weighted centroid over the same neighbourhood, for comparison.
     window = (np.linalg.norm(grid - centre, axis=-1) <= radius + 1.5 * h_max) & ~others
     w = np.clip(roi - background, 0.0, peak - background) * window
     weighted = (grid * w[..., None]).reshape(-1, 3).sum(axis=0) / max(float(w.sum()), 1e-12)
     return {"centre": centre, "radius": radius, "rms": rms, "centroid": weighted, "n_points": int(keep.sum()),
-            "n_rejected": int((~keep).sum()), "level": level, "peak": peak, "background": background}
+            "n_rejected": int((~keep).sum()), "n_streaked": n_streaked, "level": level, "peak": peak,
+            "background": background}
 
 
 # -- the board's printed face ----------------------------------------------------------------------
