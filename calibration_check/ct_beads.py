@@ -627,7 +627,10 @@ def board_plane(image, beads=None, options: PlaneOptions = PlaneOptions(), sourc
 
     # Bright things (beads, metal) and their partial-volume halo are not plastic.
     steps = np.maximum(1, np.ceil(options.bead_clearance_mm / ct.spacing)).astype(int)[::-1]
-    bright = ndimage.binary_dilation(a > bright_hu, structure=np.ones((2 * steps + 1).tolist(), dtype=bool))
+    bright = (a > bright_hu).view(np.uint8)
+    for ax, step in enumerate(steps):  # a box dilation, one axis at a time
+        bright = ndimage.maximum_filter1d(bright, 2 * int(step) + 1, axis=ax)
+    bright = bright.view(bool)
     labels, n, boxes = _components((a > level) & ~bright)
     if n == 0:
         raise InputError(source, f"nothing above the air-plastic level {level:.0f} HU: no board in this CT")
@@ -646,6 +649,13 @@ def board_plane(image, beads=None, options: PlaneOptions = PlaneOptions(), sourc
         normal = -normal
 
     roi = a[box].astype(np.float64)
+    if options.plastic_hu is None:
+        # The plate's own interior is a better plastic level than the range's median
+        # (which partial-volume voxels and other plastics lower or raise).
+        interior = ndimage.binary_erosion(plate)
+        if interior.sum() >= 100:
+            plastic_hu = float(np.median(roi[interior]))
+            level = 0.5 * (air_hu + plastic_hu)
     grown = ndimage.binary_dilation(plate, iterations=2) & ~bright[box]
     zyx, near = level_crossings(roi, level, both=grown)
     pts = _physical_positions(ct, zyx + offset)
