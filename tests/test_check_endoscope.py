@@ -177,3 +177,28 @@ def test_stereo_corners_on_rendered_pairs(phantom_expt1):
         assert err < 0.2
         assert abs(similarity(true, found.points)[0] - 1) < 0.003
         assert np.abs(found.row_error_px).max() < 0.5
+
+
+def test_the_check_phantom_gives_its_pinhole_offset(check_phantom):
+    """Through the real images: the phantom's endoscope pair, its calib.json, its CT's endoscope
+    and marks; the CT corners from the truth's ct_from_board (the bead registration is tested
+    on its own)."""
+    from calibration_check.run import endoscope_pose, load_calibration
+    from servct_reg.ct.io import read_ct
+    from servct_reg.markups import read_marks
+    from servct_reg.pngio import read_bgr8
+
+    spec, truth = check_phantom.spec, check_phantom.truth
+    calibration = load_calibration(spec)
+    ct = read_ct(spec.ct)
+    _, pose = endoscope_pose(spec, ct, read_marks(spec.marks), calibration, PoseBounds())
+    found = stereo_corners(read_bgr8(spec.left), read_bgr8(spec.right), calibration, spec.object.board)
+    check = check_endoscope(found.points, truth.corners_ct, pose, board=spec.object.board)
+    # measured (experiment 1, seed 0): 4.207 mm against the true 4.204, residual 0.065 mm
+    # after and 3.6 mm before; the scale error 5.4 % before (offset / depth: 4.2 / 68 mm)
+    assert abs(check.pinhole_offset_mm - truth.pinhole_offset_mm) < 0.05
+    assert check.rms_after_mm < 0.15 and check.rms_before_mm > 1.0
+    depth = float(np.mean(found.points[:, 2]))
+    assert check.scale_error_before == pytest.approx(truth.pinhole_offset_mm / depth, rel=0.25)
+    assert abs(check.scale_error_after) < 2e-3
+    assert check.pinhole_offset_std_mm < 0.1
