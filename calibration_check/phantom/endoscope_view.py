@@ -114,7 +114,7 @@ def _sampler(geom, cam_from_board, light, options):
 
     def sample(dirs):
         length = np.linalg.norm(dirs, axis=1)
-        unit_board = (dirs / length[:, None]) @ R  # R.T @ d for each row
+        unit_board = np.einsum("nj,jk->nk", dirs / length[:, None], R)  # R.T @ d per row (einsum: no BLAS threads)
         tt, kind, index, normal = cast(geom, centre, unit_board, table=False)
         hit = kind != MISS
         points_board = centre + np.where(hit, tt, 0.0)[:, None] * unit_board
@@ -122,8 +122,9 @@ def _sampler(geom, cam_from_board, light, options):
         radiance = np.empty((len(dirs), 3))
         radiance[:] = options.background_rgb
         if hit.any():
-            pts_cam = frames.apply(cam_from_board, points_board[hit])
-            radiance[hit] = shade(pts_cam, normal[hit] @ R.T, albedo[hit], spec[hit], shin[hit], light, options)
+            pts_cam = np.einsum("nj,kj->nk", points_board[hit], R) + t
+            normals_cam = np.einsum("nj,kj->nk", normal[hit], R)
+            radiance[hit] = shade(pts_cam, normals_cam, albedo[hit], spec[hit], shin[hit], light, options)
         labels = kind * 16 + index + 1
         on_print = kind == PRINT
         labels[on_print] += 8 * (print_albedo(geom, points_board[on_print, :2]) < 0.5)

@@ -14,8 +14,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import functools
+
 import cv2
 import numpy as np
+import scipy.fft
 from scipy.ndimage import gaussian_filter
 
 from servct_reg import frames
@@ -165,14 +168,16 @@ def plan_photos(obj: CalibrationObject, n: int, size, seed: int) -> list:
 
 def _periodic_noise(rng, n, beta, low_cut=2.0):
     """Periodic (tileable) Gaussian noise with a 1/f**beta amplitude spectrum, unit variance."""
-    fx = np.fft.fftfreq(n) * n
-    f = np.hypot(fx[:, None], fx[None, :])
-    amp = np.where(f >= low_cut, np.maximum(f, 1.0) ** (-beta), 0.0)
-    spectrum = np.fft.fft2(rng.standard_normal((n, n))) * amp
-    field = np.fft.ifft2(spectrum).real
+    fy = np.fft.fftfreq(n) * n
+    fx = np.fft.rfftfreq(n) * n
+    f = np.hypot(fy[:, None], fx[None, :]).astype(np.float32)
+    amp = np.where(f >= low_cut, np.maximum(f, 1.0) ** np.float32(-beta), np.float32(0.0))
+    white = rng.standard_normal((n, n), dtype=np.float32)
+    field = scipy.fft.irfft2(scipy.fft.rfft2(white, workers=1) * amp, s=(n, n), workers=1)
     return (field / field.std()).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=2)
 def table_texture(seed: int) -> np.ndarray:
     """(TEXTURE_PX, TEXTURE_PX, 3) float32 linear BGR reflectance of the table: a
     speckled, granite-effect laminate with detail from 0.5 mm to 100 mm. It repeats
@@ -190,7 +195,9 @@ def table_texture(seed: int) -> np.ndarray:
     warm = np.array([0.30, 0.36, 0.44], np.float32)  # BGR of a beige-brown, low saturation
     tex = (0.25 + 0.85 * lum)[..., None] * warm
     tex[..., 2] *= 1.0 + 0.05 * _periodic_noise(rng, n, 2.0)
-    return np.clip(tex, 0.0, 1.0)
+    tex = np.clip(tex, 0.0, 1.0)
+    tex.setflags(write=False)  # cached: shared by every photo of this seed
+    return tex
 
 
 def sample_texture(texture, uv) -> np.ndarray:
@@ -280,7 +287,7 @@ def render_shot(obj: CalibrationObject, shot: PhotoShot, texture) -> np.ndarray:
         labels = np.empty(len(pix), dtype=np.int64)
         for a in range(0, len(pix), 400_000):
             q = pix[a:a + 400_000]
-            dirs = np.c_[q, np.ones(len(q))] @ (R.T @ Kinv).T
+            dirs = np.einsum("nj,kj->nk", np.c_[q, np.ones(len(q))], R.T @ Kinv)  # einsum: no BLAS threads
             dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
             tt, kind, index, normal = cast(geom, centre, dirs, table=True)
             out[a:a + len(q)] = shade_hits(geom, centre, dirs, tt, kind, index, normal, light, texture)
