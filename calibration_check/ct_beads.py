@@ -45,6 +45,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 
 from servct_reg.ct.io import CTVolume, from_sitk
 from servct_reg.errors import InputError
@@ -434,6 +435,10 @@ def find_ct_beads(image, n_expected=None, diameter_mm=None, options: CTBeadOptio
     # At any threshold above the half level a bead's component is at most the sphere
     # plus a voxel's shell; 2.5x allows for blur and noise.
     max_voxels = 2.5 * (np.pi / 6.0 * (d_max + h_max) ** 3) / voxel_mm3
+    # Well above the half level a bead keeps most of its volume; specks of a few voxels
+    # (streak or noise peaks next to the metal) are not beads.
+    d_min = float(diameter_mm) if diameter_mm is not None else options.min_diameter_mm
+    min_voxels = max(1.0, 0.05 * (np.pi / 6.0 * d_min**3) / voxel_mm3)
 
     if not np.any(a > options.floor_hu):
         raise InputError(source, f"no voxel above {options.floor_hu:.0f} HU: no ceramic beads in this CT")
@@ -455,6 +460,9 @@ def find_ct_beads(image, n_expected=None, diameter_mm=None, options: CTBeadOptio
 
         if comp.sum() > max_voxels:
             reject(f"too large for a bead ({volume:.0f} mm^3)")
+            continue
+        if comp.sum() < min_voxels:
+            reject(f"too small for a bead ({volume:.2f} mm^3)")
             continue
         if len(pts) >= 30:
             ev = np.linalg.eigvalsh(np.cov(pts.T))
@@ -526,21 +534,28 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
     pts = _physical_positions(ct, zyx + offset)
     centre, radius, rms, keep = fit_sphere(pts, options.outlier_sigmas, floor_mm=0.05 * h_min)
 
-    # Streaks: an edge point whose CT just outside (or inside) the sphere is not the
-    # bead's background (or plateau) sits where a streak crosses; its level crossing
-    # is shifted, so it is left out of the fit (keeping at least half of the points).
+    # Streaks and attachments (the post, the plate): an edge point near which the CT just
+    # outside the sphere is not the bead's background (or just inside, not its plateau)
+    # has its level crossing shifted by them, so it is left out of the fit. "Near" is
+    # within 1.5 voxels of its radial projection onto a shell 1.5-3 voxels outside; at
+    # least half of the points are kept (the least disturbed).
     noise = _robust_sigma(roi[shell])
     tolerance = max(options.streak_sigmas * noise, options.streak_fraction * (peak - background))
     u = pts - centre
     u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
-    step = 2.0 * h_max
-    inner = np.maximum(radius - step, 0.5 * radius)
-    outside = _sample(ct, roi, offset, centre + u * (radius + step))
-    inside = _sample(ct, roi, offset, centre + u * inner)
-    disturbance = np.maximum(np.abs(outside - background), np.abs(inside - peak))
-    clean = disturbance <= tolerance
+    d_fit = np.linalg.norm(grid - centre, axis=-1)
+    ring = (d_fit >= radius + 1.5 * h_max) & (d_fit <= radius + 3.0 * h_max)
+    disturbed = grid[ring & (np.abs(roi - background) > tolerance)]
+    reach_mm = 1.5 * h_max
+    if len(disturbed):
+        gap = cKDTree(disturbed).query(centre + u * (radius + 2.25 * h_max), distance_upper_bound=4 * reach_mm)[0]
+    else:
+        gap = np.full(len(pts), np.inf)
+    inside = _sample(ct, roi, offset, centre + u * np.maximum(radius - 2.0 * h_max, 0.5 * radius))
+    score = np.maximum(np.abs(inside - peak) / tolerance, reach_mm / np.maximum(gap, 1e-9))
+    clean = score <= 1.0
     if clean.sum() < 0.5 * len(pts):
-        clean = disturbance <= np.quantile(disturbance, 0.5)
+        clean = score <= np.quantile(score, 0.5)
     n_streaked = int((~clean).sum())
     if n_streaked:
         centre, radius, rms, kept = fit_sphere(pts[clean], options.outlier_sigmas, floor_mm=0.05 * h_min)
