@@ -274,13 +274,20 @@ def draw_ct(ct, plane, corners_ct, beads_ct, mapped_beads_ct=None, slab_mm=None,
     inside = (dist >= slab_mm[0]) & (dist <= slab_mm[1])
     floor = float(np.min(ct.array))
     mip = np.where(inside, ct.array, floor).max(axis=2 - axis)  # array axes are (k, j, i)
-    # The two remaining index axes, in (i, j, k) order, become the picture's (across, down).
+    # The two remaining index axes, in (i, j, k) order: the picture's columns (the smaller) and rows.
     keep = [a for a in range(3) if a != axis]
-    mip_img = _window(mip.astype(np.float64))
-    # mip's array axes are the remaining (k, j, i) axes in that order: rows = the larger index.
-    rows_axis, cols_axis = keep[1], keep[0]
+    cols_axis, rows_axis = keep
     pixel = np.asarray(ct.spacing, float)
-    scale = width / (mip_img.shape[1] * pixel[cols_axis])
+    # Cropped to the drawn points with a margin (the CT holds much air around the object).
+    drawn = np.vstack([np.asarray(corners_ct, float).reshape(-1, 3), np.asarray(beads_ct, float).reshape(-1, 3)])
+    ijk = ct.physical_to_index(drawn)
+    margin_mm = 15.0
+    lo = np.floor(ijk.min(axis=0) - margin_mm / pixel).astype(int)
+    hi = np.ceil(ijk.max(axis=0) + margin_mm / pixel).astype(int) + 1
+    r0, r1 = max(lo[rows_axis], 0), min(hi[rows_axis], mip.shape[0])
+    c0, c1 = max(lo[cols_axis], 0), min(hi[cols_axis], mip.shape[1])
+    mip_img = _window(mip[r0:r1, c0:c1].astype(np.float64))
+    scale = width / (mip_img.shape[1] * pixel[cols_axis])  # picture pixels per mm
     height = int(round(mip_img.shape[0] * pixel[rows_axis] * scale))
     big = cv2.resize(mip_img, (width, height), interpolation=cv2.INTER_LINEAR)
     img = np.full((height + 40, width, 3), 255, np.uint8)
@@ -288,8 +295,8 @@ def draw_ct(ct, plane, corners_ct, beads_ct, mapped_beads_ct=None, slab_mm=None,
 
     def to_px(points):
         ijk = ct.physical_to_index(np.asarray(points, float).reshape(-1, 3))
-        u = (ijk[:, cols_axis] + 0.5) * pixel[cols_axis] * scale
-        v = (ijk[:, rows_axis] + 0.5) * pixel[rows_axis] * scale + 40
+        u = (ijk[:, cols_axis] - c0 + 0.5) * pixel[cols_axis] * scale
+        v = (ijk[:, rows_axis] - r0 + 0.5) * pixel[rows_axis] * scale + 40
         return np.c_[u, v]
 
     for u, v in to_px(corners_ct):
@@ -301,6 +308,10 @@ def draw_ct(ct, plane, corners_ct, beads_ct, mapped_beads_ct=None, slab_mm=None,
         for u, v in to_px(mapped_beads_ct):
             cv2.drawMarker(img, (int(round(u)), int(round(v))), (60, 220, 60), cv2.MARKER_TILTED_CROSS, 12, 2,
                            cv2.LINE_AA)
+    bar = 10.0 * scale  # a 10 mm scale bar
+    y = img.shape[0] - 18
+    cv2.line(img, (20, y), (20 + int(round(bar)), y), _WHITE, 3, cv2.LINE_AA)
+    _text(img, "10 mm", (20, y - 8), 0.5, _WHITE)
     names = "ijk"
     _text(img, title or f"(b) CT slab MIP along {names[axis]} ({slab_mm[0]:.0f} to {slab_mm[1]:.0f} mm from the "
                         "board plane): mapped corners (orange), CT beads (red), photo beads mapped (green)",
@@ -308,13 +319,19 @@ def draw_ct(ct, plane, corners_ct, beads_ct, mapped_beads_ct=None, slab_mm=None,
     return img
 
 
-def _residual_panel(res_board, corners_board, cols_rows, title, magnify, across_scale_mm, size):
+def _residual_panel(res_board, corners_board, cols_rows, title, size):
+    """One panel of Fig. 5(c), with its own scales (the residual before the fit is often
+    ten times that after: one scale would hide the latter)."""
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)
     xy = np.asarray(corners_board, float)[:, :2]
-    project = _fit(xy, w, h, 80, top=60)
+    project = _fit(xy, w, h - 70, 80, top=60)
     p = project(xy)
     s = (project(np.array([[1.0, 0.0]])) - project(np.array([[0.0, 0.0]])))[0, 0]  # px per board mm
+    spacing = float(np.linalg.norm(xy[1] - xy[0]))
+    largest = max(float(np.percentile(np.linalg.norm(res_board[:, :2], axis=1), 95)), 1e-4)
+    magnify = _nice(0.6 * spacing / largest)  # the long arrows about half a square
+    across = _nice_up(max(float(np.max(np.abs(res_board[:, 2]))), 1e-4))
     cols, rows = cols_rows
     grid = p.reshape(rows, cols, 2)
     for r in range(rows):
@@ -322,47 +339,55 @@ def _residual_panel(res_board, corners_board, cols_rows, title, magnify, across_
     for c in range(cols):
         cv2.polylines(img, [grid[:, c].astype(np.int32)], False, (210, 210, 210), 1, cv2.LINE_AA)
     for (u, v), r in zip(p, res_board):
-        cv2.circle(img, (int(round(u)), int(round(v))), 7, _lut_colour(r[2] / across_scale_mm), -1, cv2.LINE_AA)
-        cv2.circle(img, (int(round(u)), int(round(v))), 7, _GREY, 1, cv2.LINE_AA)
+        centre = (int(round(u)), int(round(v)))
+        cv2.circle(img, centre, 8, _lut_colour(r[2] / across), -1, cv2.LINE_AA)
+        cv2.circle(img, centre, 8, _GREY, 1, cv2.LINE_AA)
         tip = np.array([u, v]) + r[:2] * s * magnify
-        cv2.arrowedLine(img, (int(round(u)), int(round(v))), (int(round(tip[0])), int(round(tip[1]))), _BLACK, 1,
-                        cv2.LINE_AA, tipLength=0.25)
+        cv2.arrowedLine(img, centre, (int(round(tip[0])), int(round(tip[1]))), _BLACK, 1, cv2.LINE_AA,
+                        tipLength=0.25)
     rms3 = _rms(np.linalg.norm(res_board, axis=1))
-    _text(img, title, (12, 24), 0.6)
+    _text(img, title, (12, 24), 0.55)
     _text(img, f"RMS {rms3:.3f} mm (in plane {_rms(np.linalg.norm(res_board[:, :2], axis=1)):.3f}, "
-               f"across {_rms(res_board[:, 2]):.3f})", (12, 48), 0.5)
+               f"across {_rms(res_board[:, 2]):.3f}); arrows x{magnify:g}", (12, 48), 0.5)
+    x0, y0 = 12, h - 52
+    for k in (-1, -0.5, 0, 0.5, 1):
+        cv2.rectangle(img, (x0, y0), (x0 + 44, y0 + 16), _lut_colour(k), -1)
+        cv2.rectangle(img, (x0, y0), (x0 + 44, y0 + 16), _GREY, 1)
+        _text(img, f"{k * across:+.3g}", (x0 + 2, y0 + 32), 0.4)
+        x0 += 48
+    _text(img, "mm across the board", (x0 + 8, y0 + 13), 0.45)
     return img
 
 
-def draw_endoscope(res_before, res_after, corners_board, cols_rows, rms_before, rms_after, offset_mm, offset_std_mm,
-                   size=(620, 560)):
+def _nice(x: float) -> float:
+    """The largest of 1, 2, 5 x 10^k not above ``x`` (at least 1)."""
+    if x <= 1:
+        return 1.0
+    k = 10.0 ** math.floor(math.log10(x))
+    return max(m * k for m in (1, 2, 5) if m * k <= x)
+
+
+def _nice_up(x: float) -> float:
+    """The smallest of 1, 2, 5 x 10^k not below ``x``."""
+    k = 10.0 ** math.floor(math.log10(x))
+    return min(m * k for m in (1, 2, 5, 10) if m * k >= x)
+
+
+def draw_endoscope(res_before, res_after, corners_board, cols_rows, offset_mm, offset_std_mm, size=(620, 600)):
     """Fig. 5(c): the endoscope's chessboard against the CT's, before and after the fit.
 
-    Two panels in board coordinates with the same magnification: each corner's residual
-    (endoscope minus CT) as an arrow (its component in the board plane, magnified) and a
-    colour (across the plane: blue towards the printed side, red into the board).
+    Two panels in board coordinates: each corner's residual (endoscope minus CT) as an
+    arrow (its component in the board plane, magnified) and a colour (across the plane:
+    blue towards the printed side, red into the board), each panel with its own scales.
     """
-    both = np.vstack([res_before, res_after])
-    largest = float(np.percentile(np.linalg.norm(both[:, :2], axis=1), 95)) or 1e-3
-    cols, rows = cols_rows
-    spacing = float(np.linalg.norm(np.asarray(corners_board)[1] - np.asarray(corners_board)[0]))
-    magnify = float(max(1, round(0.5 * spacing / largest)))  # the long arrows about half a square
-    across = max(float(np.percentile(np.abs(both[:, 2]), 95)), 1e-3)
-    left = _residual_panel(res_before, corners_board, cols_rows, "before the fit (CT endoscope tip + marks)",
-                           magnify, across, size)
+    left = _residual_panel(res_before, corners_board, cols_rows, "before the fit: pose from the CT tip and the marks",
+                           size)
     right = _residual_panel(res_after, corners_board, cols_rows,
-                            f"after: pinhole {offset_mm:.3f} +/- {offset_std_mm:.3f} mm behind the tip",
-                            magnify, across, size)
-    img = np.hstack([left, np.full((size[1], 6, 3), 255, np.uint8), right])
-    foot = np.full((70, img.shape[1], 3), 255, np.uint8)
-    _text(foot, f"(c) endoscope reconstruction of the chessboard minus the CT chessboard points, board axes; "
-                f"arrows x{magnify:g} (in the board plane)", (12, 22), 0.5)
-    x0 = 12
-    for t in (-1, -0.5, 0, 0.5, 1):
-        cv2.rectangle(foot, (x0, 36), (x0 + 40, 54), _lut_colour(t), -1)
-        _text(foot, f"{t * across:+.2f}", (x0 + 2, 68), 0.4)
-        x0 += 46
-    _text(foot, "mm across the board (+: into it)", (x0 + 10, 52), 0.5)
+                            f"after: pinholes {offset_mm:.3f} +/- {offset_std_mm:.3f} mm behind the tip face", size)
+    img = np.hstack([left, np.full((size[1], 6, 3), 225, np.uint8), right])
+    foot = np.full((34, img.shape[1], 3), 255, np.uint8)
+    _text(foot, "(c) the endoscope's reconstruction of the chessboard minus the CT chessboard points (mapped by the "
+                "beads), in board axes", (12, 22), 0.5)
     return np.vstack([img, foot])
 
 
@@ -387,8 +412,7 @@ def figures(result) -> dict:
     corners_board = obj.corner_points()
     before = residuals_board(chk.cam_from_ct_before, result.corners_cam, result.corners_ct, reg.ct_from_board)
     after = residuals_board(chk.cam_from_ct_after, result.corners_cam, result.corners_ct, reg.ct_from_board)
-    c = draw_endoscope(before, after, corners_board, obj.board, chk.rms_before_mm, chk.rms_after_mm,
-                       chk.pinhole_offset_mm, chk.pinhole_offset_std_mm)
+    c = draw_endoscope(before, after, corners_board, obj.board, chk.pinhole_offset_mm, chk.pinhole_offset_std_mm)
     return {"a": a, "b": b, "c": c}
 
 
@@ -456,7 +480,7 @@ def write_report(folder, result, options, seconds=None) -> dict:
         (folder / "figures").mkdir()
         for key, img in figures(result).items():
             write_bgr8(folder / "figures" / FIGURES[key], img)
-    write_pinhole_offset(folder / "pinhole_offset.json", result.check, check=result.spec.name,
+    write_pinhole_offset(folder / "pinhole_offset.json", result.check, check_name=result.spec.name,
                          experiment=result.spec.experiment, check_file=result.spec.path.name)
     (folder / "report.md").write_text(_markdown(doc, seconds or {}), encoding="utf-8")
     return doc

@@ -110,7 +110,8 @@ class CheckResult:
     plane_distance_mm : (N,) ndarray
         Their signed distance to the CT board plane (positive: out of the printed face).
     corners_cam : (N, 3) ndarray
-        The endoscope's reconstruction of the corners (rectified left camera, mm).
+        The endoscope's reconstruction of the corners (rectified left camera, mm), in the
+        board's corner order (row k matches ``corners_ct[k]``).
     check : calibration_check.endoscope_check.EndoscopeCheck
     seconds : dict
         Seconds per stage.
@@ -273,7 +274,8 @@ def measure(spec: CheckSpec, options: CheckOptions, work_dir, lap, sfm=None) -> 
     corners_ct, distance = on_plane.points_ct, on_plane.distances_mm
     lap("chessboard in CT")
 
-    check = endoscope_check.check_endoscope(corners_cam, corners_ct, pose)
+    check = endoscope_check.check_endoscope(corners_cam, corners_ct, pose, board=spec.object.board)
+    corners_cam = np.asarray(corners_cam, dtype=np.float64)[check.corner_order]  # renumbered as the board's
     lap("endoscope fit")
     return CheckResult(spec, calibration, ct, geometry, pose, model, beads, plane, registration,
                        np.asarray(tre_mm, dtype=np.float64), fle, corners_ct, distance,
