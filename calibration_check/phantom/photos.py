@@ -213,8 +213,9 @@ def sample_texture(texture, uv) -> np.ndarray:
 
 
 def _linear_to_srgb(c):
-    c = np.clip(c, 0.0, 1.0)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+    c = np.clip(c, np.float32(0.0), np.float32(1.0))
+    return np.where(c <= 0.0031308, np.float32(12.92) * c,
+                    np.float32(1.055) * np.power(c, np.float32(1 / 2.4)) - np.float32(0.055))
 
 
 def shade_hits(geom: Solid, origins, dirs, t, kind, index, normal, light_dir, texture=None, shadows=True):
@@ -326,8 +327,9 @@ def render_shot(obj: CalibrationObject, shot: PhotoShot, texture) -> np.ndarray:
         img = cv2.filter2D(img, -1, _motion_kernel(shot.motion_px, shot.motion_angle_deg), borderType=cv2.BORDER_REFLECT)
     rng = np.random.default_rng([shot.seed, 0x5E45])
     img = np.clip(img, 0.0, 1.0)
-    img = img + rng.normal(0.0, 1.0, img.shape) * np.sqrt(0.00002 + 0.0004 * img)  # read + shot noise
-    out = _linear_to_srgb(img) * 255.0 + rng.uniform(-0.5, 0.5, img.shape)
+    noise = rng.standard_normal(img.shape, dtype=np.float32)
+    img = img + noise * np.sqrt(np.float32(0.00002) + np.float32(0.0004) * img)  # read + shot noise
+    out = _linear_to_srgb(img) * np.float32(255.0) + rng.uniform(-0.5, 0.5, img.shape).astype(np.float32)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 

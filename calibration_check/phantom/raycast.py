@@ -44,18 +44,22 @@ def _post(o, d, xy, radius, z_top):
 
 
 def _box(o, d, lo, hi):
-    """Entry distance into an axis-aligned box and the axis of the entry face."""
+    """Entry distance into an axis-aligned box and the axis of the entry face (slabs, one axis at a time)."""
+    n = len(d)
+    entry = np.full(n, -np.inf)
+    leave = np.full(n, np.inf)
+    axis = np.zeros(n, dtype=np.int64)
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d
-        t1 = (lo - o) * inv
-        t2 = (hi - o) * inv
-    tmin = np.minimum(t1, t2)
-    tmax = np.maximum(t1, t2)
-    tmin = np.where(np.isnan(tmin), -np.inf, tmin)
-    tmax = np.where(np.isnan(tmax), np.inf, tmax)
-    entry = tmin.max(axis=1)
-    leave = tmax.min(axis=1)
-    axis = tmin.argmax(axis=1)
+        for a in range(3):
+            inv = 1.0 / d[:, a]
+            t1 = (lo[a] - o[:, a]) * inv
+            t2 = (hi[a] - o[:, a]) * inv
+            near = np.fmin(t1, t2)  # fmin/fmax skip the NaN of a ray along a slab face
+            farther = np.fmax(t1, t2)
+            later = near > entry
+            entry = np.where(later, near, entry)
+            axis[later] = a
+            leave = np.fmin(leave, farther)
     hit = (entry <= leave) & (entry > 1e-9)
     return np.where(hit, entry, np.inf), axis
 
