@@ -14,14 +14,18 @@ beads in four steps:
 2. **Components** (face connectivity) and **size filtering**: a component larger
    than a bead (the endoscope, a metal rod) or elongated is rejected.
 3. **Sub-voxel centre.** Around each candidate, the local background (median of a
-   shell outside the bead) and the plateau (median of the core) set the bead's own
-   half-maximum level; the points where the linearly interpolated CT crosses that
-   level between face neighbours are the partial-volume edge of the sphere. A
-   sphere is fitted to them by geometric least squares, robustly (a soft-L1 start,
-   then refits that drop the points beyond ``outlier_sigmas`` robust standard
-   deviations): a streak moves the edge only where it crosses, and those points
-   are dropped, where an intensity-weighted centroid is pulled along the streak
-   (the centroid is kept as a diagnostic).
+   shell outside the bead) and the plateau (a low quantile of the core) set the bead's
+   own half-maximum level; the points where the linearly interpolated CT crosses that
+   level between face neighbours are the partial-volume edge of the sphere. A sphere is
+   fitted to them by geometric least squares, robustly (a soft-L1 start, then refits
+   that drop the points beyond ``outlier_sigmas`` robust standard deviations). Edge
+   points where a streak crosses, or where the bead touches its post, are left out
+   first: those near which the CT just outside the sphere is not the bead's background
+   (or just inside, not its plateau). The edge fit then starts a fit of a
+   partial-volume sphere model to the undisturbed voxels themselves
+   (:func:`refine_sphere`, robust loss), which removes the edge fit's dependence on
+   where the samples fall across a one-voxel edge. An intensity-weighted centroid is
+   kept as a diagnostic: streaks and posts pull it.
 4. **Acceptance**: the fitted diameter within ``diameter_tolerance`` of the
    expected one (when known), a small fit RMS, enough edge points kept, and the
    sphere inside the volume.
@@ -45,6 +49,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 from scipy.optimize import least_squares
+from scipy.special import ndtr
 from scipy.spatial import cKDTree
 
 from servct_reg.ct.io import CTVolume, from_sitk
@@ -84,6 +89,9 @@ class CTBeadOptions:
         sphere differs from the bead's background (or two voxels inside, from its
         plateau) by more than ``streak_sigmas`` noise standard deviations and more
         than ``streak_fraction`` of the bead's contrast.
+    refine : bool
+        Refine the edge fit by fitting a partial-volume sphere to the voxels
+        (:func:`refine_sphere`); False keeps the edge fit.
     """
 
     threshold_hu: float | None = None
@@ -97,6 +105,7 @@ class CTBeadOptions:
     min_inlier_fraction: float = 0.6
     streak_sigmas: float = 4.0
     streak_fraction: float = 0.05
+    refine: bool = True
 
     def __post_init__(self):
         for name in ("floor_hu", "diameter_tolerance", "min_diameter_mm", "max_diameter_mm", "max_elongation",
@@ -124,11 +133,15 @@ class CTBeads:
     centres_mm : (K, 3) ndarray
         Sphere-fit centres (the measurement).
     radii_mm : (K,) ndarray
-        Fitted radii (of the half-maximum surface).
+        Fitted radii (of the sphere; of its half-maximum surface without the refinement).
     fit_rms_mm : (K,) ndarray
         RMS distance of the kept edge points from the sphere.
     centroids_mm : (K, 3) ndarray
-        Intensity-weighted centroids (a diagnostic: streaks pull them).
+        Intensity-weighted centroids (a diagnostic: streaks and posts pull them).
+    edge_centres_mm : (K, 3) ndarray
+        The edge fit's centres, before the intensity-model refinement.
+    model_rms_hu : (K,) ndarray
+        Robust RMS of the refinement's value residuals (NaN without it).
     n_points, n_rejected : (K,) ndarray of int
         Edge points kept and dropped (as streaked or as outliers of the fit).
     n_streaked : (K,) ndarray of int
@@ -148,6 +161,8 @@ class CTBeads:
     radii_mm: np.ndarray
     fit_rms_mm: np.ndarray
     centroids_mm: np.ndarray
+    edge_centres_mm: np.ndarray
+    model_rms_hu: np.ndarray
     n_points: np.ndarray
     n_rejected: np.ndarray
     n_streaked: np.ndarray
@@ -170,10 +185,12 @@ class CTBeads:
             "n_components": int(self.n_components),
             "beads": [
                 {"centre_mm": c.tolist(), "radius_mm": float(r), "fit_rms_mm": float(f),
-                 "centroid_mm": m.tolist(), "n_points": int(n), "n_rejected": int(x), "n_streaked": int(st),
+                 "centroid_mm": m.tolist(), "edge_centre_mm": ec.tolist(), "n_points": int(n),
+                 "n_rejected": int(x), "n_streaked": int(st),
                  "level_hu": float(lv), "peak_hu": float(p), "background_hu": float(b)}
-                for c, r, f, m, n, x, st, lv, p, b in zip(
-                    self.centres_mm, self.radii_mm, self.fit_rms_mm, self.centroids_mm, self.n_points,
+                for c, r, f, m, ec, n, x, st, lv, p, b in zip(
+                    self.centres_mm, self.radii_mm, self.fit_rms_mm, self.centroids_mm, self.edge_centres_mm,
+                    self.n_points,
                     self.n_rejected, self.n_streaked, self.level_hu, self.peak_hu, self.background_hu)
             ],
             "rejected": [dict(r) for r in self.rejected],
@@ -488,7 +505,8 @@ def find_ct_beads(image, n_expected=None, diameter_mm=None, options: CTBeadOptio
     cols = {k: np.array([f[k] for f in found]) for k in found[0]}
     return CTBeads(
         centres_mm=cols["centre"].reshape(-1, 3), radii_mm=cols["radius"], fit_rms_mm=cols["rms"],
-        centroids_mm=cols["centroid"].reshape(-1, 3), n_points=cols["n_points"].astype(int),
+        centroids_mm=cols["centroid"].reshape(-1, 3), edge_centres_mm=cols["edge_centre"].reshape(-1, 3),
+        model_rms_hu=cols["model_rms"], n_points=cols["n_points"].astype(int),
         n_rejected=cols["n_rejected"].astype(int), n_streaked=cols["n_streaked"].astype(int),
         level_hu=cols["level"], peak_hu=cols["peak"],
         background_hu=cols["background"], threshold_hu=threshold, n_components=int(n),
@@ -551,8 +569,10 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
         gap = cKDTree(disturbed).query(centre + u * (radius + 2.25 * h_max), distance_upper_bound=4 * reach_mm)[0]
     else:
         gap = np.full(len(pts), np.inf)
-    inside = _sample(ct, roi, offset, centre + u * np.maximum(radius - 2.0 * h_max, 0.5 * radius))
-    score = np.maximum(np.abs(inside - peak) / tolerance, reach_mm / np.maximum(gap, 1e-9))
+    score = reach_mm / np.maximum(gap, 1e-9)
+    if radius >= 4.0 * h_max:  # a plateau two voxels deep: a dark or bright streak inside shows there
+        inside = _sample(ct, roi, offset, centre + u * (radius - 2.0 * h_max))
+        score = np.maximum(score, np.abs(inside - peak) / tolerance)
     clean = score <= 1.0
     if clean.sum() < 0.5 * len(pts):
         clean = score <= np.quantile(score, 0.5)
@@ -561,6 +581,15 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
         centre, radius, rms, kept = fit_sphere(pts[clean], options.outlier_sigmas, floor_mm=0.05 * h_min)
         keep = np.zeros(len(pts), dtype=bool)
         keep[np.flatnonzero(clean)[kept]] = True
+    edge_centre = centre
+    model_rms = float("nan")
+    if options.refine:
+        usable = (np.linalg.norm(grid - centre, axis=-1) <= radius + 2.5 * h_max) & ~others
+        usable &= _undisturbed(grid, centre, radius, h_max, disturbed, reach_mm)
+        if usable.sum() >= 20:
+            centre, radius, model_rms = refine_sphere(ct, grid[usable], roi[usable], centre, radius, background,
+                                                      peak, saturation=float(a.max()), noise=noise)
+            rms = float(np.sqrt(np.mean((np.linalg.norm(pts[keep] - centre, axis=1) - radius) ** 2)))
 
     if diameter_mm is not None:
         tol = max(options.diameter_tolerance * diameter_mm, h_max)
@@ -580,9 +609,55 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
     window = (np.linalg.norm(grid - centre, axis=-1) <= radius + 1.5 * h_max) & ~others
     w = np.clip(roi - background, 0.0, peak - background) * window
     weighted = (grid * w[..., None]).reshape(-1, 3).sum(axis=0) / max(float(w.sum()), 1e-12)
-    return {"centre": centre, "radius": radius, "rms": rms, "centroid": weighted, "n_points": int(keep.sum()),
+    return {"centre": centre, "radius": radius, "rms": rms, "centroid": weighted, "edge_centre": edge_centre,
+            "model_rms": model_rms, "n_points": int(keep.sum()),
             "n_rejected": int((~keep).sum()), "n_streaked": n_streaked, "level": level, "peak": peak,
             "background": background}
+
+
+def _undisturbed(grid, centre, radius, h_max, disturbed, reach_mm):
+    """Voxels whose radial projection onto the outer shell is farther than ``reach_mm`` from
+    every disturbed shell voxel (streaks, posts): the voxels the bead alone explains."""
+    out = np.ones(grid.shape[:-1], dtype=bool)
+    if not len(disturbed):
+        return out
+    u = grid - centre
+    u /= np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
+    q = (centre + u * (radius + 2.25 * h_max)).reshape(-1, 3)
+    gap = cKDTree(disturbed).query(q, distance_upper_bound=4 * reach_mm)[0]
+    return (gap >= reach_mm).reshape(out.shape)
+
+
+def refine_sphere(ct: CTVolume, points, values, centre, radius, background, peak, saturation=np.inf, noise=1.0):
+    """Fit a partial-volume sphere to CT values: centre, radius, background, plateau, blur.
+
+    The model is ``b + (p - b) * Phi((R - |x - c|) / sigma(n))`` (clipped at the
+    scanner's ``saturation``), with ``sigma(n)^2 = k * sum_i (n . d_i)^2 h_i^2`` the
+    blur along the surface normal ``n`` (voxel ``h_i`` along grid axis ``d_i``: thick
+    slices blur surfaces facing along them more; ``k`` is fitted, 1/12 for the box
+    alone). A robust (soft-L1) loss keeps a streak's voxels from pulling it. It starts
+    from the edge fit and removes that fit's dependence on where the voxel samples fall
+    on the edge (linear interpolation across a one-voxel edge).
+
+    Returns
+    -------
+    centre (3,), radius, robust RMS of the value residuals (HU)
+    """
+    points = np.asarray(points, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    h2 = ct.spacing**2
+
+    def model(x):
+        d = points - x[:3]
+        r = np.linalg.norm(d, axis=1)
+        n = d / np.maximum(r, 1e-12)[:, None]
+        sigma = np.sqrt(np.exp(x[6]) * ((n @ ct.direction) ** 2 @ h2))
+        return np.minimum(x[4] + (x[5] - x[4]) * ndtr((x[3] - r) / np.maximum(sigma, 1e-6)), saturation)
+
+    x0 = np.r_[centre, radius, background, peak, np.log(0.17)]
+    fit = least_squares(lambda x: model(x) - values, x0, loss="soft_l1", f_scale=3.0 * max(noise, 1.0),
+                        x_scale=np.r_[np.full(4, 0.1), 100.0, 100.0, 0.1])
+    return fit.x[:3].copy(), float(fit.x[3]), 1.4826 * float(np.median(np.abs(fit.fun)))
 
 
 # -- the board's printed face ----------------------------------------------------------------------

@@ -169,14 +169,16 @@ def test_bead_centres_sub_voxel_despite_streak_and_metal(scene, beads):
     assert len(set(idx.tolist())) == 6
     clean = np.arange(6) != scene.streaked
     # Voxels 0.45 x 0.55 x 0.8 mm: a half-voxel slip is 0.22-0.4 mm.
-    assert err[clean].max() < 0.03, err
+    assert err[clean].max() < 0.015, err
     assert err[scene.streaked] < 0.06, err
-    # The streak pulls the intensity centroid several times further than the sphere fit.
+    # The edge fit alone (before the intensity-model refinement) is close, and the streak
+    # pulls the intensity centroid several times further than either.
+    edge_err, _ = _matched(scene, beads.edge_centres_mm)
+    assert edge_err[clean].max() < 0.03 and edge_err[scene.streaked] < 0.06, edge_err
     centroid_err, _ = _matched(scene, beads.centroids_mm)
-    assert centroid_err[scene.streaked] > 2.5 * err[scene.streaked]
+    assert centroid_err[scene.streaked] > 2.5 * max(err[scene.streaked], edge_err[scene.streaked])
     assert beads.n_streaked[idx[scene.streaked]] > 3 * np.median(beads.n_streaked[idx[clean]])
-    # The half-maximum surface of a 2 mm sphere: its radius, less the blur's curvature shift.
-    np.testing.assert_allclose(beads.radii_mm, DIAMETER / 2, atol=0.05)
+    np.testing.assert_allclose(beads.radii_mm, DIAMETER / 2, atol=0.02)
     assert np.all(beads.fit_rms_mm < 0.05)
     # The metal rod was seen and rejected by size.
     assert [r["reason"].split(" (")[0] for r in beads.rejected] == ["too large for a bead"]
@@ -213,7 +215,7 @@ def test_coarse_isotropic_voxels():
     found = find_ct_beads(coarse.image, diameter_mm=DIAMETER)
     err, _ = _matched(coarse, found.centres_mm)
     clean = np.arange(6) != coarse.streaked
-    assert err[clean].max() < 0.1 and err[coarse.streaked] < 0.2, err
+    assert err[clean].max() < 0.04 and err[coarse.streaked] < 0.12, err
     plane = board_plane(coarse.image, found)
     assert np.degrees(np.arccos(min(1.0, plane.normal @ coarse.normal_ct))) < 0.05
     assert abs(plane.signed_distance(coarse.point_ct)) < 0.05
