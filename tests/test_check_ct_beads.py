@@ -255,3 +255,21 @@ def test_options_checked():
     image = sitk.Image(8, 8, 8, sitk.sitkInt16)
     with pytest.raises(InputError, match="no voxel above"):
         find_ct_beads(image, source="blank.nii.gz")
+
+
+def test_ct_beads_register_to_the_board_and_its_corners_lie_on_the_ct_plane(scene, beads):
+    """The CT half of the check end to end: beads found, matched to the board's, the
+    chessboard mapped into CT onto the printed face found in the same CT."""
+    from calibration_check.landmarks import board_on_plane, register_beads
+
+    names = ["red", "green", "blue", "yellow", "magenta", "cyan"]
+    reg = register_beads(BEADS_BOARD, names, beads.centres_mm[::-1])
+    _, idx = _matched(scene, beads.centres_mm)
+    assert reg.pairs == tuple((n, 5 - int(j)) for n, j in zip(names, idx))
+    assert reg.fre_mm < 0.02 and reg.margin > 1.0
+    assert reg.similarity_scale == pytest.approx(1.0, abs=1e-3)
+    corners = np.array([[i * 3.5, j * 3.5, 0.0] for j in range(6) for i in range(9)])
+    on_plane = board_on_plane(reg, corners, board_plane(scene.image, beads))
+    assert on_plane.rms_mm < 0.02 and on_plane.max_abs_mm < 0.03
+    truth = corners @ scene.ct_from_board[:3, :3].T + scene.ct_from_board[:3, 3]
+    assert np.abs(on_plane.points_ct - truth).max() < 0.03
