@@ -587,9 +587,16 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
         usable = (np.linalg.norm(grid - centre, axis=-1) <= radius + 2.5 * h_max) & ~others
         usable &= _undisturbed(grid, centre, radius, h_max, disturbed, reach_mm)
         if usable.sum() >= 20:
-            centre, radius, model_rms = refine_sphere(ct, grid[usable], roi[usable], centre, radius, background,
-                                                      peak, saturation=float(a.max()), noise=noise)
-            rms = float(np.sqrt(np.mean((np.linalg.norm(pts[keep] - centre, axis=1) - radius) ** 2)))
+            c_model, r_model, model_rms = refine_sphere(ct, grid[usable], roi[usable], centre, radius, background,
+                                                        peak, saturation=float(a.max()), noise=noise)
+            # A refinement is a fraction of a voxel; a larger move means the model did not fit.
+            if np.linalg.norm(c_model - centre) <= 0.5 * h_max and abs(r_model - radius) <= 0.5 * h_max:
+                centre, radius = c_model, r_model
+                rms = float(np.sqrt(np.mean((np.linalg.norm(pts[keep] - centre, axis=1) - radius) ** 2)))
+            else:
+                log.debug("bead near %s: the intensity model moved %.2f mm; keeping the edge fit",
+                          np.round(centre, 2).tolist(), float(np.linalg.norm(c_model - centre)))
+                model_rms = float("nan")
 
     if diameter_mm is not None:
         tol = max(options.diameter_tolerance * diameter_mm, h_max)
