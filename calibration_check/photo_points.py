@@ -23,7 +23,7 @@ from __future__ import annotations
 import colorsys
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -33,9 +33,13 @@ from servct_reg import optioncheck as check
 from servct_reg.calibration.corners import detect_chessboard
 from servct_reg.errors import InputError, listed
 
+from .landmarks import fit_rigid
 from .object import CalibrationObject
 from .photogrammetry import SfMOptions, SfMResult, list_photos, reconstruct, registered_views
 
+#: A bead blob filling less of its convex hull than this has a notch (the highlight at its
+#: rim), and its hull is taken for it.
+NOTCHED = 0.98
 #: Added to OpenCV pixel coordinates to give COLMAP's (top-left pixel centre at (0.5, 0.5)).
 COLMAP_PIXEL_OFFSET = 0.5
 
@@ -61,11 +65,19 @@ class PhotoOptions:
     min_circularity : float
         4 pi area / perimeter^2 of a bead blob (1 for a disc; a bead cut by the photo
         edge or hidden in part falls below).
+    max_outline_rms : float
+        Largest RMS distance of a bead blob's outline from its fitted ellipse, as a
+        fraction of the ellipse's minor radius, over the half pixel that the outline's
+        pixel steps give any blob: a square or a smear of the bead's colour is not a bead.
     max_residual_px : float
         A view whose reprojection residual exceeds this is dropped from a point's
         triangulation (a wrong blob, a mislabelled corner), worst first.
     min_views : int
         Views a point needs (at least 2).
+    bead_centre : str
+        "coverage" (default): the centroid of the blob's sub-pixel coverage, unmixed from
+        the colours inside and outside its outline; "ellipse": the centre of an ellipse
+        fitted to the blob's pixel outline.
     sphere_correction : bool
         Remove the sphere-image offset (ellipse centre vs projected centre) per view.
     """
@@ -75,9 +87,11 @@ class PhotoOptions:
     min_saturation: float = 0.45
     min_value: float = 0.06
     min_bead_area_px: int = 12
-    min_circularity: float = 0.6
+    min_circularity: float = 0.85
+    max_outline_rms: float = 0.04
     max_residual_px: float = 2.0
     min_views: int = 2
+    bead_centre: str = "coverage"
     sphere_correction: bool = True
 
     def __post_init__(self):
@@ -87,8 +101,10 @@ class PhotoOptions:
         check.number("min_value", self.min_value, 0, 1)
         check.integer("min_bead_area_px", self.min_bead_area_px, 1)
         check.number("min_circularity", self.min_circularity, 0, 1)
+        check.number("max_outline_rms", self.max_outline_rms, 0, strict=True)
         check.number("max_residual_px", self.max_residual_px, 0, strict=True)
         check.integer("min_views", self.min_views, 2)
+        check.choice("bead_centre", self.bead_centre, ("coverage", "ellipse"))
         if not isinstance(self.sphere_correction, bool):
             raise InputError("sphere_correction", f"must be True or False, got {self.sphere_correction!r}")
 
@@ -102,13 +118,22 @@ class BeadBlob:
     Attributes
     ----------
     centre : (2,) ndarray
-        Centre of the fitted ellipse, OpenCV pixels.
+        The blob's centre, OpenCV pixels (``PhotoOptions.bead_centre``: the centroid of
+        its sub-pixel coverage, or the fitted ellipse's centre).
     axes : (2,) ndarray
         Full ellipse axes (major, minor), pixels.
     angle_deg : float
         cv2.fitEllipse's angle.
     area_px : int
     circularity : float
+        4 pi area / perimeter^2 of the pixel outline.
+    ellipse_centre : (2,) ndarray
+        Centre of the ellipse fitted to the outline of the blob's convex hull.
+    solidity : float
+        The blob with its holes filled over its convex hull (a notch lowers it).
+    outline_rms_px : float
+        RMS distance of the outline from the fitted ellipse (a round blob's is its
+        pixels' quantisation, a few tenths of a pixel).
     """
 
     centre: np.ndarray
@@ -116,6 +141,9 @@ class BeadBlob:
     angle_deg: float
     area_px: int
     circularity: float
+    outline_rms_px: float
+    ellipse_centre: np.ndarray | None = None
+    solidity: float = 1.0
 
 
 def _bead_hsv(rgb):
@@ -142,21 +170,81 @@ def colour_mask(hsv, rgb, options: PhotoOptions = PhotoOptions()) -> np.ndarray:
             & (hsv[..., 2] >= options.min_value))
 
 
-def _blob(mask_u8, label_mask):
+def _blob(label_mask):
     contours, _ = cv2.findContours(label_mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
-        return None
+        return None, None
     contour = max(contours, key=cv2.contourArea)
     if len(contour) < 6:
-        return None
+        return None, None
+    # The specular highlight is too white for the colour mask: inside the blob its hole
+    # is filled; where it reaches the rim it leaves a notch, and a sphere's image being
+    # convex, the blob's convex hull puts it back.
     filled = np.zeros_like(label_mask)
-    cv2.drawContours(filled, [contour], -1, 1, thickness=cv2.FILLED)  # the highlight's hole filled
-    area = int(filled.sum())
+    cv2.drawContours(filled, [contour], -1, 1, thickness=cv2.FILLED)
+    hull = np.zeros_like(label_mask)
+    cv2.drawContours(hull, [cv2.convexHull(contour)], -1, 1, thickness=cv2.FILLED)
+    solidity = int(filled.sum()) / max(int(hull.sum()), 1)
+    if solidity < NOTCHED:
+        filled = hull
+        contours, _ = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contour = max(contours, key=cv2.contourArea)
+    area = int(label_mask.sum())
     perimeter = cv2.arcLength(contour, True)
-    circularity = float(4 * math.pi * area / perimeter ** 2) if perimeter > 0 else 0.0
+    circularity = float(4 * math.pi * int(filled.sum()) / perimeter ** 2) if perimeter > 0 else 0.0
     (cx, cy), (a1, a2), angle = cv2.fitEllipse(contour)
+    if not (a1 > 0 and a2 > 0):
+        return None, None
+    # Distance of each outline pixel from the ellipse, along its radius.
+    t = np.radians(angle)
+    p = contour.reshape(-1, 2).astype(np.float64) - (cx, cy)
+    x = p[:, 0] * np.cos(t) + p[:, 1] * np.sin(t)
+    y = -p[:, 0] * np.sin(t) + p[:, 1] * np.cos(t)
+    rho = np.hypot(x / (0.5 * a1), y / (0.5 * a2))
+    outline_rms = float(np.sqrt(np.mean(((rho - 1.0) * np.hypot(x, y) / np.maximum(rho, 1e-9)) ** 2)))
     return BeadBlob(np.array([cx, cy]), np.array(sorted((a1, a2), reverse=True)), float(angle), area,
-                    min(circularity, 1.0))
+                    min(circularity, 1.0), outline_rms, solidity=solidity), filled
+
+
+def _linear(bgr):
+    c = bgr.astype(np.float64) / 255.0
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _coverage_centre(linear, filled, centre, band=1):
+    """Sub-pixel centre of a blob: the centroid of its coverage.
+
+    Each pixel near the outline is unmixed (in linear RGB, where the lens's blur and the
+    pixel's area mix colours linearly) between the bead's colour just inside it and the
+    background's just outside it, along the ray from the centre; the pixels well inside
+    count 1. The centroid of an ellipse's coverage is its centre, whatever the blur, the
+    shading and the highlight (which the filled outline covers).
+    """
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1, 2 * band + 1))
+    inner = cv2.erode(filled, kernel)
+    outer = cv2.dilate(filled, kernel)
+    weight = inner.astype(np.float64)
+    ys, xs = np.nonzero(outer & ~inner & 1)
+    if len(xs) == 0 or inner.sum() == 0:
+        return None
+    d = np.stack([xs - centre[0], ys - centre[1]], axis=1).astype(np.float64)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    here = linear[ys, xs]
+    # Sample band+1 px in and out (bilinear); unmix here = f * inside + (1 - f) * outside.
+    def sample(offset):
+        pts = np.stack([xs, ys], 1) + offset * d
+        maps = pts.astype(np.float32).reshape(-1, 1, 2)
+        return cv2.remap(linear.astype(np.float32), maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
+    # The colour at the same radius on the other side of the outline: the nearest
+    # outline crossing is where the filled mask changes along the ray.
+    r_in, r_out = sample(-(band + 1.0)), sample(band + 1.0)
+    span = r_in - r_out
+    f = np.einsum("ij,ij->i", here - r_out, span) / np.maximum(np.einsum("ij,ij->i", span, span), 1e-12)
+    weight[ys, xs] = np.clip(f, 0.0, 1.0)
+    total = weight.sum()
+    yy, xx = np.mgrid[0:weight.shape[0], 0:weight.shape[1]]
+    return np.array([(weight * xx).sum() / total, (weight * yy).sum() / total])
 
 
 def find_bead_blobs(bgr, beads, options: PhotoOptions = PhotoOptions()) -> dict:
@@ -188,20 +276,28 @@ def find_bead_blobs(bgr, beads, options: PhotoOptions = PhotoOptions()) -> dict:
             if stats[k, cv2.CC_STAT_AREA] < options.min_bead_area_px:
                 continue
             x, y, w, h = stats[k, :4]
-            pad = 2
+            pad = 6  # room for the coverage band round the outline
             x0, y0 = max(0, x - pad), max(0, y - pad)
             sub = (labels[y0:y + h + pad, x0:x + w + pad] == k).astype(np.uint8)
-            blob = _blob(mask, sub)
-            if blob is None or blob.circularity < options.min_circularity:
+            blob, filled = _blob(sub)
+            if (blob is None or blob.circularity < options.min_circularity or blob.solidity < 0.75
+                    or blob.outline_rms_px > 0.5 + options.max_outline_rms * 0.5 * blob.axes[1]):
                 continue
             if x <= 0 or y <= 0 or x + w >= bgr.shape[1] or y + h >= bgr.shape[0]:
                 continue  # cut by the photo's edge: its centre is not the bead's
             score = blob.area_px * blob.circularity
             if score > best_score:
-                best = BeadBlob(blob.centre + (x0, y0), blob.axes, blob.angle_deg, blob.area_px, blob.circularity)
-                best_score = score
-        if best is not None:
-            found[bead.name] = best
+                best, best_score = (blob, filled, x0, y0), score
+        if best is None:
+            continue
+        blob, filled, x0, y0 = best
+        centre = blob.centre
+        if options.bead_centre == "coverage":
+            window = bgr[y0:y0 + filled.shape[0], x0:x0 + filled.shape[1]]
+            centre = _coverage_centre(_linear(window), filled, blob.centre)
+            if centre is None:
+                centre = blob.centre
+        found[bead.name] = replace(blob, centre=centre + (x0, y0), ellipse_centre=blob.centre + (x0, y0))
     return found
 
 
@@ -451,37 +547,6 @@ def sphere_image_offset(camera, cam_from_world, centre, radius) -> np.ndarray:
 
 # --------------------------------------------------------------------------- metric frame
 
-def similarity_fit(source, target):
-    """Least-squares similarity ``target ~ s R source + t`` (Umeyama 1991).
-
-    Parameters
-    ----------
-    source, target : (K, 3) array_like, K >= 3, matched rows
-
-    Returns
-    -------
-    scale : float
-    transform : (4, 4) ndarray
-        ``[[s R, t], [0, 1]]``.
-    """
-    p = np.asarray(source, dtype=np.float64)
-    q = np.asarray(target, dtype=np.float64)
-    if p.shape != q.shape or p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
-        raise ValueError(f"similarity_fit needs two matching (K>=3, 3) arrays, got {p.shape} and {q.shape}")
-    pc, qc = p.mean(0), q.mean(0)
-    dp, dq = p - pc, q - qc
-    u, sv, vt = np.linalg.svd(dq.T @ dp / len(p))
-    d = np.ones(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        d[2] = -1.0
-    rot = u @ np.diag(d) @ vt
-    scale = float((sv * d).sum() / (dp ** 2).sum() * len(p))
-    out = np.eye(4)
-    out[:3, :3] = scale * rot
-    out[:3, 3] = qc - scale * rot @ pc
-    return scale, out
-
-
 def _apply(transform, points):
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     return pts @ transform[:3, :3].T + transform[:3, 3]
@@ -631,7 +696,7 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
     ok = corner_views > 0
     if ok.sum() < 3:
         raise InputError(photo_dir, f"{int(ok.sum())} chessboard corners triangulated: the metric scale needs at least 3")
-    scale, board_from_model = similarity_fit(tri_corners[ok], model_corners[ok])
+    board_from_model, scale = fit_rigid(tri_corners[ok], model_corners[ok], scale=True)
     corners_board = np.full_like(tri_corners, np.nan)
     corners_board[ok] = _apply(board_from_model, tri_corners[ok])
     corner_rms_mm = float(np.sqrt(np.mean(np.sum((corners_board[ok] - model_corners[ok]) ** 2, axis=1))))

@@ -59,6 +59,13 @@ class SfMOptions:
         extraction only; -1 keeps the full size.
     max_features : int
         SIFT features per photo.
+    first_octave : int
+        SIFT's first octave: -1 (COLMAP's default) doubles the photo first to find the
+        smallest features; 0 starts at full size, several times faster.
+    refine_principal_point : bool
+        Let bundle adjustment move the principal point (COLMAP keeps it at the image
+        centre by default). A phone's is a few pixels off centre; held at the centre, the
+        model bends to absorb it.
     min_registered_fraction : float
         :func:`reconstruct` refuses a model that registers fewer photos than this
         fraction of the folder (and fewer than 3 in any case).
@@ -72,6 +79,8 @@ class SfMOptions:
     single_camera: bool = True
     max_image_size: int = -1
     max_features: int = 8192
+    first_octave: int = -1
+    refine_principal_point: bool = True
     min_registered_fraction: float = 0.5
 
     def __post_init__(self):
@@ -86,6 +95,9 @@ class SfMOptions:
         if self.max_image_size == 0:
             raise InputError("max_image_size", "must be -1 (full size) or positive, got 0")
         check.integer("max_features", self.max_features, 100)
+        check.choice("first_octave", self.first_octave, (-1, 0, 1))
+        if not isinstance(self.refine_principal_point, bool):
+            raise InputError("refine_principal_point", f"must be True or False, got {self.refine_principal_point!r}")
         check.number("min_registered_fraction", self.min_registered_fraction, 0, 1, strict=True)
 
 
@@ -112,6 +124,8 @@ class SfMResult:
     seconds : dict
         Wall time of "extraction", "matching" and "mapping".
     options : SfMOptions
+    database : Path
+        COLMAP's database of features and matches (in the work folder).
     """
 
     reconstruction: object
@@ -123,6 +137,7 @@ class SfMResult:
     n_points: int
     seconds: dict = field(default_factory=dict)
     options: SfMOptions = field(default_factory=SfMOptions)
+    database: Path | None = None
 
 
 def list_photos(photo_dir) -> list:
@@ -205,6 +220,7 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
     extraction.num_threads = options.threads
     extraction.max_image_size = options.max_image_size
     extraction.sift.max_num_features = options.max_features
+    extraction.sift.first_octave = options.first_octave
     mode = pycolmap.CameraMode.SINGLE if options.single_camera else pycolmap.CameraMode.PER_IMAGE
     pycolmap.extract_features(database, photo_dir, image_names=names, camera_mode=mode,
                               reader_options=reader, extraction_options=extraction, device=device)
@@ -224,6 +240,11 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
         pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
                                   verification_options=verification, device=device)
     else:
+        with pycolmap.Database.open(str(database)) as db:
+            priors = db.num_pose_priors()
+        if priors == 0:
+            raise InputError(photo_dir, "spatial matching needs position priors (EXIF GPS) in the photos "
+                             "and none has one: use exhaustive or sequential matching")
         pairing = pycolmap.SpatialPairingOptions()
         pairing.num_threads = options.threads
         pycolmap.match_spatial(database, matching_options=matching, pairing_options=pairing,
@@ -231,20 +252,9 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
     seconds["matching"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.num_threads = options.threads
-    mapping.random_seed = options.seed
-    mapping.mapper.num_threads = options.threads
-    mapping.mapper.random_seed = options.seed
-    mapping.triangulation.random_seed = options.seed
-    mapping.extract_colors = False
-    mapping.min_model_size = 3
-    models = pycolmap.incremental_mapping(database, photo_dir, sparse, options=mapping)
+    reconstruction = map_photos(database, photo_dir, sparse, options)
     seconds["mapping"] = time.perf_counter() - start
 
-    # The largest model; ties go to the lowest index (deterministic).
-    best = max(sorted(models), key=lambda k: models[k].num_reg_images(), default=None)
-    reconstruction = models[best] if best is not None else None
     n_registered = 0 if reconstruction is None else reconstruction.num_reg_images()
     needed = max(3, math.ceil(options.min_registered_fraction * len(names)))
     if n_registered < needed:
@@ -261,7 +271,31 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
         n_points=int(reconstruction.num_points3D()),
         seconds=seconds,
         options=options,
+        database=database,
     )
+
+
+def map_photos(database, photo_dir, sparse_dir, options: SfMOptions = SfMOptions()):
+    """COLMAP's incremental mapping of a matched database: the largest model, or None.
+
+    Single-threaded and seeded by default (``options.threads``, ``options.seed``), so
+    the same database gives the same model bit for bit.
+    """
+    pycolmap = _pycolmap()
+    pycolmap.set_random_seed(options.seed)
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.num_threads = options.threads
+    mapping.random_seed = options.seed
+    mapping.mapper.num_threads = options.threads
+    mapping.mapper.random_seed = options.seed
+    mapping.triangulation.random_seed = options.seed
+    mapping.ba_refine_principal_point = options.refine_principal_point
+    mapping.extract_colors = False
+    mapping.min_model_size = 3
+    models = pycolmap.incremental_mapping(database, photo_dir, sparse_dir, options=mapping)
+    # The largest model; ties go to the lowest index (deterministic).
+    best = max(sorted(models), key=lambda k: models[k].num_reg_images(), default=None)
+    return models[best] if best is not None else None
 
 
 def registered_views(reconstruction) -> dict:
@@ -273,4 +307,4 @@ def registered_views(reconstruction) -> dict:
     return dict(sorted(views.items()))
 
 
-__all__ = ["SfMOptions", "SfMResult", "reconstruct", "list_photos", "registered_views", "PHOTO_SUFFIXES"]
+__all__ = ["SfMOptions", "SfMResult", "reconstruct", "map_photos", "list_photos", "registered_views", "PHOTO_SUFFIXES"]
