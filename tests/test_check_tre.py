@@ -56,6 +56,23 @@ def _naive_tre(fiducials, targets, fle, centred, rotated):
     return np.sqrt(fle**2 / len(fiducials) * (1 + np.sum(d2 / f2, axis=1) / 3))
 
 
+def _line_tre(fiducials, targets, fle):
+    """Another error to avoid: "axes" that are lines from the centroid to the points at the
+    rows of the eigenvector matrix (right only for a configuration centred on the origin
+    and aligned with the coordinate axes)."""
+    c = fiducials.mean(0)
+    rows = np.linalg.eigh(np.cov(fiducials.T))[1]
+    dirs = rows - c
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+
+    def dist2(p):
+        v = p[:, None, :] - c
+        return np.sum(v**2, axis=2) - np.einsum("nki,ki->nk", v, dirs) ** 2
+
+    f2 = dist2(fiducials).mean(0)
+    return np.sqrt(fle**2 / len(fiducials) * (1 + np.sum(dist2(targets) / f2, axis=1) / 3))
+
+
 @pytest.fixture(scope="module")
 def placed():
     """The board's beads and corners rotated and moved far from the origin (a CT frame)."""
@@ -80,6 +97,7 @@ def test_prediction_matches_simulation_off_origin_and_rotated(placed):
         naive = _naive_tre(fiducials, targets, fle, centred, rotated)
         assert np.abs(naive / simulated - 1.0).max() > 0.2, (centred, rotated)
     np.testing.assert_allclose(_naive_tre(fiducials, targets, fle, True, True), predicted, rtol=1e-9)
+    assert np.abs(_line_tre(fiducials, targets, fle) / simulated - 1.0).max() > 0.2
     # <FRE^2> = (1 - 2/N) <FLE^2>, both ways.
     assert fre == pytest.approx(expected_fre(fle, len(fiducials)), rel=0.01)
     assert fle_from_fre(fre, len(fiducials)) == pytest.approx(fle, rel=0.01)
