@@ -239,9 +239,8 @@ def generate_check_phantom(out, options: CheckPhantomOptions = CheckPhantomOptio
     perp = np.linalg.svd(endoscope.axis[None])[2][1:]  # two unit vectors across the shaft
     tip_disc = endoscope.tip_centre + scope.radius_mm * np.vstack([perp, -perp])
     inside = np.vstack([frames.apply(ct_from_board, geom.extent_points()), tip_disc, endoscope.tip_centre[None]])
-    centre = 0.5 * (inside.min(axis=0) + inside.max(axis=0)) + board_rng.uniform(-2.0, 2.0, 3)
-    geometry = CHECK_GEOMETRY[options.preset]
-    grid = check_grid(centre, geometry, _rng(seed, exp, 3), oblique=options.oblique)
+    centre = 0.5 * (inside.min(axis=0) + inside.max(axis=0))
+    grid = check_grid(centre, CHECK_GEOMETRY[options.preset], _seed(seed, exp, 3), exp, oblique=options.oblique)
     index = (inside - grid.origin) @ np.asarray(grid.direction) / grid.spacing
     if np.any(index < 2) or np.any(index > np.asarray(grid.size) - 3):
         raise InputError("calibration object", "the object and the endoscope tip do not fit the CT grid")

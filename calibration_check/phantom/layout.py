@@ -93,9 +93,10 @@ class Solid:
 
     def extent_points(self) -> np.ndarray:
         """Points that must be in view to see the whole object: plate corners and bead tops."""
-        tops = self.bead_centres - np.array([0.0, 0.0, 1.0]) * self.bead_radii[:, None]
-        return np.vstack([self.corners(), tops, self.bead_centres + np.c_[self.bead_radii, self.bead_radii, 0 * self.bead_radii],
-                          self.bead_centres - np.c_[self.bead_radii, self.bead_radii, 0 * self.bead_radii]])
+        # each bead's top and its four sides
+        steps = np.array([[0, 0, -1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], dtype=np.float64)
+        beads = (self.bead_centres[:, None, :] + self.bead_radii[:, None, None] * steps).reshape(-1, 3)
+        return np.vstack([self.corners(), beads])
 
     def centre(self) -> np.ndarray:
         """Middle of the object (plate centre, a few mm above the face)."""

@@ -24,11 +24,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 from scipy.special import erfc
 
 from servct_reg import frames
-from servct_reg.phantom.ct import HU_AIR, HU_MAX, HU_MIN, CTGeometry, CTModel, synthesize_ct
+from servct_reg.phantom.ct import HU_AIR, HU_MAX, HU_MIN, CTGeometry, CTModel, ct_grid, synthesize_ct
 from servct_reg.phantom.endoscope import EndoscopePose
 from servct_reg.phantom.surface import Grid
 
@@ -73,19 +72,18 @@ class _AirOnly:
         return (np.full(len(np.asarray(points).reshape(-1, 3)), np.inf),)
 
 
-def check_grid(centre_ct, geometry: CTGeometry, rng, oblique: bool = True) -> Grid:
-    """A CT grid centred near ``centre_ct``, its axes turned 5-9 degrees about a random
-    axis (an angulated O-arm), the origin rounded as a scanner header stores it."""
-    if oblique:
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        direction = Rotation.from_rotvec(np.radians(rng.uniform(5.0, 9.0)) * axis).as_matrix()
-    else:
-        direction = np.eye(3)
-    spacing = np.asarray(geometry.spacing, dtype=np.float64)
-    size = np.asarray(geometry.size)
-    origin = np.round(np.asarray(centre_ct, float) - direction @ (spacing * (size - 1) / 2.0), 3)
-    return Grid(origin, direction, spacing, tuple(int(s) for s in size))
+class _Placed:
+    """What :func:`servct_reg.phantom.ct.ct_grid` centres a grid on (a point, here)."""
+
+    def __init__(self, centre_ct):
+        self.ct_from_anatomy = frames.rigid(np.eye(3), np.asarray(centre_ct, dtype=np.float64))
+
+
+def check_grid(centre_ct, geometry: CTGeometry, seed: int, experiment: int, oblique: bool = True) -> Grid:
+    """The scanner's grid as for the anatomy (:func:`servct_reg.phantom.ct.ct_grid`): centred
+    within 3 mm of ``centre_ct``, its axes turned 5-9 degrees about a random axis (an
+    angulated O-arm), the origin rounded as a scanner header stores it."""
+    return ct_grid(_Placed(centre_ct), geometry, seed, experiment, oblique=oblique)
 
 
 def _sigma_along(normals_ct, grid: Grid, model: CTModel) -> np.ndarray:
