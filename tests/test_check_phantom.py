@@ -15,7 +15,7 @@ import SimpleITK as sitk
 from scipy.ndimage import map_coordinates
 
 from calibration_check.phantom import (CheckPhantomOptions, default_object, generate_check_phantom,
-                                       load_check_truth, render_photos)
+                                       render_photos)
 from servct_reg.calibration import StereoCalibration
 from servct_reg.errors import InputError
 from servct_reg.markups import read_marks

@@ -15,7 +15,7 @@ import numpy as np
 
 from servct_reg import frames
 from servct_reg.errors import InputError
-from servct_reg.phantom.endoscope import Endoscope, EndoscopePose, place_endoscope
+from servct_reg.phantom.endoscope import Endoscope, place_endoscope
 from servct_reg.phantom.imaging import (ImagingOptions, auto_exposure, eye_rng, light_position, render_radiance,
                                         sensor_image, shade, vignette)
 from servct_reg.phantom.optics import RawStereoRig

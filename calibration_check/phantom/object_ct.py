@@ -185,7 +185,8 @@ def object_ct(geom: Solid, ct_from_board, endoscope: EndoscopePose, grid: Grid, 
             r = np.linalg.norm(in_plane, axis=1) - np.sqrt(half_chord2)
             theta = np.arctan2(in_plane[:, 1], in_plane[:, 0])
             amplitude = hu.streak_hu * min(1.0, half_chord2 * np.pi / ref_area)
-            streak += np.where(r > 0, amplitude * np.cos(hu.streak_rays * theta + phases[b]) * np.exp(-r / hu.streak_decay_mm), 0.0)
+            wave = amplitude * np.cos(hu.streak_rays * theta + phases[b]) * np.exp(-r / hu.streak_decay_mm)
+            streak += np.where(r > 0, wave, 0.0)
         sl = (k, slice(start[1], stop[1]), slice(start[0], stop[0]))
         added = (value - HU_AIR) + streak
         out[sl] += added.reshape(shape[0], shape[1]).T.astype(np.float32)

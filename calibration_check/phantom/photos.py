@@ -324,7 +324,8 @@ def render_shot(obj: CalibrationObject, shot: PhotoShot, texture) -> np.ndarray:
     if shot.defocus_px > 0.05:
         img = cv2.GaussianBlur(img, (0, 0), shot.defocus_px)
     if shot.motion_px > 0:
-        img = cv2.filter2D(img, -1, _motion_kernel(shot.motion_px, shot.motion_angle_deg), borderType=cv2.BORDER_REFLECT)
+        kernel = _motion_kernel(shot.motion_px, shot.motion_angle_deg)
+        img = cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
     rng = np.random.default_rng([shot.seed, 0x5E45])
     img = np.clip(img, 0.0, 1.0)
     noise = rng.standard_normal(img.shape, dtype=np.float32)

@@ -164,7 +164,8 @@ def load_check_truth(path) -> CheckTruth:
             cam_from_ct=_arr(e["cam_from_ct"], (4, 4), src), left_raw_from_ct=_arr(e["left_raw_from_ct"], (4, 4), src),
             right_raw_from_ct=_arr(e["right_raw_from_ct"], (4, 4), src),
             left_raw_from_board=_arr(e["left_raw_from_board"], (4, 4), src),
-            tip_face_centre=_arr(e["tip_face_centre"], (3,), src), shaft_direction=_arr(e["shaft_direction"], (3,), src),
+            tip_face_centre=_arr(e["tip_face_centre"], (3,), src),
+            shaft_direction=_arr(e["shaft_direction"], (3,), src),
             face_normal=_arr(e["face_normal"], (3,), src), pupils=_arr(e["pupils"], (2, 3), src),
             pinholes=_arr(e["pinholes"], (2, 3), src), pinhole_offset_mm=float(e["pinhole_offset_mm"]),
             baseline_mm=float(e["baseline_mm"]), angle_deg=float(e["angle_deg"]), diameter_mm=float(e["diameter_mm"]))
