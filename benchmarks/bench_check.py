@@ -10,13 +10,15 @@ figures and its errors against the phantom's truth, so the speed-up is seen with
 accuracy it keeps. The budget: the whole check for 24 photos within 3 minutes.
 
 ``--table FILE`` also writes the table docs/calibration_check.md shows ("Measured on
-the phantom", for ``benchmarks/run.py --docs``).
+the phantom", for ``benchmarks/run.py --docs``); ``--figures DIR`` copies the exhaustive
+run's Fig. 5 panels there (``docs/figures/calibration_check_fig5*.png``).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -53,6 +55,7 @@ def main(argv=None):
     parser.add_argument("--experiment", type=int, choices=(1, 2), default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--table", type=Path, help="also write the docs' table (Markdown) to this file")
+    parser.add_argument("--figures", type=Path, help="also copy the exhaustive run's Fig. 5 panels into this folder")
     args = parser.parse_args(argv)
 
     with tempfile.TemporaryDirectory(prefix="bench-check.") as tmp:
@@ -68,6 +71,10 @@ def main(argv=None):
             for mode in MODES:  # interleaved, so load changes hit both alike
                 report = run_check(spec, tmp / f"check_{mode}_{i}", CheckOptions(matching=mode), force=True)
                 runs[mode].append((report.summary, report.seconds))
+                if args.figures and mode == MODES[0] and i == 0:
+                    args.figures.mkdir(parents=True, exist_ok=True)
+                    for png in sorted((report.out / "figures").glob("*.png")):
+                        shutil.copyfile(png, args.figures / f"calibration_check_{png.name}")
 
     def med(mode, key):
         return statistics.median(s["stages"].get(key, 0.0) if key in STAGES else s[key] for _, s in runs[mode])

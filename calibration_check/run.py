@@ -217,12 +217,24 @@ def _registered_beads(model, spec: CheckSpec):
     return names, np.array([model.beads_board_mm[n] for n in names], dtype=np.float64)
 
 
-def _check_scale(registration, spec: CheckSpec) -> None:
+def check_square_size(registration, spec: CheckSpec) -> None:
+    """Refuse a square size that the CT contradicts.
+
+    The photogrammetric model is scaled by the square size alone, the CT is metric: the
+    bead registration's similarity scale (CT mm per board mm) is 1 when the square size
+    is right, and the square size the CT implies otherwise.
+
+    Raises
+    ------
+    InputError
+        Naming the check file, when the scale is more than ``SCALE_TOLERANCE`` from 1.
+    """
     scale = float(registration.similarity_scale)
     if abs(scale - 1.0) > SCALE_TOLERANCE:
-        raise InputError(spec.path, f"square_mm {spec.object.square_mm:g} contradicts the CT: the beads measured "
-                                    f"with it are {scale:.3f} times their CT spacing (expected 1 within "
-                                    f"{SCALE_TOLERANCE:.0%}); is the square size right?")
+        square = spec.object.square_mm
+        raise InputError(spec.path, f"square_mm {square:g} contradicts the CT: the beads lie {scale:.3f} times as far "
+                                    f"apart in the CT as the photos measure them with it (expected 1 within "
+                                    f"{SCALE_TOLERANCE:.0%}; the CT suggests square_mm = {square * scale:.3g})")
 
 
 def measure(spec: CheckSpec, options: CheckOptions, work_dir, lap, sfm=None) -> CheckResult:
@@ -263,7 +275,7 @@ def measure(spec: CheckSpec, options: CheckOptions, work_dir, lap, sfm=None) -> 
     names, board_beads = _registered_beads(model, spec)
     registration = landmarks.register_beads(board_beads, names, beads.centres_mm,
                                             source=f"{spec.ct} (beads) and {spec.photos}")
-    _check_scale(registration, spec)
+    check_square_size(registration, spec)
     corners_board = spec.object.corner_points()
     matched = [names.index(n) for n, _ in registration.pairs]  # the fiducials the fit used
     fle = tre.fle_from_fre(registration.fre_mm, len(matched))

@@ -96,6 +96,18 @@ def test_output_refused_before_any_work(tmp_path, capsys):
     _refused(capsys, ["run", check, "--out", tmp_path / "photos" / "out", "--force"], "inside the input folder")
 
 
+def test_a_square_size_the_ct_contradicts(tmp_path):
+    from types import SimpleNamespace
+
+    from calibration_check.run import check_square_size
+    from servct_reg.errors import InputError
+
+    spec = read_check(_minimal(tmp_path))  # square_mm 10
+    check_square_size(SimpleNamespace(similarity_scale=1.015), spec)  # within 2 %: a measurement's noise
+    with pytest.raises(InputError, match=r"check.toml: square_mm 10 contradicts the CT.*square_mm = 9.46"):
+        check_square_size(SimpleNamespace(similarity_scale=0.946), spec)
+
+
 def test_help_loads_no_library():
     code = ("import sys; from calibration_check.cli import build_parser; build_parser().format_help(); "
             "print(sorted(m for m in ('cv2', 'numpy', 'pycolmap', 'SimpleITK') if m in sys.modules))")
