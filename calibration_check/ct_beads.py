@@ -515,6 +515,7 @@ def find_ct_beads(image, n_expected=None, diameter_mm=None, options: CTBeadOptio
 
 
 def _reasons(rejected) -> dict:
+    """Rejections counted by kind (the reason up to its parenthesis)."""
     out = {}
     for r in rejected:
         key = r["reason"].split(" (")[0]
@@ -601,16 +602,17 @@ def _fit_bead(ct: CTVolume, a, labels, lab, centroid, volume, diameter_mm, optio
     if diameter_mm is not None:
         tol = max(options.diameter_tolerance * diameter_mm, h_max)
         if abs(2.0 * radius - diameter_mm) > tol:
-            return f"fitted diameter {2 * radius:.2f} mm, expected {diameter_mm:.2f} mm"
+            return f"wrong diameter (fitted {2 * radius:.2f} mm, expected {diameter_mm:.2f} mm)"
     elif not options.min_diameter_mm <= 2.0 * radius <= options.max_diameter_mm:
-        return f"fitted diameter {2 * radius:.2f} mm outside {options.min_diameter_mm}..{options.max_diameter_mm} mm"
+        return (f"wrong diameter (fitted {2 * radius:.2f} mm, outside "
+                f"{options.min_diameter_mm}..{options.max_diameter_mm} mm)")
     if np.linalg.norm(centre - centroid) > radius:
         return "sphere fit left the component"
     if rms > options.max_fit_rms * radius + 0.05 * h_min:
         return f"not spherical (fit rms {rms:.2f} mm for radius {radius:.2f} mm)"
     fits = keep.sum() / max(len(pts) - n_streaked, 1)  # of the points the streaks left
     if fits < options.min_inlier_fraction:
-        return f"only {fits:.0%} of its edge fits a sphere"
+        return f"edge not spherical (only {fits:.0%} of it fits a sphere)"
 
     # The intensity-weighted centroid over the same neighbourhood, for comparison.
     window = (np.linalg.norm(grid - centre, axis=-1) <= radius + 1.5 * h_max) & ~others

@@ -52,7 +52,7 @@ class Scene:
     point_ct: np.ndarray
 
 
-def _hu_at(q, beads, with_rod):
+def _hu_at(q, beads, with_rod, ceramic=CERAMIC):
     """HU of points in board mm (N, 3): metal over ceramic over plastic over air."""
     hu = np.full(len(q), AIR)
     (x0, x1), (y0, y1), (z0, z1) = PLATE
@@ -62,7 +62,7 @@ def _hu_at(q, beads, with_rod):
         post = (((q[:, 0] - c[0]) ** 2 + (q[:, 1] - c[1]) ** 2) <= POST_RADIUS**2) & (q[:, 2] >= c[2]) & (q[:, 2] <= 0)
         hu[post] = PLASTIC
     for c in beads:
-        hu[np.sum((q - c) ** 2, axis=1) <= (DIAMETER / 2) ** 2] = CERAMIC
+        hu[np.sum((q - c) ** 2, axis=1) <= (DIAMETER / 2) ** 2] = ceramic
     if with_rod:
         a, b, r = ROD
         ab = b - a
@@ -72,7 +72,7 @@ def _hu_at(q, beads, with_rod):
 
 
 def _make_scene(seed=0, spacing=(0.45, 0.55, 0.8), euler_deg=(20.0, -30.0, 40.0), with_rod=True, streak_hu=900.0,
-               noise_hu=20.0, psf_voxels=0.3, beads=BEADS_BOARD, sub=5) -> Scene:
+               noise_hu=20.0, psf_voxels=0.3, beads=BEADS_BOARD, sub=5, ceramic_hu=CERAMIC) -> Scene:
     rng = np.random.default_rng(seed)
     spacing = np.asarray(spacing, dtype=np.float64)
     direction = Rotation.from_euler("zyx", euler_deg, degrees=True).as_matrix()
@@ -100,7 +100,7 @@ def _make_scene(seed=0, spacing=(0.45, 0.55, 0.8), euler_deg=(20.0, -30.0, 40.0)
 
     # Material at the voxel corners decides which voxels are mixed.
     kc, jc, ic = np.meshgrid(*[np.arange(n + 1) - 0.5 for n in size[::-1]], indexing="ij")
-    corner_hu = _hu_at(board(points(np.stack([ic, jc, kc], -1).reshape(-1, 3))), beads, with_rod)
+    corner_hu = _hu_at(board(points(np.stack([ic, jc, kc], -1).reshape(-1, 3))), beads, with_rod, ceramic_hu)
     corner_hu = corner_hu.reshape(tuple(size[::-1] + 1))
     lo_c = corner_hu[:-1, :-1, :-1]
     mixed = np.zeros(tuple(size[::-1]), dtype=bool)
@@ -119,7 +119,7 @@ def _make_scene(seed=0, spacing=(0.45, 0.55, 0.8), euler_deg=(20.0, -30.0, 40.0)
         c = centres[start:start + 4000]
         sp = (c[:, None, :] + o[None]).reshape(-1, 3)
         vol[kk[start:start + 4000], jj[start:start + 4000], ii[start:start + 4000]] = (
-            _hu_at(board(points(sp)), beads, with_rod).reshape(len(c), -1).mean(axis=1))
+            _hu_at(board(points(sp)), beads, with_rod, ceramic_hu).reshape(len(c), -1).mean(axis=1))
     vol = ndimage.gaussian_filter(vol, psf_voxels, mode="nearest")
 
     # A bright streak: a thin line through bead 0, passing 0.8 mm from its centre.
@@ -145,6 +145,10 @@ def _make_scene(seed=0, spacing=(0.45, 0.55, 0.8), euler_deg=(20.0, -30.0, 40.0)
     image.SetDirection(tuple(float(v) for v in direction.ravel()))
     normal = -rot[:, 2]
     return Scene(image, ct_from_board, beads_ct, streaked, normal, ct_from_board[:3, 3].copy())
+
+
+#: The small phantom's voxel size (about 1 mm), a slightly oblique grid, more noise.
+COARSE = dict(spacing=(1.1, 1.1, 1.05), euler_deg=(5.0, 4.0, -6.0), noise_hu=25.0)
 
 
 def _matched(scene, centres):
@@ -211,7 +215,7 @@ def test_board_plane_sub_voxel(scene, beads):
 
 def test_coarse_isotropic_voxels():
     """The small phantom's 1.1 mm voxels: a 4 mm bead is under four voxels across."""
-    coarse = _make_scene(seed=2, spacing=(1.1, 1.1, 1.05), euler_deg=(5.0, 4.0, -6.0), noise_hu=25.0)
+    coarse = _make_scene(seed=2, **COARSE)
     found = find_ct_beads(coarse.image, diameter_mm=DIAMETER)
     err, _ = _matched(coarse, found.centres_mm)
     clean = np.arange(6) != coarse.streaked
@@ -221,27 +225,38 @@ def test_coarse_isotropic_voxels():
     assert abs(plane.signed_distance(coarse.point_ct)) < 0.05
 
 
+def test_saturated_beads():
+    """Ceramic above the scanner's 3071 HU ceiling: the plateau is clipped, the model clips too."""
+    hot = _make_scene(seed=2, ceramic_hu=4500.0, **COARSE)
+    found = find_ct_beads(hot.image, diameter_mm=DIAMETER)
+    assert np.all(found.peak_hu == 3071)
+    err, _ = _matched(hot, found.centres_mm)
+    clean = np.arange(6) != hot.streaked
+    assert err[clean].max() < 0.04 and err[hot.streaked] < 0.12, err
+    np.testing.assert_allclose(found.radii_mm, DIAMETER / 2, atol=0.06)
+
+
 def test_ct_without_beads_refused():
-    plate_only = _make_scene(seed=3, with_rod=False, beads=np.zeros((0, 3)))
+    plate_only = _make_scene(seed=3, with_rod=False, beads=np.zeros((0, 3)), **COARSE)
     with pytest.raises(InputError, match=r"^object_ct\.nii\.gz: no voxel above 1000 HU") as exc:
         find_ct_beads(plate_only.image, source="object_ct.nii.gz")
     assert "\n" not in str(exc.value)
-    metal_only = _make_scene(seed=3, beads=np.zeros((0, 3)))
+    metal_only = _make_scene(seed=3, beads=np.zeros((0, 3)), **COARSE)
     with pytest.raises(InputError, match=r"found 0 bead\(s\).*too large") as exc:
         find_ct_beads(metal_only.image, diameter_mm=DIAMETER, source="object_ct.nii.gz")
     assert str(exc.value).startswith("object_ct.nii.gz: ") and "\n" not in str(exc.value)
 
 
 def test_fewer_than_three_beads_refused(caplog):
-    two = _make_scene(seed=4, beads=BEADS_BOARD[:2], streak_hu=0.0)
+    two = _make_scene(seed=4, beads=BEADS_BOARD[:2], streak_hu=0.0, **COARSE)
     with pytest.raises(InputError, match=r"found 2 bead\(s\) in the CT, need at least 3"):
         find_ct_beads(two.image, diameter_mm=DIAMETER, source="object_ct.nii.gz")
-    three = _make_scene(seed=4, beads=BEADS_BOARD[:3], streak_hu=0.0, with_rod=False)
+    three = _make_scene(seed=4, beads=BEADS_BOARD[:3], streak_hu=0.0, with_rod=False, **COARSE)
     with caplog.at_level(logging.WARNING):
         found = find_ct_beads(three.image, n_expected=6, diameter_mm=DIAMETER)
     assert len(found) == 3 and "found 3 beads in the CT, the object has 6" in caplog.text
     # The wrong diameter rejects every bead, saying so.
-    with pytest.raises(InputError, match=r"found 0 bead\(s\).*rejected: 3x"):
+    with pytest.raises(InputError, match=r"found 0 bead\(s\).*rejected: 3x wrong diameter\)$"):
         find_ct_beads(three.image, diameter_mm=8.0)
 
 
