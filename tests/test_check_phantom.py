@@ -274,3 +274,14 @@ def test_same_seed_same_bytes(check_phantom, tmp_path):
     for rel in files:
         assert (again.root / rel).read_bytes() == (check_phantom.root / rel).read_bytes(), rel
     assert sorted(p.relative_to(again.root) for p in again.root.rglob("*") if p.is_file()) == files
+
+
+def test_figures(check_phantom, tmp_path):
+    from calibration_check.phantom.figures import phantom_figures
+
+    paths = phantom_figures(check_phantom.root, tmp_path)
+    assert [p.name for p in paths] == ["check_phantom_photos.png", "check_phantom_endoscope.png",
+                                       "check_phantom_ct.png"]
+    photos = cv2.imread(str(paths[0]))
+    assert photos.shape == (2 * 240, 3 * 320, 3)  # six of the ten 800x600 photos, 320 wide
+    assert cv2.imread(str(paths[1])).shape == (346, 2 * 432, 3)  # the raw pair at 0.6
