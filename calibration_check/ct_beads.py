@@ -733,8 +733,7 @@ def board_plane(image, beads=None, options: PlaneOptions = PlaneOptions(), sourc
     labels, n, boxes = _components((a > level) & ~bright)
     if n == 0:
         raise InputError(source, f"nothing above the air-plastic level {level:.0f} HU: no board in this CT")
-    sizes = ndimage.sum_labels(np.ones_like(labels), labels, index=np.arange(1, n + 1))
-    lab = int(np.argmax(sizes)) + 1
+    lab = int(np.argmax(np.bincount(labels.ravel(), minlength=n + 1)[1:])) + 1
     box = boxes[lab - 1]
     pad = 2
     box = tuple(slice(max(s.start - pad, 0), min(s.stop + pad, dim)) for s, dim in zip(box, a.shape))
