@@ -26,7 +26,7 @@ from servct_reg.errors import InputError
 
 from ..object import CalibrationObject
 from .layout import Solid, solid
-from .raycast import MISS, PRINT, TABLE, cast, materials, print_albedo, shadowed
+from .raycast import MISS, PRINT, TABLE, bounds, cast, materials, print_albedo, shadowed
 
 TEXTURE_MM_PER_PX = 0.25
 TEXTURE_PX = 2048  # 512 mm of table, repeated beyond
@@ -270,6 +270,20 @@ def _motion_kernel(length, angle_deg):
     return k / k.sum()
 
 
+def _object_rectangle(geom: Solid, shot: PhotoShot, light):
+    """Pixel rectangle ((u0, v0), (u1, v1)) holding the object's box and the shadow it can
+    cast on the table (2 px margin): rays elsewhere cannot meet the object or its shadow."""
+    lo, hi = bounds(geom)
+    box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    # Each box corner's shadow on the table plane z = thickness, along -light (light[2] < 0: up).
+    shadow = box + ((geom.thickness - box[:, 2]) / -light[2])[:, None] * -light
+    p = frames.apply(shot.cam_from_board, np.vstack([box, shadow]))
+    if np.any(p[:, 2] <= 1e-6):
+        return (-np.inf, -np.inf), (np.inf, np.inf)
+    uv = (p @ shot.K.T)[:, :2] / p[:, 2:3]
+    return tuple(uv.min(axis=0) - 2.0), tuple(uv.max(axis=0) + 2.0)
+
+
 def render_shot(obj: CalibrationObject, shot: PhotoShot, texture) -> np.ndarray:
     """The BGR uint8 image of one planned photo."""
     geom = solid(obj)
@@ -283,6 +297,9 @@ def render_shot(obj: CalibrationObject, shot: PhotoShot, texture) -> np.ndarray:
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     uv = np.stack([u.ravel(), v.ravel()], axis=1)
 
+    # Rays outside the image rectangle of the object and its shadow see the bare table.
+    (u0, v0), (u1, v1) = _object_rectangle(geom, shot, light)
+
     def trace(pix):
         out = np.empty((len(pix), 3))
         labels = np.empty(len(pix), dtype=np.int64)
@@ -290,8 +307,16 @@ def render_shot(obj: CalibrationObject, shot: PhotoShot, texture) -> np.ndarray:
             q = pix[a:a + 400_000]
             dirs = np.einsum("nj,kj->nk", np.c_[q, np.ones(len(q))], R.T @ Kinv)  # einsum: no BLAS threads
             dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-            tt, kind, index, normal = cast(geom, centre, dirs, table=True)
-            out[a:a + len(q)] = shade_hits(geom, centre, dirs, tt, kind, index, normal, light, texture)
+            near = (q[:, 0] >= u0) & (q[:, 0] <= u1) & (q[:, 1] >= v0) & (q[:, 1] <= v1)
+            tt, kind, index, normal = (np.empty(len(q)), np.empty(len(q), np.int64), np.empty(len(q), np.int64),
+                                       np.empty((len(q), 3)))
+            rad = np.empty((len(q), 3))
+            for sel, objects in ((near, True), (~near, False)):
+                if sel.any():
+                    hits = cast(geom, centre, dirs[sel], table=True, objects=objects)
+                    tt[sel], kind[sel], index[sel], normal[sel] = hits
+                    rad[sel] = shade_hits(geom, centre, dirs[sel], *hits, light, texture, shadows=objects)
+            out[a:a + len(q)] = rad
             lab = kind * 16 + index + 1
             on_print = kind == PRINT
             if on_print.any():

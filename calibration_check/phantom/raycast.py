@@ -64,7 +64,7 @@ def _box(o, d, lo, hi):
     return np.where(hit, entry, np.inf), axis
 
 
-def cast(geom: Solid, origins, dirs, table: bool = True):
+def cast(geom: Solid, origins, dirs, table: bool = True, objects: bool = True):
     """Nearest hit of each ray.
 
     Parameters
@@ -77,6 +77,8 @@ def cast(geom: Solid, origins, dirs, table: bool = True):
     table : bool
         Include the table plane z = plate thickness (the photos); the endoscope
         images and the CT see the object alone.
+    objects : bool
+        Include the plate, posts and beads (False: rays known to miss them, the table alone).
 
     Returns
     -------
@@ -105,6 +107,8 @@ def cast(geom: Solid, origins, dirs, table: bool = True):
         best[upd], kind[upd] = tt[upd], TABLE
         normal[upd] = (0.0, 0.0, -1.0)
 
+    if not objects:
+        return best, kind, index, normal
     # Only rays that enter the object's bounding box can hit the plate, posts or beads.
     lo, hi = bounds(geom)
     inside = np.all((o > lo) & (o < hi), axis=1)
