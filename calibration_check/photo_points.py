@@ -224,26 +224,25 @@ def _coverage_centre(linear, filled, centre, band=1):
     inner = cv2.erode(filled, kernel)
     outer = cv2.dilate(filled, kernel)
     weight = inner.astype(np.float64)
-    ys, xs = np.nonzero(outer & ~inner & 1)
+    ys, xs = np.nonzero((outer > 0) & (inner == 0))
     if len(xs) == 0 or inner.sum() == 0:
         return None
-    d = np.stack([xs - centre[0], ys - centre[1]], axis=1).astype(np.float64)
-    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-    here = linear[ys, xs]
-    # Sample band+1 px in and out (bilinear); unmix here = f * inside + (1 - f) * outside.
-    def sample(offset):
-        pts = np.stack([xs, ys], 1) + offset * d
-        maps = pts.astype(np.float32).reshape(-1, 1, 2)
-        return cv2.remap(linear.astype(np.float32), maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+    out = np.stack([xs - centre[0], ys - centre[1]], axis=1).astype(np.float64)
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-9)
+    image = linear.astype(np.float32)
+
+    def sample(step):  # bilinear, ``step`` px along the outward ray from each band pixel
+        pts = (np.stack([xs, ys], 1) + step * out).astype(np.float32).reshape(-1, 1, 2)
+        return cv2.remap(image, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
-    # The colour at the same radius on the other side of the outline: the nearest
-    # outline crossing is where the filled mask changes along the ray.
-    r_in, r_out = sample(-(band + 1.0)), sample(band + 1.0)
-    span = r_in - r_out
-    f = np.einsum("ij,ij->i", here - r_out, span) / np.maximum(np.einsum("ij,ij->i", span, span), 1e-12)
+
+    # Unmix: here = f * inside + (1 - f) * outside, least squares over the 3 channels.
+    inside, outside = sample(-(band + 1.0)), sample(band + 1.0)
+    span = inside - outside
+    f = np.einsum("ij,ij->i", linear[ys, xs] - outside, span) / np.maximum(np.einsum("ij,ij->i", span, span), 1e-12)
     weight[ys, xs] = np.clip(f, 0.0, 1.0)
-    total = weight.sum()
     yy, xx = np.mgrid[0:weight.shape[0], 0:weight.shape[1]]
+    total = weight.sum()
     return np.array([(weight * xx).sum() / total, (weight * yy).sum() / total])
 
 
@@ -590,7 +589,9 @@ class PhotoModel:
     sphere_offset_px : float
         Largest per-view sphere-image offset removed (0 without the correction).
     seconds : dict
-        "extraction", "matching", "mapping", "detection", "triangulation".
+        Wall time of "extraction", "matching", "mapping", "detection", "triangulation".
+    cpu_seconds : dict
+        The process's CPU time of the same stages.
     sfm : SfMResult
     """
 
@@ -611,6 +612,7 @@ class PhotoModel:
     camera_centres_board_mm: dict
     sphere_offset_px: float
     seconds: dict
+    cpu_seconds: dict = field(default_factory=dict)
     sfm: SfMResult = None
 
     def bead_array(self, names) -> np.ndarray:
@@ -665,10 +667,10 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
     n_photos = len(list_photos(photo_dir))
     if sfm is None:
         sfm = reconstruct(photo_dir, work_dir, options.sfm)
-    seconds = dict(sfm.seconds)
+    seconds, cpu = dict(sfm.seconds), dict(sfm.cpu_seconds)
     views = registered_views(sfm.reconstruction)
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     corners, blobs = {}, {}
     for name in views:
         image = _read_photo(photo_dir / name)
@@ -677,8 +679,9 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
             corners[name] = found
         blobs[name] = find_bead_blobs(image, obj.beads, options)
     seconds["detection"] = time.perf_counter() - start
+    cpu["detection"] = time.process_time() - cpu_start
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     if len(corners) < 2:
         raise InputError(photo_dir, f"chessboard {board[0]}x{board[1]} found in {len(corners)} of "
                          f"{len(views)} registered photos: the metric scale needs at least 2")
@@ -695,7 +698,8 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
             sq.append(t.residuals_px[t.inliers] ** 2)
     ok = corner_views > 0
     if ok.sum() < 3:
-        raise InputError(photo_dir, f"{int(ok.sum())} chessboard corners triangulated: the metric scale needs at least 3")
+        raise InputError(photo_dir, f"{int(ok.sum())} chessboard corners triangulated: "
+                         "the metric scale needs at least 3")
     board_from_model, scale = fit_rigid(tri_corners[ok], model_corners[ok], scale=True)
     corners_board = np.full_like(tri_corners, np.nan)
     corners_board[ok] = _apply(board_from_model, tri_corners[ok])
@@ -723,6 +727,7 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
         bead_rms[bead.name] = t.rms_px
         bead_photos[bead.name] = [p for p, used in zip(seen, t.inliers) if used]
     seconds["triangulation"] = time.perf_counter() - start
+    cpu["triangulation"] = time.process_time() - cpu_start
     missing = [b.name for b in obj.beads if b.name not in beads_board]
     if len(beads_board) < 3:
         raise InputError(photo_dir, f"{len(beads_board)} of {len(obj.beads)} beads found in the photos "
@@ -737,5 +742,6 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
         missing_beads=missing, board_from_model=board_from_model, scale=scale, corner_rms_mm=corner_rms_mm,
         corners_board_mm=corners_board, corner_views=corner_views, corner_rms_px=corner_rms_px,
         n_board_photos=len(corners), n_registered=sfm.n_registered, n_photos=n_photos,
-        camera_centres_board_mm=centres, sphere_offset_px=largest_offset, seconds=seconds, sfm=sfm,
+        camera_centres_board_mm=centres, sphere_offset_px=largest_offset, seconds=seconds, cpu_seconds=cpu,
+        sfm=sfm,
     )

@@ -123,6 +123,13 @@ class SfMResult:
         3D points in the model.
     seconds : dict
         Wall time of "extraction", "matching" and "mapping".
+    cpu_seconds : dict
+        The process's CPU time of each stage (all threads): on a shared machine, what the
+        stage costs whatever else runs.
+    n_pairs : int
+        Photo pairs matched.
+    n_verified_pairs : int
+        Pairs with a verified two-view geometry.
     options : SfMOptions
     database : Path
         COLMAP's database of features and matches (in the work folder).
@@ -136,6 +143,9 @@ class SfMResult:
     mean_reprojection_px: float
     n_points: int
     seconds: dict = field(default_factory=dict)
+    cpu_seconds: dict = field(default_factory=dict)
+    n_pairs: int = 0
+    n_verified_pairs: int = 0
     options: SfMOptions = field(default_factory=SfMOptions)
     database: Path | None = None
 
@@ -211,9 +221,9 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
     sparse.mkdir()
     pycolmap.set_random_seed(options.seed)
     device = pycolmap.Device.cpu
-    seconds = {}
+    seconds, cpu = {}, {}
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = options.camera_model
     extraction = pycolmap.FeatureExtractionOptions()
@@ -225,8 +235,9 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
     pycolmap.extract_features(database, photo_dir, image_names=names, camera_mode=mode,
                               reader_options=reader, extraction_options=extraction, device=device)
     seconds["extraction"] = time.perf_counter() - start
+    cpu["extraction"] = time.process_time() - cpu_start
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = options.threads
     verification = _ransac_seeded(pycolmap.TwoViewGeometryOptions(), options.seed)
@@ -250,10 +261,14 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
         pycolmap.match_spatial(database, matching_options=matching, pairing_options=pairing,
                                verification_options=verification, device=device)
     seconds["matching"] = time.perf_counter() - start
+    cpu["matching"] = time.process_time() - cpu_start
+    with pycolmap.Database.open(str(database)) as db:
+        n_pairs, n_verified = db.num_matched_image_pairs(), db.num_verified_image_pairs()
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     reconstruction = map_photos(database, photo_dir, sparse, options)
     seconds["mapping"] = time.perf_counter() - start
+    cpu["mapping"] = time.process_time() - cpu_start
 
     n_registered = 0 if reconstruction is None else reconstruction.num_reg_images()
     needed = max(3, math.ceil(options.min_registered_fraction * len(names)))
@@ -270,6 +285,9 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
         mean_reprojection_px=float(reconstruction.compute_mean_reprojection_error()),
         n_points=int(reconstruction.num_points3D()),
         seconds=seconds,
+        cpu_seconds=cpu,
+        n_pairs=int(n_pairs),
+        n_verified_pairs=int(n_verified),
         options=options,
         database=database,
     )

@@ -45,23 +45,15 @@ class CheckSfM:
 
 
 @pytest.fixture(scope="session")
-def check_sfm(tmp_path_factory):
-    """One pycolmap run per session (about 10 photos at 800x600; SIFT from full size)."""
-    import cv2
-
-    from calibration_check.phantom import default_object, render_photos
+def check_sfm(check_phantom, tmp_path_factory):
+    """One pycolmap run per session on the check phantom's photos (10 at 800x600; SIFT from full size)."""
     from calibration_check.photo_points import PhotoOptions, measure_object
     from calibration_check.photogrammetry import SfMOptions, reconstruct
 
     root = tmp_path_factory.mktemp("check_sfm")
-    photo_dir = root / "photos"
-    photo_dir.mkdir()
-    obj = default_object()
-    truth = {}
-    for name, bgr, K, cam_from_board in render_photos(obj, 10, (800, 600), seed=0):
-        ok, data = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 92])
-        (photo_dir / name).write_bytes(data.tobytes())
-        truth[name] = (K, cam_from_board)
+    photo_dir = check_phantom.check_dir / "photos"
+    obj = check_phantom.truth.object
+    truth = {p.file: (p.K, p.cam_from_board) for p in check_phantom.truth.photos}
     options = PhotoOptions(sfm=SfMOptions(first_octave=0, max_features=4096))
     sfm = reconstruct(photo_dir, root / "colmap", options.sfm)
     model = measure_object(photo_dir, obj, root / "colmap", options, sfm=sfm)

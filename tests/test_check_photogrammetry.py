@@ -18,7 +18,7 @@ from calibration_check import photo_points as pp
 from calibration_check.object import Bead
 from calibration_check.phantom import default_object
 from calibration_check.phantom.photos import look_at, phone_intrinsics
-from calibration_check.photo_points import (PhotoOptions, detect_beads, detect_corners, find_bead_blobs,
+from calibration_check.photo_points import (detect_beads, detect_corners, find_bead_blobs,
                                             measure_object, sphere_image_offset, triangulate)
 from calibration_check.photogrammetry import SfMOptions, map_photos, reconstruct
 from servct_reg.errors import InputError
