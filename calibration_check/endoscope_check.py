@@ -33,7 +33,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from servct_reg import frames
-from servct_reg.calibration.corners import _grid_symmetries, detect_chessboard, match_corner_order
+from servct_reg.calibration.corners import grid_symmetries, detect_chessboard, match_corner_order
 from servct_reg.errors import InputError
 from servct_reg.jsonio import to_jsonable
 from servct_reg.outputs import atomic_file
@@ -286,7 +286,7 @@ def _orders(n, board):
     cols, rows = (int(v) for v in board)
     if cols * rows != n:
         raise InputError("stereo corners", f"{n} corners, but a {cols}x{rows} board has {cols * rows}")
-    return _grid_symmetries((cols, rows))
+    return grid_symmetries((cols, rows))
 
 
 def check_endoscope(corners_cam, corners_ct, constrained: ConstrainedPose, bootstrap: int = BOOTSTRAP,

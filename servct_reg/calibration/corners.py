@@ -125,7 +125,7 @@ def detect_chessboard(image, board, detector_flags: int = SB_FLAGS, fallback: bo
     return ChessboardDetection(None, "")
 
 
-def _grid_symmetries(board):
+def grid_symmetries(board):
     """Index permutations of the corner grid under its symmetries (rotations, flips)."""
     cols, rows = board
     idx = np.arange(cols * rows).reshape(rows, cols)
@@ -167,13 +167,13 @@ def match_corner_order(left, right, board):
     """
     left_axes = _grid_axes(left, board)
     best, best_score = None, -np.inf
-    for k, perm in enumerate(_grid_symmetries(board)):
+    for k, perm in enumerate(grid_symmetries(board)):
         axes = _grid_axes(right[perm], board)
         score = min(float(left_axes[0] @ axes[0]), float(left_axes[1] @ axes[1]))
         if score > best_score:
             best, best_score = k, score
     if best_score < math.cos(math.radians(45)):
         return None, False
-    return right[_grid_symmetries(board)[best]], best != 0
+    return right[grid_symmetries(board)[best]], best != 0
 
 
