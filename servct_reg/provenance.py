@@ -28,9 +28,11 @@ def sha256(path) -> str:
 
 def case_inputs(case: Case) -> list:
     """Every file and folder a build of ``case`` reads: the case file, its calibration
-    (file or chessboard folder), its textured scan (mesh, materials, texture) and each
-    frame's files."""
+    (file or chessboard folder), its pinhole offset file, its textured scan (mesh,
+    materials, texture) and each frame's files."""
     paths = [case.path, case.calibration.file or case.calibration.chessboard_dir]
+    if case.pinhole_offset is not None:
+        paths.append(case.pinhole_offset)
     if case.scan is not None:
         from .scan.io import scan_files
 

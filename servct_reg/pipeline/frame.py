@@ -147,6 +147,8 @@ def _figures(geometry: FrameGeometry, poses, costs, cons: Consensus, ref, textur
         alignments=[{**_params(pose, p), "cost": round(float(c), 6)} for p, c in zip(poses, costs)],
         consensus=cons.summary(),
         final_params=_params(pose, cons.cam_from_ct),
+        # the shifts above count from this depth behind the tip face (None: from the face)
+        pinhole_offset={"mm": options.pinhole_offset_mm, "mode": options.pinhole_offset_mode},
         cam_from_ct=cons.cam_from_ct.tolist(),
         coverage=float(np.mean(np.isfinite(ref.disparity))),
         texture_fraction=texture,

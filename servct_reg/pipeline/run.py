@@ -113,17 +113,18 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
     sources = [p for case in cases for p in case_inputs(case)]  # never written over, even with force
     prepare_output(out, inputs=sources, force=force)
     sizes = check_inputs(cases, options)
+    case_opts = [case_options(case, options) for case in cases]  # a case's refusals before any work
     scans = [read_scan(case.scan) if case.scan is not None else None for case in cases]  # before any CT work
     calibrations = [load_calibration(case) for case in cases]
     for case, calibration in zip(cases, calibrations):
         check_image_sizes(case, sizes[case.name], calibration)
 
     built = []
-    for case, calibration, scan in zip(cases, calibrations, scans):
+    for case, calibration, scan, opts in zip(cases, calibrations, scans, case_opts):
         frames = []
         for inputs in case.frames:
             log.info("%s frame %03d: %s", case.name, inputs.id, inputs.ct.name)
-            frames.append(build_frame(inputs, calibration, case_options(case, options), scan=scan,
+            frames.append(build_frame(inputs, calibration, opts, scan=scan,
                                       scan_landmarks=scan_landmark_pairs(case, inputs)))
         built.append(CaseResult(case.name, calibration, tuple(frames), scan))
     report = {"cases": [_case_report(c) for c in built]}
