@@ -8,7 +8,9 @@
 - No private name (leading underscore) crosses a module boundary, neither as
   ``from .x import _y`` nor as ``x._y`` on an imported project module.
 - The calibration-object check (the top-level ``calibration_check`` package)
-  uses the library, never the reverse.
+  uses the library, never the reverse. Inside it, only its phantom package and its
+  command line (the ``phantom`` and ``demo`` commands) import a phantom (its own or
+  ``servct_reg``'s), and no private name of either package crosses a module.
 
 The checker runs on a source tree, so the tests below prove on synthetic
 trees that each rule fails when someone adds such an import.
@@ -185,6 +187,87 @@ def check_tree(root: Path) -> list[str]:
 def test_the_package_keeps_its_layers():
     violations = check_tree(ROOT)
     assert not violations, "layer violations:\n" + "\n".join(violations)
+
+
+CHECK_PACKAGE = "calibration_check"
+CHECK_PHANTOM = "calibration_check.phantom"
+#: Modules of the calibration check allowed to import a phantom (its own or servct_reg's).
+CHECK_PHANTOM_USERS = ("calibration_check.phantom", "calibration_check.cli")
+
+
+def check_outside_source(source: str, module: str, is_package: bool, label: str, root: Path) -> list[str]:
+    """Layer violations of one ``calibration_check`` module, as "file:line: message" strings."""
+    visitor = _Imports(module, is_package)
+    visitor.visit(ast.parse(source, label))
+    out = []
+    for line, target, names, _ in visitor.found:
+        where = f"{label}:{line}"
+        targets = [target] if names is None else [target] + [f"{target}.{n}" for n in names]
+        # the phantoms' truth stays out of the check's algorithms
+        if any(_within(t, PHANTOM) or _within(t, CHECK_PHANTOM) for t in targets) \
+                and not any(_within(module, m) for m in CHECK_PHANTOM_USERS):
+            out.append(f"{where}: imports a phantom ({target}); only {', '.join(CHECK_PHANTOM_USERS)} may")
+        # private names stay in their module, the library's and the check's own
+        top = target.split(".")[0]
+        if names is not None and top in (PACKAGE, CHECK_PACKAGE):
+            for n in names:
+                if _is_private(n) and not _is_private_sibling_module(target, n, module, root / top):
+                    out.append(f"{where}: imports the private name {n} from {target}")
+    for line, local, attr in visitor.attributes:
+        if local in visitor.bound and _is_private(attr):
+            out.append(f"{label}:{line}: uses the private name {attr} of {visitor.bound[local]}")
+    return out
+
+
+def check_outside_tree(root: Path) -> list[str]:
+    """Layer violations of every module of ``calibration_check`` under ``root``."""
+    out = []
+    for path in sorted((root / CHECK_PACKAGE).rglob("*.py")):
+        out += check_outside_source(path.read_text(encoding="utf-8"), module_name(path, root),
+                                    path.name == "__init__.py", str(path.relative_to(root)), root)
+    return out
+
+
+def test_the_calibration_check_keeps_its_layers():
+    violations = check_outside_tree(ROOT)
+    assert not violations, "layer violations:\n" + "\n".join(violations)
+
+
+CHECK_ALLOWED = {
+    "calibration_check/__init__.py": "",
+    "calibration_check/phantom/__init__.py": "from .generate import generate_check_phantom\n",
+    "calibration_check/phantom/generate.py": "from servct_reg.phantom.generate import phantom_rig\n"
+                                             "from ..object import Bead\nfrom . import _helpers\n",
+    "calibration_check/cli.py": "def demo():\n    from .phantom import load_check_truth\n",
+    "calibration_check/run.py": "from servct_reg.outputs import atomic_dir\nfrom servct_reg import frames\n"
+                                "x = frames.apply\n",
+}
+
+
+@pytest.mark.parametrize(
+    "path, source, expected",
+    [
+        ("calibration_check/run.py", "from .phantom.truth import load_check_truth\n", "imports a phantom"),
+        ("calibration_check/report.py", "def f():\n    from calibration_check import phantom\n",
+         "imports a phantom"),
+        ("calibration_check/landmarks.py", "from servct_reg.phantom import truth\n", "imports a phantom"),
+        ("calibration_check/endoscope_check.py", "from servct_reg.calibration.corners import _grid_symmetries\n",
+         "private name _grid_symmetries from servct_reg.calibration.corners"),
+        ("calibration_check/run.py", "from servct_reg import frames\nx = frames._check\n",
+         "uses the private name _check of servct_reg.frames"),
+        ("calibration_check/report.py", "from .photo_points import _sample\n",
+         "private name _sample from calibration_check.photo_points"),
+    ],
+)
+def test_check_layer_checker(tmp_path, path, source, expected):
+    for rel, text in {"servct_reg/__init__.py": "", **CHECK_ALLOWED}.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    (tmp_path / "calibration_check" / "phantom" / "_helpers.py").write_text("")
+    assert check_outside_tree(tmp_path) == []
+    (tmp_path / path).write_text(source)
+    found = check_outside_tree(tmp_path)
+    assert len(found) == 1 and expected in found[0] and found[0].startswith(path), found
 
 
 # -- the checker itself, on synthetic trees -------------------------------------
