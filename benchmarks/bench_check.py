@@ -66,11 +66,13 @@ def main(argv=None):
         t_gen = time.perf_counter() - t0
         spec = read_check(tmp / "phantom" / "check" / "check.toml")
         truth = load_check_truth(tmp / "phantom" / "truth")
+        n_photos = len(spec.photo_files)
         runs = {m: [] for m in MODES}
         for i in range(args.repeats):
             for mode in MODES:  # interleaved, so load changes hit both alike
+                c0 = time.process_time()  # COLMAP runs in this process, single-threaded
                 report = run_check(spec, tmp / f"check_{mode}_{i}", CheckOptions(matching=mode), force=True)
-                runs[mode].append((report.summary, report.seconds))
+                runs[mode].append((report.summary, {**report.seconds, "cpu_seconds": time.process_time() - c0}))
                 if args.figures and mode == MODES[0] and i == 0:
                     args.figures.mkdir(parents=True, exist_ok=True)
                     for png in sorted((report.out / "figures").glob("*.png")):
@@ -81,7 +83,7 @@ def main(argv=None):
 
     photo_keys = sorted({k for _, s in runs[MODES[0]] for k in s.get("photogrammetry", {})})
     lines = [f"# Calibration check: Experiment {args.experiment} phantom, {args.preset} preset "
-             f"({len(spec.photo_files)} photos; generated in {t_gen:.0f} s), medians of {args.repeats} run(s), "
+             f"({n_photos} photos; generated in {t_gen:.0f} s), medians of {args.repeats} run(s), "
              "COLMAP single-threaded", "",
              "| stage | " + " | ".join(f"{m} s" for m in MODES) + " |", "|---|" + "---|" * len(MODES)]
     for stage in STAGES:
@@ -89,13 +91,20 @@ def main(argv=None):
     for key in photo_keys:  # COLMAP's own split of the photogrammetry stage
         vals = [statistics.median(s.get("photogrammetry", {}).get(key, 0.0) for _, s in runs[m]) for m in MODES]
         lines.append(f"| photogrammetry: {key} | " + " | ".join(f"{v:.1f}" for v in vals) + " |")
-    lines.append("| **total** | " + " | ".join(f"**{med(m, 'total_seconds'):.0f}**" for m in MODES) + " |")
+    lines.append("| **total (wall)** | " + " | ".join(f"**{med(m, 'total_seconds'):.0f}**" for m in MODES) + " |")
+    lines.append("| total CPU | " + " | ".join(f"{med(m, 'cpu_seconds'):.0f}" for m in MODES) + " |")
     total = {m: med(m, "total_seconds") for m in MODES}
-    lines += ["", f"ratio (same run): sequential matching {total['exhaustive'] / total['sequential']:.2f}x the "
-                  f"speed of exhaustive; budget {BUDGET_S:.0f} s for the whole check: exhaustive "
-                  f"{'within' if total['exhaustive'] <= BUDGET_S else 'OVER'} "
-                  f"({total['exhaustive']:.0f} s), sequential "
-                  f"{'within' if total['sequential'] <= BUDGET_S else 'OVER'} ({total['sequential']:.0f} s)", ""]
+    cpu = {m: med(m, "cpu_seconds") for m in MODES}
+
+    def verdict(x):
+        return "within" if x <= BUDGET_S else "OVER"
+
+    lines += ["", f"ratio (same run, wall): sequential matching {total['exhaustive'] / total['sequential']:.2f}x the "
+                  f"speed of exhaustive. Budget {BUDGET_S:.0f} s for the whole check: exhaustive "
+                  f"{verdict(total['exhaustive'])} on the wall clock ({total['exhaustive']:.0f} s), "
+                  f"{verdict(cpu['exhaustive'])} in CPU time ({cpu['exhaustive']:.0f} s, the load-free figure: "
+                  f"COLMAP runs on one thread); sequential {total['sequential']:.0f} s wall, "
+                  f"{cpu['sequential']:.0f} s CPU.", ""]
     figures = [FIGURES_HEADER]
     for mode in MODES:
         summary, seconds = runs[mode][-1]
