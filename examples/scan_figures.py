@@ -6,12 +6,12 @@
 Generates an Experiment 2 phantom (``--frames`` frames, seed 0; or reuses ``--phantom DIR``)
 in a temporary folder and builds its dataset twice with the library
 (servct_reg.pipeline.build_dataset, ``--starts`` alignment starts), once with the scan's
-texture left out of the alignment (``BuildOptions(texture="off")``) and once with it
-(``texture="on"``). It writes the table ``scan_texture`` (per frame: ``ct_from_scan``
-against the truth; texture off against on: the pose-only and whole-image error of
-Reference_CT and the whole-image error of Reference_RGB, confidence; what ``--texture
-auto`` would decide; the build times) and saves, for the first frame of the texture-on
-build:
+texture left out of the alignment (``BuildOptions(texture="off")``) and once as
+``--texture auto`` decides (``texture="auto"``: the texture on the low-texture views the
+scan covers). It writes the table ``scan_texture`` (per frame: ``ct_from_scan`` against
+the truth; off against auto: the pose-only and whole-image error of Reference_CT and the
+whole-image error of Reference_RGB, confidence; what ``auto`` judged; the build times)
+and saves, for the first frame of the ``auto`` build:
 
 ``scan_texture_overlay.png`` (half size): the registered scan's texture rendered into the
 rectified left view at the initial pose (from the clicked marks, left) and at the final
@@ -39,7 +39,6 @@ import cv2
 import numpy as np
 
 from servct_reg.align.optimise import AlignOptions
-from servct_reg.align.texture import use_texture
 from servct_reg.case import read_case
 from servct_reg.demo import scan_registration_error
 from servct_reg.phantom.generate import PhantomOptions, generate_phantom
@@ -52,6 +51,9 @@ from servct_reg.scan.texture import render_texture
 
 import _common
 from alignment_figures import save, shrink, signed_error_image
+
+#: The builds compared in the same run: the texture never used, and ``--texture auto``.
+MODES = ("off", "auto")
 
 
 def _vessels(grey, mask):
@@ -144,7 +146,7 @@ def texture_table(rows, notes=()) -> str:
              "|---|---|---|---|---|---|---|"]
     for frame_id, mode, f in rows:
         reg = f["registration"]
-        used = mode if f["texture_used"] == (mode == "on") else f"{mode} (used: {f['texture_used']})"
+        used = f"{mode}: {'used' if f['texture_used'] else 'not used'}" if mode == "auto" else mode
         lines.append(f"| {frame_id:03d} | {used} | {reg['rms_mm']:.3f} / {reg['rotation_deg']:.3f} | "
                      f"{_e(f['pose_only'])} | {_e(f['whole'])} | {_e(f['whole_rgb'])} | {f['confidence']} |")
     lines.append("")
@@ -201,34 +203,32 @@ def main(argv=None):
             raise SystemExit(f"{phantom.case_path}: the case names no [scan] (an Experiment 2 phantom has one)")
         truth = load_truth(phantom.truth_dir)
         builds = {}
-        for mode in ("off", "on"):
+        for mode in MODES:
             options = replace(BuildOptions(), texture=mode, align=replace(AlignOptions(), n_starts=args.starts))
             builds[mode] = build_dataset([phantom.case_path], Path(tmp) / f"dataset_{mode}", options)
         rows, maps = [], {}
         for inputs in case.frames:
             ft = truth.frame(inputs.id)
-            for mode in ("off", "on"):
+            for mode in MODES:
                 result = builds[mode].frame(inputs.id)
                 tm = maps.setdefault(inputs.id, true_maps(truth, ft, result.calibration))
                 rows.append((inputs.id, mode, frame_figures(result, ft, tm)))
-        notes = []
+        notes = ["What `--texture auto` judged at each frame's initial pose (the view's texture fraction; the "
+                 "share of the view the scan covers; the share of that the texture score can use):"]
         for inputs in case.frames:
-            d = builds["on"].frame(inputs.id).texture
-            auto = use_texture("auto", True, d.view_texture_fraction, d.scan_coverage, d.scan_textured_fraction)
-            notes.append(f"Frame {inputs.id:03d} at the initial pose: the view's texture fraction "
-                         f"{d.view_texture_fraction:.2f}, the scan covers {d.scan_coverage:.0%} of the view, "
-                         f"{d.scan_textured_fraction:.0%} of that textured: `--texture auto` would "
-                         f"{'use' if auto else 'not use'} the texture.")
+            d = builds["auto"].frame(inputs.id).texture
+            notes.append(f"{inputs.id:03d}: {d.view_texture_fraction:.2f}, {d.scan_coverage:.0%}, "
+                         f"{d.scan_textured_fraction:.0%}: {'used' if d.used else 'not used'}.")
         seconds = {mode: b.timings["total_seconds"] for mode, b in builds.items()}
         notes.append("Build time (every frame, this machine, shared with other jobs): texture off "
-                     f"{seconds['off']:.0f} s, on {seconds['on']:.0f} s.")
+                     f"{seconds['off']:.0f} s, auto {seconds['auto']:.0f} s.")
         table = texture_table(rows, notes)
         print(table)
         extra = ["--frames", str(args.frames), "--starts", str(args.starts)]
         _common.publish_table(args, "scan.md", "scan_texture", table,
                               _common.command("scan_figures.py", args, *extra))
 
-        first = builds["on"].frame(case.frames[0].id)
+        first = builds["auto"].frame(case.frames[0].id)
         (b0, l0), (b1, l1) = (texture_overlay(first, pose) for pose in (first.initial_pose.cam_from_ct,
                                                                           first.consensus.cam_from_ct))
         overlays = np.vstack([np.hstack([label(b0, "initial pose (marks)"), label(b1, "final pose")]),

@@ -169,8 +169,15 @@ def test_texture_score_is_lowest_at_the_true_pose_despite_the_lighting(plane_sce
         p = np.zeros(4)
         p[k] = np.deg2rad(0.2) if k < 3 else 0.3
         assert target.score(pose.cam_from_ct(p), level).cost > best.cost + 0.001
-    coverage, textured = target.support(s["truth"], level)
-    assert coverage == 1.0 and 0.4 < textured < 0.8  # measured 0.57
+    half = build_pyramid(s["left"], s["right"], s["rig"], (1,), OPTIONS.photo)[1]
+    coverage, textured = target.support(s["truth"], half)
+    # the share of the view the score can use: grey levels vary in every window (1.0),
+    # gradient magnitudes fall flat inside the colour patches (0.85 at half resolution)
+    assert coverage == 1.0 and (textured == 1.0 if measure == "grey" else 0.75 < textured < 0.95)
+    # a scan of one flat colour gives the score nothing: no window of it has contrast
+    flat = ScanMesh(s["scan"].vertices, s["scan"].triangles, s["scan"].triangle_uvs,
+                    np.full_like(s["scan"].texture, 120))
+    assert TextureTarget(flat, options=target.options).support(s["truth"], half) == (1.0, 0.0)
 
 
 def _pose_error(a):
@@ -221,7 +228,10 @@ def test_use_texture_rule():
     assert use_texture("auto", True, 0.1, 0.8, 0.6)
     assert not use_texture("auto", True, 0.4, 0.8, 0.6)  # the view has texture: photo-consistency alone
     assert not use_texture("auto", True, 0.1, 0.2, 0.6)  # the scan is barely in view
-    assert not use_texture("auto", True, 0.1, 0.8, 0.1)  # the scan's texture is flat too
+    assert not use_texture("auto", True, 0.1, 0.8, 0.0)  # the scan's texture is flat too
+    assert not use_texture("auto", True, 0.1, 0.8, 0.09)  # below the usable share
+    # the full preset's lateral bare-kidney view at its initial pose (seed 0): used
+    assert use_texture("auto", True, 0.199, 0.268, 0.171)
     assert not use_texture("auto", True, 0.1)  # support unknown
     with pytest.raises(InputError, match="texture"):
         use_texture("maybe", True)

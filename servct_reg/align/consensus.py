@@ -52,13 +52,16 @@ class ConsensusOptions:
     min_scan_coverage, min_scan_textured : float
         With the registered scan's texture in the alignment, the low-texture
         reason is lifted only when the scan covers at least this share of the
-        view, and at least ``min_scan_textured`` of that has texture (the same
-        test and threshold as the view's own ``min_texture_fraction``, on the
-        rendered scan texture: :meth:`~servct_reg.align.texture.TextureTarget.support`) ...
+        view, and at least ``min_scan_textured`` of that is usable by the texture
+        score (:meth:`~servct_reg.align.texture.TextureTarget.support`). On the
+        phantom's full preset (seed 0, at the true poses) the bare kidney views
+        have 0.37-0.58 coverage, 0.19-0.21 usable; the textured views 0.2-0.7; a
+        scan of one flat colour 0 ...
     min_texture_zncc : float
-        ... and every inlier's texture ZNCC reaches this (the texture confirms
-        the pose). On the analytic textured plane: 0.997 at the truth, 0.986
-        with the view rolled 0.2 degrees, 0.39 and below at the in-plane slides
+        ... and every inlier's texture ZNCC (at full resolution) reaches this:
+        the texture confirms the pose. On the bare kidney views 0.55-0.58 at the
+        poses found, 0.1-0.2 a few tenths of a degree away; on the analytic
+        textured plane 0.997 at the truth, 0.39 and below at the in-plane slides
         (0.4-20 degrees) that photo-consistency alone leaves.
 
     Notes
@@ -73,9 +76,9 @@ class ConsensusOptions:
     max_spread_px: float = 0.5
     min_texture_fraction: float = 0.25
     min_inliers: int = 2
-    min_scan_coverage: float = 0.3
-    min_scan_textured: float = 0.25
-    min_texture_zncc: float = 0.6
+    min_scan_coverage: float = 0.25
+    min_scan_textured: float = 0.1
+    min_texture_zncc: float = 0.4
 
     def __post_init__(self):
         # Refused here, when the options are made, not frames later.

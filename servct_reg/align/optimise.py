@@ -67,6 +67,13 @@ class AlignOptions:
         halved at each next one.
     texture_finish_evals : int
         Cost evaluations of that finish per level.
+    texture_max_level : int
+        The texture cost enters the Nelder-Mead levels up to this one; the
+        coarser levels search on photo-consistency alone. Away from its optimum
+        the texture cost is a plateau with shallow local minima (thin vessels
+        decorrelate within a few pixels) that trap the simplex, while the
+        photo-consistency brings every start into the texture's basin
+        (docs/alignment.md).
     """
 
     levels: tuple = (3, 2, 1)
@@ -85,6 +92,7 @@ class AlignOptions:
     texture_weight: float = 1.0
     texture_finish_step: float = 1.0
     texture_finish_evals: int = 60
+    texture_max_level: int = 2
 
     def __post_init__(self):
         if not (len(self.levels) == len(self.steps) == len(self.max_evals)) or not (self.levels or self.refine_levels):
@@ -106,6 +114,7 @@ class AlignOptions:
         check.number("texture_weight", self.texture_weight, 0)
         check.number("texture_finish_step", self.texture_finish_step, 0, strict=True)
         check.integer("texture_finish_evals", self.texture_finish_evals, 1)
+        check.integer("texture_max_level", self.texture_max_level, 0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -289,8 +298,12 @@ def _align_with_texture(scene, pyramid, pose, start_params, options, texture) ->
     finish = [(lv, options.texture_finish_step * 0.5**i, options.texture_finish_evals)
               for i, lv in enumerate(options.refine_levels)]
     for level, step, max_evals in list(zip(options.levels, options.steps, options.max_evals)) + finish:
-        fn = _Combined(scene, pose, pyramid[level], options.photo, scales, texture, options.texture_weight)
-        res = _nelder_mead(fn.cost, x, step, max_evals, bounds)
+        if level > options.texture_max_level:
+            fn = _Counted(scene, pose, pyramid[level], options.photo, scales)
+            res = _nelder_mead(lambda z, fn=fn: fn(z).cost, x, step, max_evals, bounds)
+        else:
+            fn = _Combined(scene, pose, pyramid[level], options.photo, scales, texture, options.texture_weight)
+            res = _nelder_mead(fn.cost, x, step, max_evals, bounds)
         x = res.x
         level_costs[level] = float(res.fun)
         n_evals += fn.n

@@ -199,7 +199,7 @@ class TextureTarget:
         zncc = total / n_good
         return TextureScore(1.0 - zncc, zncc, coverage, n_good / n_pix, seconds)
 
-    def support(self, cam_from_ct, level: PyramidLevel, min_std: float = 4.0):
+    def support(self, cam_from_ct, level: PyramidLevel):
         """How much the scan's texture can hold the left view at a pose.
 
         Pass the half-resolution level (1) to measure as
@@ -210,25 +210,34 @@ class TextureTarget:
         coverage : float
             Share of the view's pixels where the scan is seen.
         textured_fraction : float
-            Share of those whose 9x9 window of the rendered scan texture has a
-            grey-level standard deviation of at least ``min_std`` (the
-            threshold of :func:`~servct_reg.align.photo.texture_fraction`).
+            Share of those where the texture score can use the rendered scan:
+            its compared feature (``options.measure``) varies by at least
+            ``options.min_contrast`` (standard deviation) over the score's
+            window, the test :meth:`score` applies. Faint vessels on a smooth
+            organ pass it while failing the grey-level test of
+            :func:`~servct_reg.align.photo.texture_fraction` (a standard
+            deviation of 4 grey levels), and they are what holds the pose
+            (docs/alignment.md).
         """
         rig = level.stereo  # the left view only, and none of the score's image features
+        o = self.options
         grey = _grey(render_texture(self.scan, self.scene, cam_from_ct, rig.K1, rig.image_size, level.directions))
         hit = np.isfinite(grey)
         if not hit.any():
             return 0.0, 0.0
-        mean, var = window_moments(np.where(hit, grey, 0.0).astype(np.float32), self.options.window,
-                                   hit.astype(np.float32))
-        textured = hit & (np.sqrt(np.nan_to_num(var)) >= min_std)
+        inner = hit
+        if o.measure == "gradient":  # as in score: the Sobel kernel must lie on the scan
+            inner = cv2.erode(hit.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
+        feat = _feature(np.where(hit, grey, 0.0).astype(np.float32), o.measure)
+        mean, var = window_moments(feat, o.window, inner.astype(np.float32))
+        textured = inner & (np.sqrt(np.nan_to_num(var)) >= o.min_contrast)
         return float(hit.mean()), float(textured.sum() / hit.sum())
 
 
 def use_texture(mode: str, has_scan: bool, texture_fraction: float | None = None,
                 scan_coverage: float | None = None, scan_textured_fraction: float | None = None,
-                min_texture_fraction: float = 0.25, min_coverage: float = 0.3,
-                min_scan_textured: float = 0.25) -> bool:
+                min_texture_fraction: float = 0.25, min_coverage: float = 0.25,
+                min_scan_textured: float = 0.1) -> bool:
     """Whether the alignment of a frame uses the scan's texture (``build --texture``).
 
     Parameters
