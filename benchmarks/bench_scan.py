@@ -13,6 +13,7 @@ surface, the scan sampled from the same function over its top cap, with holes, a
 loose fragment and 0.05 mm normal noise, a random rigid transform away. Prints
 medians and the ratio, each one's error against the truth, and the success count
 from 20 random initial errors (rotations up to 45 degrees, offsets up to 50 mm).
+``--table FILE`` also writes the table docs/scan.md shows (for ``benchmarks/run.py --docs``).
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--scan-grid", type=int, default=1560, help="1560 gives ~1.0 M scan vertices")
+    parser.add_argument("--table", type=Path, help="also write the docs' table (Markdown) to this file")
     args = parser.parse_args(argv)
     import open3d as o3d
 
@@ -70,17 +72,18 @@ def main(argv=None):
     e_full = pose_error(full.ct_from_scan, truth, scan.vertices)
     e_between = pose_error(ours.ct_from_scan, full.ct_from_scan, scan.vertices)
 
-    print(f"# Scan registration: {scan.n_vertices:,} scan vertices to {len(f):,} CT triangles ({len(v):,} vertices)")
-    print(f"deterministic (same bytes twice): {same}")
-    print("| implementation | median wall s | median CPU s | rotation error deg | centroid error mm "
-          "| RMS over scan vertices mm | fitness | overlap |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name, s, r, e in (("register_scan, 100 k subsample (ours)", ours_s, ours, e_ours),
-                          ("register_scan, full-resolution fine ICP", full_s, full, e_full)):
-        print(f"| {name} | {s[0]:.2f} | {s[1]:.2f} | {e[0]:.4f} | {e[1]:.4f} | {e[2]:.4f} "
-              f"| {r.fitness:.3f} | {r.overlap_fraction:.3f} |")
-    print(f"ratio (CPU): {full_s[1] / ours_s[1]:.1f}x faster than the full-resolution fine ICP; "
-          f"the subsample's cost: {e_between[2]:.4f} mm RMS over the scan vertices from the full-resolution result")
+    lines = [f"{scan.n_vertices:,} scan vertices against {len(f):,} CT triangles ({len(v):,} vertices), "
+             f"{args.repeats} runs each; deterministic (same bytes twice): {same}.", "",
+             "| implementation | median wall s | median CPU s | rotation error deg | centroid error mm "
+             "| RMS over scan vertices mm | fitness | overlap |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, s, r, e in (("register_scan, 100 k subsample (default)", ours_s, ours, e_ours),
+                          ("the same, fine ICP on every vertex (`subsample=0`)", full_s, full, e_full)):
+        lines.append(f"| {name} | {s[0]:.2f} | {s[1]:.2f} | {e[0]:.4f} | {e[1]:.4f} | {e[2]:.4f} "
+                     f"| {r.fitness:.3f} | {r.overlap_fraction:.3f} |")
+    lines += ["", f"Ratio (CPU): the default is {full_s[1] / ours_s[1]:.1f} times faster than the fine ICP on "
+                  f"every vertex; the subsample's cost: {e_between[2]:.4f} mm RMS over the scan vertices from "
+                  "the full-resolution result."]
 
     rng = np.random.default_rng(1)
     ok, worst, times = 0, (0.0, 0.0, 0.0), []
@@ -97,9 +100,14 @@ def main(argv=None):
         e = pose_error(r.ct_from_scan, trial_truth, trial_scan.vertices)
         worst = tuple(max(a, b) for a, b in zip(worst, e))
         ok += e[0] <= 0.1 and e[2] <= 0.25
-    print(f"\nrandom initial errors (up to 45 deg, 50 mm): {ok}/{args.trials} within 0.1 deg and 0.25 mm RMS; "
-          f"worst success rotation {worst[0]:.4f} deg, RMS {worst[2]:.4f} mm; "
-          f"median {statistics.median(times):.2f} CPU s a trial")
+    lines += ["", f"From {args.trials} random initial errors (rotations up to 45 degrees, offsets up to 50 mm): "
+                  f"{ok}/{args.trials} within 0.1 degree and 0.25 mm RMS; the worst success {worst[0]:.4f} "
+                  f"degrees, {worst[2]:.4f} mm RMS; median {statistics.median(times):.2f} CPU s a trial."]
+    table = "\n".join(lines)
+    print("# Scan registration\n")
+    print(table)
+    if args.table:
+        args.table.write_text(table + "\n", encoding="utf-8")
     return 0
 
 

@@ -27,7 +27,7 @@ import _common  # noqa: E402
 
 # benchmark -> the page (in --docs) whose table it measures; the table's marker name is the benchmark's
 PAGES = {"bench_render": "rendering.md", "bench_ct": "ct.md", "bench_align": "alignment.md",
-         "bench_check": "calibration_check.md"}
+         "bench_check": "calibration_check.md", "bench_scan": "scan.md"}
 REGENERATE = "python benchmarks/run.py --docs docs"
 
 

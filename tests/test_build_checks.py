@@ -216,3 +216,40 @@ def test_scan_landmark_pairs_are_read_and_checked_before_any_work(phantom_expt2,
     with pytest.raises(InputError, match="extra"):
         build_dataset(tmp_path / "case.toml", tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def _scan_case(tmp_path, phantom, mesh, scan_landmarks=None) -> Path:
+    """The phantom's one-frame Experiment 2 case with its [scan] mesh replaced."""
+    case, f = phantom.case, phantom.case.frames[0]
+    lines = ['name = "Experiment_2"', "[calibration]", f'chessboard_dir = "{case.calibration.chessboard_dir}"',
+             'board = "9x6"', "square_mm = 2.5", "[scan]", f'mesh = "{mesh}"']
+    if scan_landmarks is not None:
+        lines.append(f'landmarks = "{scan_landmarks}"')
+    lines += ["[[frames]]", f"id = {f.id}", 'images = "raw"', f'ct = "{f.ct}"', f'left = "{f.left}"',
+              f'right = "{f.right}"', f'marks = "{f.marks}"']
+    path = tmp_path / "case.toml"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def test_a_scan_in_metres_is_refused_before_any_work(phantom_expt2, tmp_path, no_work):
+    """The phantom's vertex-coloured scan written in metres: refused against the CT volume's
+    header, before any CT is read or calibration computed."""
+    import trimesh
+
+    mesh = trimesh.load(phantom_expt2.case.scan.with_suffix(".ply"), process=False)
+    mesh.vertices = mesh.vertices / 1000.0
+    mesh.export(tmp_path / "scan_m.ply")
+    with pytest.raises(InputError, match=r"scan_m\.ply.*the CT volume ct\.nii\.gz .*metres\? scale by 1000"):
+        build_dataset(_scan_case(tmp_path, phantom_expt2, tmp_path / "scan_m.ply"), tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_scan_landmarks_no_frame_pairs_are_warned_about(phantom_expt2, tmp_path, no_work, caplog):
+    from servct_reg.markups import write_mrk_json
+
+    write_mrk_json(tmp_path / "on_scan.mrk.json", {"a": [0, 0, 0], "b": [1, 0, 0], "c": [0, 1, 0]})
+    case = _scan_case(tmp_path, phantom_expt2, phantom_expt2.case.scan, tmp_path / "on_scan.mrk.json")
+    with caplog.at_level("WARNING"), pytest.raises(AssertionError, match="work started"):
+        build_dataset(case, tmp_path / "out")  # the warning comes with the checks, before the work
+    assert any("on_scan.mrk.json are not used" in r.getMessage() for r in caplog.records)

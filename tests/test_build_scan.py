@@ -32,10 +32,10 @@ def test_layout_and_report(built, phantom_expt2):
         assert (built / name).is_file(), name
     f = json.loads((built / "build_report.json").read_text())["cases"][0]["frames"][0]
     assert f["scan"]["overlap_fraction"] > 0.9 and f["scan"]["inlier_rmse_mm"] < 0.3
-    # auto: the bare kidney view lacks texture, but the small preset's scan has contrast on only a
-    # few % of it at the window's scale (0.7 mm vertices), so the texture is not used.
+    # auto: the bare kidney view lacks texture, but the texture score can use only ~5 % of the small
+    # preset's scan (its 0.7 mm vertices blur the vessels), under the 10 % auto asks: not used.
     t = f["texture"]
-    assert t["mode"] == "auto" and t["view_texture_fraction"] < 0.25 and t["scan_textured_fraction"] < 0.25
+    assert t["mode"] == "auto" and t["view_texture_fraction"] < 0.25 and t["scan_textured_fraction"] < 0.1
     assert t["used"] is False
     manifest = json.loads((built / "manifest.json").read_text())[0]
     assert {"scan/scan.obj", "scan/scan.mtl", "scan/scan_texture.png"} <= set(manifest["inputs_sha256"])

@@ -265,6 +265,22 @@ def volume_size(path) -> tuple:
     return size
 
 
+def volume_corners(path):
+    """The (8, 3) physical corners (LPS mm) of a CT file's voxel grid, from its header
+    alone (origin, spacing, direction), or None for a DICOM folder (its slice spacing
+    is known only from every slice's position). Lets a build compare a scan's size
+    with the CT's before any work."""
+    path = Path(path)
+    if path.is_dir():
+        return None
+    header = read_header(os.fspath(path))
+    size = np.asarray(header.GetSize(), float)
+    spacing = np.asarray(header.GetSpacing(), float)
+    direction = np.asarray(header.GetDirection(), float).reshape(3, 3)
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float) * (size - 1)
+    return np.asarray(header.GetOrigin(), float) + (corners * spacing) @ direction.T
+
+
 def read_ct(path) -> CTVolume:
     """Read a CT volume: NIfTI, NRRD, MHA/MHD (any SimpleITK format) or a DICOM series folder.
 

@@ -16,7 +16,7 @@ import logging
 from .. import pngio
 from ..calibration import CalibrationOptions, StereoCalibration, calibrate_stereo_folder
 from ..case import Case, FrameInputs
-from ..ct.io import volume_size
+from ..ct.io import volume_corners, volume_size
 from ..errors import InputError
 from ..manual_alignment import parse_manual_alignments
 from ..markups import read_marks
@@ -98,6 +98,26 @@ def check_inputs(cases, options: BuildOptions) -> dict:
                                               "(one calibration serves the case)")
         sizes[case.name] = {kind: size for kind, (size, _) in seen.items()}
     return sizes
+
+
+def check_scan_units(case: Case, scan) -> None:
+    """Before any CT work: the case's scan against the first frame's CT volume (its
+    header's corners), refusing a scan in the wrong units (metres: a factor 1000).
+
+    The range is looser than the per-frame check against the CT surface
+    (:func:`~servct_reg.scan.io.check_scan_scale`, [0.2, 5]): the volume holds air
+    around the tissue and the scan may see a small part of it. A ``[scan]
+    landmarks`` file that no frame pairs (no ``scan_landmarks``) is warned about:
+    it is not used.
+    """
+    from ..scan.io import check_scan_scale
+
+    corners = volume_corners(case.frames[0].ct)
+    if corners is not None:
+        check_scan_scale(scan, corners, limits=(0.02, 5.0), what=f"the CT volume {case.frames[0].ct.name}")
+    if case.scan_landmarks is not None and all(f.scan_landmarks is None for f in case.frames):
+        log.warning("%s: [scan] landmarks %s are not used: no frame lists scan_landmarks (the same labels in "
+                    "its CT)", case.path, case.scan_landmarks.name)
 
 
 def scan_landmark_pairs(case: Case, inputs: FrameInputs):

@@ -16,7 +16,7 @@ from ..provenance import case_inputs, manifest
 from ..scan.io import read_scan
 from .extras import write_json, write_overlays, write_scan_residuals, write_uncertainty
 from .frame import FrameResult, build_frame
-from .inputs import check_image_sizes, check_inputs, load_calibration, scan_landmark_pairs
+from .inputs import check_image_sizes, check_inputs, check_scan_units, load_calibration, scan_landmark_pairs
 from .options import BuildOptions, case_options
 
 log = logging.getLogger(__name__)
@@ -115,6 +115,9 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
     sizes = check_inputs(cases, options)
     case_opts = [case_options(case, options) for case in cases]  # a case's refusals before any work
     scans = [read_scan(case.scan) if case.scan is not None else None for case in cases]  # before any CT work
+    for case, scan in zip(cases, scans):
+        if scan is not None:
+            check_scan_units(case, scan)
     calibrations = [load_calibration(case) for case in cases]
     for case, calibration in zip(cases, calibrations):
         check_image_sizes(case, sizes[case.name], calibration)

@@ -152,7 +152,7 @@ def _check_obj_materials(path: Path) -> list:
     return files
 
 
-def check_scan_scale(scan: ScanMesh, ct_vertices, source=None) -> None:
+def check_scan_scale(scan: ScanMesh, ct_vertices, source=None, limits=(0.2, 5.0), what="the CT surface") -> None:
     """Refuse a scan whose size is far from the CT surface's (e.g. a scan in metres).
 
     The scan sees part of the surface the CT segmented, so their bounding-box
@@ -166,6 +166,11 @@ def check_scan_scale(scan: ScanMesh, ct_vertices, source=None) -> None:
         The CT surface's vertices, mm.
     source : str, optional
         The name for the message (default: the scan's source).
+    limits : (float, float)
+        The accepted range of the ratio of the diagonals.
+    what : str
+        What ``ct_vertices`` are, for the message (the corners of the CT volume
+        make an earlier, looser check before any segmentation).
 
     Raises
     ------
@@ -181,7 +186,7 @@ def check_scan_scale(scan: ScanMesh, ct_vertices, source=None) -> None:
     if scan_span <= 0:
         raise InputError(source, "the scan's vertices are all at one point")
     ratio = scan_span / ct_span
-    if 0.2 <= ratio <= 5.0:
+    if limits[0] <= ratio <= limits[1]:
         return
     factor = ct_span / scan_span
     exponent = round(math.log10(factor))
@@ -193,4 +198,4 @@ def check_scan_scale(scan: ScanMesh, ct_vertices, source=None) -> None:
         hint = "inches? scale by 25.4"
     else:
         hint = f"wrong units? scale by about {factor:.3g}"
-    raise InputError(source, f"the scan spans {scan_span:.3g} units, the CT surface {ct_span:.3g} mm: {hint}")
+    raise InputError(source, f"the scan spans {scan_span:.3g} units, {what} {ct_span:.3g} mm: {hint}")
