@@ -155,3 +155,32 @@ def test_residual_outputs(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["res.ply", "res.png"]  # no temporaries left
     with pytest.raises(ValueError):
         write_residual_ply(tmp_path / "bad.ply", s, shift, r[:-1])
+
+
+def _two_sheets(facing):
+    """Two parallel 40 x 20 mm sheets 5 mm apart (analytic): the top one (z = 0) red, the
+    bottom one (z = -5) blue in residual; triangles facing +z or -z."""
+    g = np.stack(np.meshgrid(np.linspace(0, 40, 41), np.linspace(0, 20, 21)), -1).reshape(-1, 2)
+    n = len(g)
+    tri = []
+    for j in range(20):
+        for i in range(40):
+            a = j * 41 + i
+            tri += [[a, a + 1, a + 42], [a, a + 42, a + 41]]  # counter-clockwise seen from +z
+    tri = np.array(tri)
+    if facing < 0:
+        tri = tri[:, ::-1]
+    v = np.vstack([np.c_[g, np.zeros(n)], np.c_[g, np.full(n, -5.0)]])
+    return ScanMesh(v, np.vstack([tri, tri + n]), vertex_colors=np.full((2 * n, 3), 200, np.uint8)), \
+        np.r_[np.full(n, 0.5), np.full(n, -0.5)]
+
+
+@pytest.mark.parametrize("facing", [1, -1])
+def test_residual_figure_looks_from_the_side_the_scan_faces(facing):
+    """The map shows the sheet nearest the scanner (the side the triangles face), whatever
+    sign the principal axes come out with: red (top sheet) facing +z, blue facing -z."""
+    scan, r = _two_sheets(facing)
+    img = residual_figure(scan, np.eye(4), r)[:, :800].astype(int)
+    red = (img[..., 2] > 200) & (img[..., 0] < 60)
+    blue = (img[..., 0] > 200) & (img[..., 2] < 60)
+    assert (red.sum() > 20 * blue.sum()) if facing > 0 else (blue.sum() > 20 * red.sum())

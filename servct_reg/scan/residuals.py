@@ -72,14 +72,22 @@ def write_residual_ply(path, scan: ScanMesh, ct_from_scan, residual_mm, limit_mm
 def residual_figure(scan: ScanMesh, ct_from_scan, residual_mm, limit_mm: float = 0.5, size: int = 800) -> np.ndarray:
     """A top-down map of the residual on the scan's vertices, BGR uint8 with a colour bar.
 
-    The view looks along the scan's thinnest principal axis (down onto a scan of
-    an opened torso); each pixel shows the vertex nearest the viewer there.
+    The view looks along the scan's thinnest principal axis from the side its
+    triangles face (down onto a scan of an opened torso, from the scanner's side),
+    not mirrored; each pixel shows the vertex nearest the viewer there.
     """
     r = _check(scan, residual_mm, limit_mm)
     p = frames.apply(ct_from_scan, scan.vertices)
     c = p.mean(0)
     _, vecs = np.linalg.eigh(np.cov((p - c).T))
-    uvw = (p - c) @ vecs[:, ::-1]  # largest axis across, second down, thinnest towards the viewer
+    # The thinnest axis towards the viewer, on the side the scan's triangles face (the
+    # scanner's side: eigenvectors have no sign of their own); the largest across; the
+    # basis right-handed, so the map is seen from above and not mirrored.
+    t = scan.triangles
+    normals = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]]).sum(0)
+    w = vecs[:, 0] if normals @ vecs[:, 0] >= 0 else -vecs[:, 0]
+    u = vecs[:, 2]
+    uvw = (p - c) @ np.stack([u, np.cross(w, u), w], axis=1)
     lo, hi = uvw[:, :2].min(0), uvw[:, :2].max(0)
     scale = (size - 40) / max(float((hi - lo).max()), 1e-9)
     cols = np.round((uvw[:, 0] - lo[0]) * scale).astype(np.int64) + 20
