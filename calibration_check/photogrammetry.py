@@ -39,11 +39,11 @@ class SfMOptions:
     ----------
     matching : str
         "exhaustive" (every pair: robust, quadratic in the photo count), "sequential"
-        (each photo with its ``overlap`` successors by name: photos taken walking round
-        the object) or "spatial" (neighbours by the position priors in the photos'
+        (each photo with those 1, 2, 4, ... 2^(overlap - 1) after it by name, COLMAP's
+        quadratic overlap: photos taken walking round the object) or "spatial" (neighbours by the position priors in the photos'
         EXIF GPS; without priors nothing is matched).
     overlap : int
-        Successors matched per photo by sequential matching.
+        Sequential matching's reach (see ``matching``).
     threads : int
         Threads of every stage. 1 (default) makes COLMAP reproducible; more is faster on
         extraction and matching but the model then varies slightly between runs.
@@ -60,8 +60,9 @@ class SfMOptions:
     max_features : int
         SIFT features per photo.
     first_octave : int
-        SIFT's first octave: -1 (COLMAP's default) doubles the photo first to find the
-        smallest features; 0 starts at full size, several times faster.
+        SIFT's first octave: 0 (default) starts at the photo's full size; -1 (COLMAP's
+        default) doubles it first to find the smallest features, at three times the
+        extraction time and, on the phantom, no gain in accuracy (docs/calibration_check.md).
     refine_principal_point : bool
         Let bundle adjustment move the principal point (COLMAP keeps it at the image
         centre by default). A phone's is a few pixels off centre; held at the centre, the
@@ -79,7 +80,7 @@ class SfMOptions:
     single_camera: bool = True
     max_image_size: int = -1
     max_features: int = 8192
-    first_octave: int = -1
+    first_octave: int = 0
     refine_principal_point: bool = True
     min_registered_fraction: float = 0.5
 

@@ -20,7 +20,7 @@ from calibration_check.phantom import default_object
 from calibration_check.phantom.photos import look_at, phone_intrinsics
 from calibration_check.photo_points import (detect_beads, detect_corners, find_bead_blobs,
                                             measure_object, sphere_image_offset, triangulate)
-from calibration_check.photogrammetry import SfMOptions, map_photos, reconstruct
+from calibration_check.photogrammetry import SfMOptions, map_photos, reconstruct, registered_views
 from servct_reg.errors import InputError
 
 SIZE = (800, 600)
@@ -289,7 +289,7 @@ def test_beads_in_board_coordinates_within_0_2_mm_of_the_truth(check_sfm):
 
 
 def _corner_rms_px(check_sfm):
-    views = pp.registered_views(check_sfm.sfm.reconstruction)
+    views = registered_views(check_sfm.sfm.reconstruction)
     corners = {}
     for name in views:
         found = detect_corners(cv2.imread(str(check_sfm.photo_dir / name)), check_sfm.obj.board)
