@@ -29,8 +29,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from servct_reg import frames
 from servct_reg import optioncheck as check
-from servct_reg.calibration.corners import detect_chessboard
+from servct_reg.calibration.corners import detect_chessboard, grid_symmetries
 from servct_reg.errors import InputError, listed
 
 from .landmarks import fit_rigid
@@ -307,15 +308,6 @@ def detect_beads(bgr, beads, options: PhotoOptions = PhotoOptions()) -> dict:
 
 # --------------------------------------------------------------------------- corners in a photo
 
-def _grid_symmetries(board):
-    cols, rows = board
-    idx = np.arange(cols * rows).reshape(rows, cols)
-    perms = [idx, idx[::-1, ::-1], idx[::-1, :], idx[:, ::-1]]
-    if cols == rows:
-        perms += [idx.T, idx.T[::-1, ::-1], idx.T[::-1, :], idx.T[:, ::-1]]
-    return [p.reshape(-1) for p in perms]
-
-
 def _sample(gray, points):
     pts = np.asarray(points, np.float32).reshape(-1, 1, 2)
     return cv2.remap(gray, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
@@ -349,7 +341,7 @@ def label_corners(gray, corners, board):
     """
     cols, rows = board
     chosen = None
-    for perm in _grid_symmetries(board):
+    for perm in grid_symmetries(board):
         grid = corners[perm].reshape(rows, cols, 2).astype(np.float64)
         ax = (grid[:, -1] - grid[:, 0]).mean(axis=0)
         ay = (grid[-1, :] - grid[0, :]).mean(axis=0)
@@ -544,13 +536,6 @@ def sphere_image_offset(camera, cam_from_world, centre, radius) -> np.ndarray:
     return outline - projected
 
 
-# --------------------------------------------------------------------------- metric frame
-
-def _apply(transform, points):
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    return pts @ transform[:3, :3].T + transform[:3, 3]
-
-
 # --------------------------------------------------------------------------- the whole object
 
 @dataclass
@@ -702,7 +687,7 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
                          "the metric scale needs at least 3")
     board_from_model, scale = fit_rigid(tri_corners[ok], model_corners[ok], scale=True)
     corners_board = np.full_like(tri_corners, np.nan)
-    corners_board[ok] = _apply(board_from_model, tri_corners[ok])
+    corners_board[ok] = frames.apply(board_from_model, tri_corners[ok])
     corner_rms_mm = float(np.sqrt(np.mean(np.sum((corners_board[ok] - model_corners[ok]) ** 2, axis=1))))
     corner_rms_px = float(np.sqrt(np.mean(np.concatenate(sq))))
 
@@ -722,7 +707,7 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
             if corrected is not None:
                 largest_offset = max(largest_offset, float(np.abs(offsets[corrected.inliers]).max()))
                 t = corrected
-        beads_board[bead.name] = _apply(board_from_model, t.xyz)[0]
+        beads_board[bead.name] = frames.apply(board_from_model, t.xyz)
         bead_views[bead.name] = t.n_views
         bead_rms[bead.name] = t.rms_px
         bead_photos[bead.name] = [p for p, used in zip(seen, t.inliers) if used]
@@ -736,7 +721,7 @@ def measure_object(photo_dir, obj: CalibrationObject, work_dir, options: PhotoOp
     centres = {}
     for name, (_, pose) in views.items():
         P = _matrix34(pose)
-        centres[name] = _apply(board_from_model, -P[:, :3].T @ P[:, 3])[0]
+        centres[name] = frames.apply(board_from_model, -P[:, :3].T @ P[:, 3])
     return PhotoModel(
         beads_board_mm=beads_board, bead_views=bead_views, bead_rms_px=bead_rms, bead_photos=bead_photos,
         missing_beads=missing, board_from_model=board_from_model, scale=scale, corner_rms_mm=corner_rms_mm,
