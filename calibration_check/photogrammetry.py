@@ -40,8 +40,8 @@ class SfMOptions:
     matching : str
         "exhaustive" (every pair: robust, quadratic in the photo count), "sequential"
         (each photo with those 1, 2, 4, ... 2^(overlap - 1) after it by name, COLMAP's
-        quadratic overlap: photos taken walking round the object) or "spatial" (neighbours by the position priors in the photos'
-        EXIF GPS; without priors nothing is matched).
+        quadratic overlap: photos taken walking round the object) or "spatial"
+        (neighbours by the position priors in the photos' EXIF GPS; refused without).
     overlap : int
         Sequential matching's reach (see ``matching``).
     threads : int
@@ -202,15 +202,18 @@ def reconstruct(photo_dir, work_dir, options: SfMOptions = SfMOptions()) -> SfMR
     ------
     InputError
         Naming the photo folder: no photos, fewer than 3, or COLMAP registered fewer than
-        3 or fewer than ``options.min_registered_fraction`` of them.
+        3 or fewer than ``options.min_registered_fraction`` of them; naming the work
+        folder when it is (or is inside) the photo folder, which is never written to.
     """
     check.instance("options", options, SfMOptions)
     photo_dir = Path(photo_dir)
     names = list_photos(photo_dir)
     if len(names) < 3:
         raise InputError(photo_dir, f"{len(names)} photo(s): a model needs at least 3")
-    pycolmap = _pycolmap()
     work_dir = Path(work_dir)
+    if work_dir.resolve() == photo_dir.resolve() or photo_dir.resolve() in work_dir.resolve().parents:
+        raise InputError(work_dir, f"COLMAP's work folder must be outside the photo folder {photo_dir}")
+    pycolmap = _pycolmap()
     work_dir.mkdir(parents=True, exist_ok=True)
     database = work_dir / "database.db"
     sparse = work_dir / "sparse"

@@ -253,6 +253,9 @@ def test_reconstruct_refuses_folders_it_cannot_model(tmp_path):
     # Unrelated noise: COLMAP extracts and matches, but registers nothing.
     for k in range(2, 4):
         cv2.imwrite(str(few / f"p{k}.png"), rng.integers(0, 255, (120, 160, 3), dtype=np.uint8))
+    with pytest.raises(InputError, match="outside the photo folder"):
+        reconstruct(few, few / "colmap")
+    assert not (few / "colmap").exists()
     with pytest.raises(InputError) as err:
         reconstruct(few, tmp_path / "w", SfMOptions(first_octave=0, max_features=500))
     assert str(err.value).startswith(str(few)) and "registered 0 of 4 photos" in str(err.value)
