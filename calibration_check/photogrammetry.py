@@ -6,10 +6,10 @@ matching (exhaustive, sequential or spatial) and incremental mapping. The model 
 COLMAP's arbitrary frame and scale; :mod:`calibration_check.photo_points` finds the beads
 and the chessboard in the photos and gives it the board's metric frame.
 
-COLMAP with several threads is only nearly reproducible (its bundle adjustment and the
-order in which threads finish differ between runs), so every stage runs with
-``SfMOptions.threads`` threads, one by default, and every random seed is set: the same
-photos and options then give the same model, bit for bit.
+COLMAP with several threads is only nearly reproducible (two mapping runs of the full
+phantom with two threads put the camera centres 1e-9 model units apart), so every stage
+runs with ``SfMOptions.threads`` threads, one by default, and every random seed is set:
+the same photos and options then give the same model, bit for bit.
 """
 
 from __future__ import annotations
