@@ -2,9 +2,11 @@
 
 Ours: ``calibration_check.run.run_check`` with its defaults (COLMAP exhaustive matching,
 single-threaded so the report is byte-identical between runs), each stage timed.
-Alternative, measured in the same run on the same phantom: the same check with
+Alternatives, measured in the same run on the same phantom: the same check with
 sequential matching (each photo against its name-order neighbours), the cheaper
-matching COLMAP offers for an ordered walk around the object. Prints the seconds per
+matching COLMAP offers for an ordered walk around the object, and with exhaustive
+matching on SIFT started at full size (first octave 0) with 4096 features per photo
+(extraction and matching several times cheaper). Prints the wall and CPU seconds per
 stage (medians of ``--repeats`` runs, interleaved) and, per matching mode, the check's
 figures and its errors against the phantom's truth, so the speed-up is seen with the
 accuracy it keeps. The budget: the whole check for 24 photos within 3 minutes.
@@ -31,7 +33,9 @@ from calibration_check.phantom import CheckPhantomOptions, generate_check_phanto
 from calibration_check.run import STAGES, CheckOptions, run_check
 
 BUDGET_S = 180.0
-MODES = ("exhaustive", "sequential")
+#: The check's default and its alternatives, measured in the same run on the same phantom.
+MODES = {"exhaustive": CheckOptions(), "sequential": CheckOptions(matching="sequential"),
+         "exhaustive, first octave 0, 4096 features": CheckOptions(first_octave=0, max_features=4096)}
 
 
 def figures_row(mode, summary, errors, seconds) -> str:
@@ -71,9 +75,9 @@ def main(argv=None):
         for i in range(args.repeats):
             for mode in MODES:  # interleaved, so load changes hit both alike
                 c0 = time.process_time()  # COLMAP runs in this process, single-threaded
-                report = run_check(spec, tmp / f"check_{mode}_{i}", CheckOptions(matching=mode), force=True)
+                report = run_check(spec, tmp / f"check_{list(MODES).index(mode)}_{i}", MODES[mode], force=True)
                 runs[mode].append((report.summary, {**report.seconds, "cpu_seconds": time.process_time() - c0}))
-                if args.figures and mode == MODES[0] and i == 0:
+                if args.figures and mode == "exhaustive" and i == 0:
                     args.figures.mkdir(parents=True, exist_ok=True)
                     for png in sorted((report.out / "figures").glob("*.png")):
                         shutil.copyfile(png, args.figures / f"calibration_check_{png.name}")
@@ -81,8 +85,9 @@ def main(argv=None):
     def med(mode, key):
         return statistics.median(s["stages"].get(key, 0.0) if key in STAGES else s[key] for _, s in runs[mode])
 
-    photo_keys = sorted({k for _, s in runs[MODES[0]] for k in s.get("photogrammetry", {})})
-    lines = [f"# Calibration check: Experiment {args.experiment} phantom, {args.preset} preset "
+    photo_keys = sorted({k for _, s in runs["exhaustive"] for k in s.get("photogrammetry", {})
+                         if isinstance(s["photogrammetry"][k], (int, float))})
+    lines = [f"The whole check: Experiment {args.experiment} phantom, {args.preset} preset "
              f"({n_photos} photos; generated in {t_gen:.0f} s), medians of {args.repeats} run(s), "
              "COLMAP single-threaded", "",
              "| stage | " + " | ".join(f"{m} s" for m in MODES) + " |", "|---|" + "---|" * len(MODES)]
@@ -99,12 +104,11 @@ def main(argv=None):
     def verdict(x):
         return "within" if x <= BUDGET_S else "OVER"
 
-    lines += ["", f"ratio (same run, wall): sequential matching {total['exhaustive'] / total['sequential']:.2f}x the "
-                  f"speed of exhaustive. Budget {BUDGET_S:.0f} s for the whole check: exhaustive "
-                  f"{verdict(total['exhaustive'])} on the wall clock ({total['exhaustive']:.0f} s), "
-                  f"{verdict(cpu['exhaustive'])} in CPU time ({cpu['exhaustive']:.0f} s, the load-free figure: "
-                  f"COLMAP runs on one thread); sequential {total['sequential']:.0f} s wall, "
-                  f"{cpu['sequential']:.0f} s CPU.", ""]
+    lines += ["", "ratios (same run, CPU): " + "; ".join(
+        f"{m} {cpu['exhaustive'] / cpu[m]:.2f}x the speed of exhaustive" for m in MODES if m != "exhaustive")
+        + f". Budget {BUDGET_S:.0f} s for the whole check (CPU time is the load-free figure: COLMAP runs on one "
+        "thread): " + "; ".join(f"{m} {verdict(cpu[m])} ({cpu[m]:.0f} s CPU, {total[m]:.0f} s wall)" for m in MODES)
+        + ".", ""]
     figures = [FIGURES_HEADER]
     for mode in MODES:
         summary, seconds = runs[mode][-1]

@@ -29,7 +29,8 @@ MATCHING = ("exhaustive", "sequential", "spatial")
 def _check_options(args):
     from .run import CheckOptions
 
-    return CheckOptions(matching=args.matching, threads=args.threads, seed=getattr(args, "colmap_seed", 0))
+    return CheckOptions(matching=args.matching, threads=args.threads, first_octave=args.first_octave,
+                        max_features=args.max_features)
 
 
 def _phantom(args) -> int:
@@ -161,6 +162,9 @@ def _demo(args) -> int:
 def _add_check_options(p) -> None:
     p.add_argument("--matching", choices=MATCHING, default="exhaustive",
                    help="COLMAP feature matching (default %(default)s)")
+    p.add_argument("--first-octave", type=int, choices=(-1, 0), default=-1,
+                   help="SIFT's first octave: -1 doubles each photo (COLMAP's default), 0 is several times faster")
+    p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo (default %(default)s)")
     p.add_argument("--threads", type=int, default=1,
                    help="COLMAP threads (default 1: the same report bytes every run; more are only nearly "
                         "reproducible)")

@@ -75,6 +75,7 @@ def summary(result, options) -> dict:
         "n_photos": int(model.n_photos), "n_registered": int(model.n_registered),
         "registered_fraction": model.n_registered / max(model.n_photos, 1),
         "matching": options.matching, "threads": options.threads, "seed": options.seed,
+        "first_octave": options.first_octave, "max_features": options.max_features,
         "n_board_photos": int(model.n_board_photos),
         "corner_rms_mm": float(model.corner_rms_mm), "corner_rms_px": float(model.corner_rms_px),
         "scale_mm_per_unit": float(model.scale),

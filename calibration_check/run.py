@@ -66,6 +66,11 @@ class CheckOptions:
         between runs (several threads are only nearly reproducible).
     seed : int
         COLMAP's random seed.
+    first_octave : int
+        SIFT's first octave: -1 (COLMAP's default) doubles each photo first; 0 starts at
+        full size, several times faster (docs/calibration_check.md measures both).
+    max_features : int
+        SIFT features per photo.
     bounds : servct_reg.pose.PoseBounds
         Search bounds of the constrained fit (rotations, shift along the shaft).
     figures : bool
@@ -75,6 +80,8 @@ class CheckOptions:
     matching: str = "exhaustive"
     threads: int = 1
     seed: int = 0
+    first_octave: int = -1
+    max_features: int = 8192
     bounds: PoseBounds = field(default_factory=PoseBounds)
     figures: bool = True
 
@@ -82,6 +89,8 @@ class CheckOptions:
         optioncheck.choice("matching", self.matching, ("exhaustive", "sequential", "spatial"))
         optioncheck.integer("threads", self.threads, minimum=1)
         optioncheck.integer("seed", self.seed, minimum=0)
+        optioncheck.choice("first_octave", self.first_octave, (-1, 0))
+        optioncheck.integer("max_features", self.max_features, minimum=100)
         optioncheck.instance("bounds", self.bounds, PoseBounds)
 
 
@@ -268,7 +277,8 @@ def measure(spec: CheckSpec, options: CheckOptions, work_dir, lap, sfm=None) -> 
                                                  sources=(str(spec.left), str(spec.right))).points
     lap("endoscope pair")
 
-    sfm_options = SfMOptions(matching=options.matching, threads=options.threads, seed=options.seed)
+    sfm_options = SfMOptions(matching=options.matching, threads=options.threads, seed=options.seed,
+                             first_octave=options.first_octave, max_features=options.max_features)
     model = photo_points.measure_object(spec.photos, spec.object, work_dir, sfm_options, sfm=sfm)
     lap("photogrammetry")
 
