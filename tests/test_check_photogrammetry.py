@@ -332,3 +332,24 @@ def test_single_threaded_mapping_is_reproducible(check_sfm, tmp_path):
     for i in again.reg_image_ids():
         image = again.images[i]
         assert np.array_equal(image.cam_from_world().matrix(), poses[image.name]), image.name
+
+
+def test_bead_centres_in_the_photos_to_a_fifth_of_a_pixel(check_sfm):
+    # Against the true outline centre (the projected tangent cone's conic centre) in
+    # every photo: the coverage centroid gives about 0.13 px RMS on the phantom, an
+    # ellipse fitted to the blob's pixel outline 0.25 px with a shading bias.
+    obj = check_sfm.obj
+    errors = []
+    for name, (K, pose) in sorted(check_sfm.truth.items()):
+        found = detect_beads(cv2.imread(str(check_sfm.photo_dir / name)), obj.beads, check_sfm.options)
+        assert sorted(found) == sorted(obj.bead_names), name
+        for bead in obj.beads:
+            c = pose[:3, :3] @ np.array(bead.centre_mm) + pose[:3, 3]
+            axis = c / np.linalg.norm(c)
+            Q = np.outer(axis, axis) - (1 - (0.5 * bead.diameter_mm / np.linalg.norm(c)) ** 2) * np.eye(3)
+            outline = (K @ np.r_[np.linalg.solve(Q[:2, :2], -Q[:2, 2]), 1.0])[:2]
+            errors.append(found[bead.name] - outline)
+    errors = np.array(errors)
+    assert np.sqrt(np.mean(np.sum(errors ** 2, axis=1))) < 0.2
+    assert np.abs(errors.mean(axis=0)).max() < 0.05  # no bias
+    assert np.abs(errors).max() < 0.6
