@@ -330,8 +330,7 @@ def label_corners(gray, corners, board):
     A detector may start the grid at any of its corners. The board's own numbering is the
     one in which (1) the board's x and y axes turn the same way as the image's (the
     printed face seen from the front: z into the board, away from the camera) and (2) the
-    square between corners (0, 0) and (1, 1) is dark, as in OpenCV's pattern and the
-    phantom's print.
+    square between corners (0, 0) and (1, 1) is dark, as on the phantom's print.
 
     Returns
     -------
