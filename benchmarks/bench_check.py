@@ -1,13 +1,13 @@
 """Benchmark: the whole calibration check (paper 2.5) on the full-preset phantom (24 photos).
 
 Ours: ``calibration_check.run.run_check`` with its defaults (COLMAP exhaustive matching,
-single-threaded so the report is byte-identical between runs), each stage timed.
-Alternatives, measured in the same run on the same phantom: the same check with
-sequential matching (each photo against its name-order neighbours), the cheaper
-matching COLMAP offers for an ordered walk around the object, and with exhaustive
-matching on SIFT started at full size (first octave 0) with 4096 features per photo
-(extraction and matching several times cheaper). Prints the wall and CPU seconds per
-stage (medians of ``--repeats`` runs, interleaved) and, per matching mode, the check's
+SIFT from the photo at full size with 4096 features, single-threaded so the report is
+byte-identical between runs), each stage timed. Alternatives, measured in the same run
+on the same phantom: the same check with sequential matching (each photo against its
+name-order neighbours), the cheaper matching COLMAP offers for an ordered walk around
+the object, and with COLMAP's own SIFT defaults (the photo doubled first, 8192 features).
+Prints the wall and CPU seconds per stage (medians of ``--repeats`` runs, interleaved)
+and, per setting, the check's
 figures and its errors against the phantom's truth, so the speed-up is seen with the
 accuracy it keeps. The budget: the whole check for 24 photos within 3 minutes.
 
@@ -34,8 +34,9 @@ from calibration_check.run import STAGES, CheckOptions, run_check
 
 BUDGET_S = 180.0
 #: The check's default and its alternatives, measured in the same run on the same phantom.
-MODES = {"exhaustive": CheckOptions(), "sequential": CheckOptions(matching="sequential"),
-         "exhaustive, first octave 0, 4096 features": CheckOptions(first_octave=0, max_features=4096)}
+DEFAULT = "defaults: exhaustive, SIFT first octave 0, 4096 features"
+MODES = {DEFAULT: CheckOptions(), "sequential matching": CheckOptions(matching="sequential"),
+         "COLMAP's SIFT defaults: first octave -1, 8192 features": CheckOptions(first_octave=-1, max_features=8192)}
 
 
 def figures_row(mode, summary, errors, seconds) -> str:
@@ -47,8 +48,8 @@ def figures_row(mode, summary, errors, seconds) -> str:
             f"(true {o['true']:.3f}) | {seconds:.0f} |")
 
 
-FIGURES_HEADER = ("| matching | photos registered | beads vs truth, max mm | FRE mm | corners to CT plane, RMS mm "
-                  "| corners in CT vs truth, RMS mm | endoscope residual before / after mm | pinhole offset mm "
+FIGURES_HEADER = ("| COLMAP setting | photos registered | beads vs truth, max mm | FRE mm | corners to CT plane, RMS mm"
+                  " | corners in CT vs truth, RMS mm | endoscope residual before / after mm | pinhole offset mm "
                   "| check s |\n|---|---|---|---|---|---|---|---|---|")
 
 
@@ -77,7 +78,7 @@ def main(argv=None):
                 c0 = time.process_time()  # COLMAP runs in this process, single-threaded
                 report = run_check(spec, tmp / f"check_{list(MODES).index(mode)}_{i}", MODES[mode], force=True)
                 runs[mode].append((report.summary, {**report.seconds, "cpu_seconds": time.process_time() - c0}))
-                if args.figures and mode == "exhaustive" and i == 0:
+                if args.figures and mode == DEFAULT and i == 0:
                     args.figures.mkdir(parents=True, exist_ok=True)
                     for png in sorted((report.out / "figures").glob("*.png")):
                         shutil.copyfile(png, args.figures / f"calibration_check_{png.name}")
@@ -85,7 +86,7 @@ def main(argv=None):
     def med(mode, key):
         return statistics.median(s["stages"].get(key, 0.0) if key in STAGES else s[key] for _, s in runs[mode])
 
-    photo_keys = sorted({k for _, s in runs["exhaustive"] for k in s.get("photogrammetry", {})
+    photo_keys = sorted({k for _, s in runs[DEFAULT] for k in s.get("photogrammetry", {})
                          if isinstance(s["photogrammetry"][k], (int, float))})
     lines = [f"The whole check: Experiment {args.experiment} phantom, {args.preset} preset "
              f"({n_photos} photos; generated in {t_gen:.0f} s), medians of {args.repeats} run(s), "
@@ -105,7 +106,7 @@ def main(argv=None):
         return "within" if x <= BUDGET_S else "OVER"
 
     lines += ["", "ratios (same run, CPU): " + "; ".join(
-        f"{m} {cpu['exhaustive'] / cpu[m]:.2f}x the speed of exhaustive" for m in MODES if m != "exhaustive")
+        f"{m} {cpu[DEFAULT] / cpu[m]:.2f}x the speed of the defaults" for m in MODES if m != DEFAULT)
         + f". Budget {BUDGET_S:.0f} s for the whole check (CPU time is the load-free figure: COLMAP runs on one "
         "thread): " + "; ".join(f"{m} {verdict(cpu[m])} ({cpu[m]:.0f} s CPU, {total[m]:.0f} s wall)" for m in MODES)
         + ".", ""]

@@ -162,9 +162,11 @@ def _demo(args) -> int:
 def _add_check_options(p) -> None:
     p.add_argument("--matching", choices=MATCHING, default="exhaustive",
                    help="COLMAP feature matching (default %(default)s)")
-    p.add_argument("--first-octave", type=int, choices=(-1, 0), default=-1,
-                   help="SIFT's first octave: -1 doubles each photo (COLMAP's default), 0 is several times faster")
-    p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo (default %(default)s)")
+    p.add_argument("--first-octave", type=int, choices=(-1, 0), default=0,
+                   help="SIFT's first octave (default 0: the photo at full size; -1, COLMAP's own default, doubles "
+                        "it first, about twice the check's time)")
+    p.add_argument("--max-features", type=int, default=4096,
+                   help="SIFT features per photo (default %(default)s; COLMAP's own default is 8192)")
     p.add_argument("--threads", type=int, default=1,
                    help="COLMAP threads (default 1: the same report bytes every run; more are only nearly "
                         "reproducible)")

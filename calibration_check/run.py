@@ -67,10 +67,15 @@ class CheckOptions:
     seed : int
         COLMAP's random seed.
     first_octave : int
-        SIFT's first octave: -1 (COLMAP's default) doubles each photo first; 0 starts at
-        full size, several times faster (docs/calibration_check.md measures both).
+        SIFT's first octave: 0 (the default) starts at the photo's full size; -1
+        (COLMAP's default) doubles each photo first, to find the smallest features.
     max_features : int
-        SIFT features per photo.
+        SIFT features per photo (4096; COLMAP's default is 8192). On the full-preset
+        phantom these two defaults halve the check's time (to about 90 s of CPU for 24
+        photos, within the 3-minute budget) and leave every finding as it was to the
+        micrometre (docs/calibration_check.md, "Measured on the phantom"): the poses need
+        far fewer features than COLMAP finds, the beads and corners are measured in the
+        photos by OpenCV at full resolution.
     bounds : servct_reg.pose.PoseBounds
         Search bounds of the constrained fit (rotations, shift along the shaft).
     figures : bool
@@ -80,8 +85,8 @@ class CheckOptions:
     matching: str = "exhaustive"
     threads: int = 1
     seed: int = 0
-    first_octave: int = -1
-    max_features: int = 8192
+    first_octave: int = 0
+    max_features: int = 4096
     bounds: PoseBounds = field(default_factory=PoseBounds)
     figures: bool = True
 
