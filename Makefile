@@ -44,7 +44,7 @@ docs: setup
 	$(PY) examples/calibration_figures.py --out docs/figures --preset full --docs docs
 	$(PY) examples/ct_figures.py --out docs/figures
 	$(PY) examples/alignment_figures.py --out docs/figures --docs docs
-	$(PY) examples/scan_figures.py --out docs/figures --docs docs
+	$(PY) examples/scan_figures.py --out docs/figures --preset full --frames 8 --starts 2 --docs docs
 	$(PY) examples/reference_accuracy.py --out docs-output/accuracy --preset full --frames 8 --starts 6 --docs docs
 	$(PY) examples/evaluation_example.py --out docs-output/evaluation --docs docs
 	$(PY) benchmarks/tip_hint.py --docs docs
