@@ -7,8 +7,8 @@ mapped into the CT through the bead registration, under the pose ``servct_reg`` 
 its alignment from: orientation from the marks, the two pinholes symmetric about the
 endoscope axis on the tip face measured in the CT (the "tip" camera-centre rule of
 :class:`servct_reg.pose.ConstrainedPose`). The constrained fit then moves only what the
-alignment may move (three rotations about the left camera and the shift along the
-shaft) to minimise the 3D error. The paper found a small scale error of the
+alignment may move (three rotations, the pinholes kept symmetric about the measured
+tip centre, and the shift along the shaft) to minimise the 3D error. The paper found a small scale error of the
 reconstruction under the marked pose that moving the cameras back into the endoscope
 corrected; the fitted shift is that depth, the effective pinhole offset, which
 :func:`write_pinhole_offset` writes for ``case.toml`` to name (``servct_reg.pinhole``).

@@ -5,8 +5,8 @@ runs, each stage timed:
 
 1. the stereo calibration and the object's CT with its marks;
 2. the endoscope in the CT (shaft, tip face) and the constrained pose it gives with the
-   marks (``servct_reg``'s own: rotations about the left camera, a shift along the shaft,
-   the pinholes placed about the measured tip, the build's "tip" rule);
+   marks (``servct_reg``'s own: three rotations with the pinholes kept symmetric about the
+   measured tip centre, a shift along the shaft: the build's "tip" rule);
 3. photogrammetry: COLMAP on the photos, beads and corners triangulated, the metric scale
    from the square size, the beads in board coordinates;
 4. the beads and the board plane in the CT;

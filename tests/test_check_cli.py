@@ -3,7 +3,7 @@
 Bad input at the tool's boundary (a missing photo folder, an unknown key with its line,
 a refused output place, a CT without beads, a pair without the board): one line naming
 the file and the problem, exit status 2, nothing written. Then the whole check on the
-small-preset phantom (C1's session fixture ``check_phantom``), run twice: the same
+small-preset phantom (the session fixture ``check_phantom``), run twice: the same
 ``report.json`` and figures byte for byte, and its figures against the phantom's truth.
 """
 
@@ -183,7 +183,7 @@ def test_check_end_to_end_near_the_truth(check_phantom, checked):
     summary = json.loads((out / "report.json").read_text())
     errors = truth_errors(summary, check_phantom.truth)
     photo, reg, endo = summary["photogrammetry"], summary["registration"], summary["endoscope"]
-    # The issue's bounds for the phantom (docs/calibration_check.md, "Measured on the phantom").
+    # The targets on the phantom (docs/calibration_check.md, "Measured on the phantom").
     assert photo["n_registered"] >= 0.9 * photo["n_photos"]
     assert errors["beads_in_photos_mm"]["max"] <= 0.2
     assert reg["fre_mm"] <= 0.3
