@@ -260,6 +260,14 @@ def register_beads(board_points, names, ct_points, options: RegistrationOptions 
                 best[1] = cand
     (rms0, (bi, ci)), (rms1, _) = best
     if rms0 > options.max_fre_mm:
+        # A layout that fits once scaled is the right beads at the wrong scale (the photos'
+        # metric scale comes from the square size): say so rather than "no fit".
+        sim, s = fit_rigid(board[bi], ct[ci], scale=True)
+        sim_rms = float(np.sqrt(np.mean(np.sum((ct[ci] - (board[bi] @ sim[:3, :3].T + sim[:3, 3])) ** 2, axis=1))))
+        if sim_rms <= options.max_fre_mm:
+            raise InputError(source, f"the board's beads fit the CT only scaled by {s:.4f} (RMS {sim_rms:.2f} mm "
+                                     f"scaled, {rms0:.2f} mm rigid): the board's scale is wrong, e.g. its square "
+                                     f"size (times {s:.4f})")
         raise InputError(source, f"no assignment of the {m} CT beads to the {k} board beads fits within "
                                  f"{options.max_fre_mm:g} mm (best RMS {rms0:.2f} mm): wrong bead positions or scale")
     margin = rms1 - rms0

@@ -60,6 +60,15 @@ def test_exact_fit_and_similarity_scale():
     assert s == 1.0
 
 
+def test_a_wrong_scale_is_named_as_such():
+    """The board 14 % too large (a square size of 4.0 mm for 3.5): no rigid fit within 2 mm,
+    but the scaled fit is exact, and the refusal says the scale is wrong and by how much."""
+    ct = frames.apply(_ct_from_board(3), BEADS * 3.5 / 4.0)
+    with pytest.raises(InputError, match=r"ct\.nii\.gz: the board's beads fit the CT only scaled by 0\.8750 "
+                                         r"\(RMS 0\.00 mm scaled"):
+        register_beads(BEADS, NAMES, ct, source="ct.nii.gz")
+
+
 def test_missing_ct_bead_leaves_that_bead_unmatched():
     truth = _ct_from_board(3)
     ct = frames.apply(truth, BEADS)[[0, 1, 3, 4, 5]]  # "blue" not found in CT
@@ -100,8 +109,8 @@ def test_too_few_or_bad_beads_refused():
     bad[2, 1] = np.nan
     with pytest.raises(InputError, match="non-finite"):
         register_beads(BEADS, NAMES, bad)
-    with pytest.raises(InputError, match="fits within"):
-        register_beads(BEADS, NAMES, frames.apply(truth, BEADS * 1.2))
+    with pytest.raises(InputError, match="fits within"):  # six points unrelated to the layout
+        register_beads(BEADS, NAMES, np.random.default_rng(1).normal(0, 50, (6, 3)))
     with pytest.raises(InputError, match="assignments"):
         register_beads(BEADS, NAMES, np.random.default_rng(0).normal(0, 50, (20, 3)))
 
