@@ -26,8 +26,9 @@ demo: setup
 	$(VENV)/bin/calibration-check demo --out demo-output/calibration_check --preset full --force
 
 # Reports into bench-output/ only; bench-docs also writes the tables the pages show
-# (docs/rendering.md, ct.md, alignment.md; the alignment benchmark generates a full-preset
-# phantom frame: allow about 20 minutes on two cores, on an otherwise idle machine).
+# (docs/rendering.md, ct.md, alignment.md, scan.md, calibration_check.md; the alignment
+# benchmark generates a full-preset phantom frame, the calibration check's runs COLMAP three
+# ways on 24 photos: allow about 30 minutes on two cores, on an otherwise idle machine).
 bench: setup
 	$(PY) benchmarks/run.py
 
@@ -48,6 +49,7 @@ docs: setup
 	$(PY) examples/reference_accuracy.py --out docs-output/accuracy --preset full --frames 8 --starts 6 --docs docs
 	$(PY) examples/evaluation_example.py --out docs-output/evaluation --docs docs
 	$(PY) benchmarks/tip_hint.py --docs docs
+	$(PY) benchmarks/bench_check.py --figures docs/figures
 
 # Each example script once on the small preset, into EXAMPLES_OUT (what CI runs): two
 # one-frame phantoms shared by the scripts that need one, nothing written into docs/.
