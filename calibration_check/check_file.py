@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from servct_reg.case import (SCOPE_ANGLE_RANGE_DEG, CalibrationSource, input_path, parse_board,
-                             read_calibration_table, refuse_unknown_keys)
+                             read_calibration_table, read_toml, refuse_unknown_keys)
 from servct_reg.errors import InputError
 
 from .object import Bead, CalibrationObject
@@ -195,19 +194,8 @@ def read_check(path) -> CheckSpec:
         than three beads; a named file or folder that does not exist; a photo folder
         without photos.
     """
-    path = Path(path).resolve()
-    src = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-        doc = tomllib.loads(text)
-    except FileNotFoundError:
-        raise InputError(src, "check file not found") from None
-    except IsADirectoryError:
-        raise InputError(src, "is a folder; name the CHECK.toml file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(src, f"cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(src, f"not valid TOML ({exc})") from None
+    doc, text, src = read_toml(path, "check file")
+    path = Path(src)
     base = path.parent
     _refuse_unknown(doc, text, src)
 

@@ -37,6 +37,7 @@ from servct_reg import optioncheck
 from servct_reg.errors import InputError
 from servct_reg.outputs import atomic_dir, prepare_output
 from servct_reg.pose import ConstrainedPose, PoseBounds
+from servct_reg.stopwatch import Stopwatch
 
 from .check_file import CheckSpec
 
@@ -167,19 +168,6 @@ class CheckReport:
     summary: dict
     seconds: dict
     result: CheckResult
-
-
-class _Stopwatch:
-    """Seconds per stage, in the order the stages ran."""
-
-    def __init__(self):
-        self.seconds = {}
-        self._t = time.perf_counter()
-
-    def __call__(self, name):
-        now = time.perf_counter()
-        self.seconds[name] = round(now - self._t, 3)
-        self._t = now
 
 
 def load_calibration(spec: CheckSpec):
@@ -345,7 +333,7 @@ def run_check(spec: CheckSpec, out, options: CheckOptions | None = None, force: 
     out = Path(out)
     prepare_output(out, inputs=spec.inputs(), force=force)
     t0 = time.perf_counter()
-    lap = _Stopwatch()
+    lap = Stopwatch()
     # COLMAP's database and models are work files: kept out of the output (not byte-stable).
     with tempfile.TemporaryDirectory(prefix="calibration-check-colmap.") as work:
         result = measure(spec, options, Path(work), lap, sfm=sfm)

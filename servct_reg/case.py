@@ -258,6 +258,31 @@ def read_calibration_table(cal, base: Path, src) -> CalibrationSource:
         raise InputError(src, "[calibration] needs file or chessboard_dir")
 
 
+def read_toml(path, what: str) -> tuple:
+    """Read a TOML input file: ``(document, text, resolved path as str)``; the text is
+    kept for the line numbers of :func:`refuse_unknown_keys`.
+
+    Raises
+    ------
+    InputError
+        Naming the file (``what``: "case file", "check file") when it is missing, a
+        folder, unreadable or not valid TOML.
+    """
+    path = Path(path).resolve()
+    src = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+        return tomllib.loads(text), text, src
+    except FileNotFoundError:
+        raise InputError(src, f"{what} not found") from None
+    except IsADirectoryError:
+        raise InputError(src, f"is a folder; name the {what}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(src, f"cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(src, f"not valid TOML ({exc})") from None
+
+
 def read_case(path) -> Case:
     """Read and check ``case.toml``.
 
@@ -278,18 +303,8 @@ def read_case(path) -> Case:
         closest known key); a missing key; a value outside the documented set;
         duplicate frame ids; or a named file that does not exist.
     """
-    path = Path(path).resolve()
-    src = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-        doc = tomllib.loads(text)
-    except FileNotFoundError:
-        raise InputError(src, "case file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(src, f"cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(src, f"not valid TOML ({exc})") from None
-    base = path.parent
+    doc, text, src = read_toml(path, "case file")
+    base = Path(src).parent
     _refuse_unknown_keys(doc, text, src)
 
     name = doc.get("name")

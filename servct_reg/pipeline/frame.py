@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +21,7 @@ from ..manual_alignment import read_manual_alignments
 from ..pose import ConstrainedPose
 from ..reference import StereoReference, render_reference
 from ..render import SurfaceScene
+from ..stopwatch import Stopwatch
 from .geometry import FrameGeometry, frame_geometry
 from .inputs import check_manual_alignments, read_rectified_pair
 from .options import BuildOptions
@@ -85,19 +85,6 @@ class FrameResult:
     @property
     def id(self) -> int:
         return self.frame.id
-
-
-class _Stopwatch:
-    """Seconds per stage, in the order the stages ran."""
-
-    def __init__(self):
-        self.seconds = {}
-        self._t = time.perf_counter()
-
-    def __call__(self, name):
-        now = time.perf_counter()
-        self.seconds[name] = round(now - self._t, 3)
-        self._t = now
 
 
 def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: BuildOptions, texture=None):
@@ -181,7 +168,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     """
     check_manual_alignments(inputs, options)  # before the CT work, also when called alone
     stereo = calibration.rectified
-    lap = _Stopwatch()
+    lap = Stopwatch()
     geometry = frame_geometry(inputs, calibration, options, lap)
     left, right = read_rectified_pair(inputs, calibration)
     estimates = {name: compute_disparity(name, left, right, stereo) for name in options.estimates}

@@ -1,0 +1,19 @@
+"""Seconds per stage of a run (what ``timings.json`` reports)."""
+
+from __future__ import annotations
+
+import time
+
+
+class Stopwatch:
+    """Seconds per stage, in the order the stages ran: call it with a stage's name
+    when the stage ends; ``seconds`` maps each name to its duration (rounded to ms)."""
+
+    def __init__(self):
+        self.seconds = {}
+        self._t = time.perf_counter()
+
+    def __call__(self, name):
+        now = time.perf_counter()
+        self.seconds[name] = round(now - self._t, 3)
+        self._t = now
