@@ -304,7 +304,8 @@ def read_case(path) -> Case:
         duplicate frame ids; or a named file that does not exist.
     """
     doc, text, src = read_toml(path, "case file")
-    base = Path(src).parent
+    path = Path(src)
+    base = path.parent
     _refuse_unknown_keys(doc, text, src)
 
     name = doc.get("name")
