@@ -117,7 +117,8 @@ def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: B
 
 def _params(pose: ConstrainedPose, cam_from_ct) -> dict:
     p = pose.params(cam_from_ct)
-    return {"rotation_deg": np.rad2deg(p[:3]).round(4).tolist(), "shift_mm": round(float(p[3]), 4)}
+    # + 0.0: a held shift reads 0.0, not -0.0
+    return {"rotation_deg": (np.rad2deg(p[:3]).round(4) + 0.0).tolist(), "shift_mm": round(float(p[3]), 4) + 0.0}
 
 
 def _figures(geometry: FrameGeometry, poses, costs, cons: Consensus, ref, texture, options) -> dict:
@@ -208,9 +209,11 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         figures["scan"] = stage.registration.summary()
         figures["texture"] = decision.summary()
         figures["coverage_rgb"] = float(np.mean(np.isfinite(ref_rgb.disparity)))
-    log.info("frame %03d: %d/%d inlier alignments, spread %.3f px, confidence %s, shift %.2f mm",
+    offset = "" if options.pinhole_offset_mm is None else \
+        f" from the pinhole offset {options.pinhole_offset_mm:.3f} mm ({options.pinhole_offset_mode})"
+    log.info("frame %03d: %d/%d inlier alignments, spread %.3f px, confidence %s, shift %.2f mm%s",
              inputs.id, cons.inliers.sum(), len(poses), float(np.max(cons.spread_px[cons.inliers])),
-             cons.confidence, figures["final_params"]["shift_mm"])
+             cons.confidence, figures["final_params"]["shift_mm"], offset)
     references = {"CT": ReferenceMaps.from_reference(ref)}
     if ref_rgb is not None:
         references["RGB"] = ReferenceMaps.from_reference(ref_rgb)
