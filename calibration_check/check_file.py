@@ -16,8 +16,8 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from servct_reg.case import (SCOPE_ANGLE_RANGE_DEG, CalibrationSource, input_path, parse_board,
-                             read_calibration_table, read_toml, refuse_unknown_keys)
+from servct_reg.case import (CalibrationSource, input_path, parse_board,
+                             read_calibration_table, read_endoscope_keys, read_toml, refuse_unknown_keys)
 from servct_reg.errors import InputError
 
 from .object import Bead, CalibrationObject
@@ -202,16 +202,7 @@ def read_check(path) -> CheckSpec:
     name = doc.get("name", path.stem)
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
         raise InputError(src, f"name must be a folder-safe string such as check_1, got {name!r}")
-    experiment = doc.get("experiment", 1)
-    if isinstance(experiment, bool) or not isinstance(experiment, int) or experiment < 1:
-        raise InputError(src, f"experiment must be a positive integer, got {experiment!r}")
-    angle = doc.get("scope_angle_deg")
-    lo, hi = SCOPE_ANGLE_RANGE_DEG
-    if angle is not None and not (_finite(angle) and lo <= angle <= hi):
-        raise InputError(src, f"scope_angle_deg must be a number from {lo:g} to {hi:g} degrees, got {angle!r}")
-    diameter = doc.get("endoscope_diameter_mm")
-    if diameter is not None and not (_finite(diameter) and diameter > 0):
-        raise InputError(src, f"endoscope_diameter_mm must be a positive number, got {diameter!r}")
+    experiment, angle, diameter = read_endoscope_keys(doc, src)
 
     for key in ("ct", "photos", "marks"):
         if key not in doc:

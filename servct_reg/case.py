@@ -258,6 +258,23 @@ def read_calibration_table(cal, base: Path, src) -> CalibrationSource:
         raise InputError(src, "[calibration] needs file or chessboard_dir")
 
 
+def read_endoscope_keys(doc: dict, src) -> tuple:
+    """The top-level ``experiment`` (default 1), ``scope_angle_deg`` and
+    ``endoscope_diameter_mm`` (None when absent) of a case or check file, checked
+    against the documented ranges (docs/case-format.md)."""
+    experiment = doc.get("experiment", 1)
+    if isinstance(experiment, bool) or not isinstance(experiment, int) or experiment < 1:
+        raise InputError(src, f"experiment must be a positive integer, got {experiment!r}")
+    angle = doc.get("scope_angle_deg")
+    lo, hi = SCOPE_ANGLE_RANGE_DEG
+    if angle is not None and not (_number(angle) and lo <= angle <= hi):
+        raise InputError(src, f"scope_angle_deg must be a number from {lo:g} to {hi:g} degrees, got {angle!r}")
+    diameter = doc.get("endoscope_diameter_mm")
+    if diameter is not None and not (_number(diameter) and diameter > 0):
+        raise InputError(src, f"endoscope_diameter_mm must be a positive number, got {diameter!r}")
+    return experiment, angle, diameter
+
+
 def read_toml(path, what: str) -> tuple:
     """Read a TOML input file: ``(document, text, resolved path as str)``; the text is
     kept for the line numbers of :func:`refuse_unknown_keys`.
@@ -311,16 +328,7 @@ def read_case(path) -> Case:
     name = doc.get("name")
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
         raise InputError(src, "name must be a folder-safe string such as Experiment_1")
-    experiment = doc.get("experiment", 1)
-    if isinstance(experiment, bool) or not isinstance(experiment, int) or experiment < 1:
-        raise InputError(src, f"experiment must be a positive integer, got {experiment!r}")
-    angle = doc.get("scope_angle_deg")
-    lo, hi = SCOPE_ANGLE_RANGE_DEG
-    if angle is not None and not (_number(angle) and lo <= angle <= hi):
-        raise InputError(src, f"scope_angle_deg must be a number from {lo:g} to {hi:g} degrees, got {angle!r}")
-    diameter = doc.get("endoscope_diameter_mm")
-    if diameter is not None and not (_number(diameter) and diameter > 0):
-        raise InputError(src, f"endoscope_diameter_mm must be a positive number, got {diameter!r}")
+    experiment, angle, diameter = read_endoscope_keys(doc, src)
 
     calibration = read_calibration_table(doc.get("calibration"), base, src)
 
