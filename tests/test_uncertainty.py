@@ -1,0 +1,109 @@
+"""The reference's per-pixel uncertainty (servct_reg.uncertainty). Ground truth analytic:
+fronto-parallel planes and a step between two planes, whose disparity changes with
+the shift along the optical axis and with the surface's depth are known in closed form."""
+
+import numpy as np
+import pytest
+
+import analytic as A
+from servct_reg import frames
+from servct_reg.errors import InputError
+from servct_reg.pose import ConstrainedPose
+from servct_reg.render import SurfaceScene
+from servct_reg.uncertainty import UncertaintyOptions, pose_steps, reference_uncertainty
+
+Z = 60.0
+CT_FROM_CAM = A.ct_from_cam_example()
+CAM_FROM_CT = frames.invert(CT_FROM_CAM)
+SHAFT = CT_FROM_CAM[:3, 2]  # the camera looks along the shaft
+
+
+def _scene(*meshes):
+    v, f, n = [], [], 0
+    for m in meshes:
+        vv, ff = A.to_ct(m, CT_FROM_CAM)
+        v.append(vv)
+        f.append(np.asarray(ff) + n)
+        n += len(vv)
+    return SurfaceScene(np.vstack(v), np.vstack(f))
+
+
+def _pose():
+    return ConstrainedPose(CAM_FROM_CT, SHAFT)
+
+
+def test_shift_alone_gives_the_closed_form_disparity_change():
+    stereo = A.rig()
+    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.2, surface_voxels=0.0, edited_voxels=0.0,
+                              outline_voxels=0.0)
+    u = reference_uncertainty(_scene(A.plane(Z)), stereo, _pose(), CAM_FROM_CT, 0.5, options=opts)
+    # A shift s along the optical axis moves the plane to Z -/+ s: half the disparity
+    # difference is f b s / (Z^2 - s^2).
+    expected = A.F * A.BASELINE * 0.2 / (Z**2 - 0.2**2)
+    assert np.nanmax(np.abs(u.parts["pose"] - expected)) < 1e-6
+    assert np.nanmax(np.abs(u.depth_std - 0.2)) < 1e-6
+    assert np.allclose(u.parts["surface"], 0.0) and np.allclose(u.parts["outline"], 0.0)
+
+
+def test_surface_part_is_the_depth_error_along_the_ray():
+    stereo = A.rig()
+    voxel, share = 0.8, 0.25
+    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.0, surface_voxels=share, outline_voxels=0.0)
+    u = reference_uncertainty(_scene(A.plane(Z)), stereo, _pose(), CAM_FROM_CT, voxel, options=opts)
+    h, w = u.disparity_std.shape
+    v, uu = np.mgrid[0:h, 0:w]
+    ray = np.sqrt(((uu - A.CX1) / A.F) ** 2 + ((v - A.CY) / A.F) ** 2 + 1.0)  # 1 / cos of the viewing angle
+    d = A.F * A.BASELINE / Z
+    assert np.nanmax(np.abs(u.disparity_std - d / Z * share * voxel * ray)) < 1e-6
+    assert np.nanmax(np.abs(u.depth_std - share * voxel * ray)) < 1e-6
+
+
+def test_edited_triangles_get_their_own_share():
+    stereo = A.rig()
+    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.0, surface_voxels=0.1, edited_voxels=0.6,
+                              outline_voxels=0.0)
+    scene = _scene(A.plane(Z))
+    plain = reference_uncertainty(scene, stereo, _pose(), CAM_FROM_CT, 1.0, options=opts)
+    edited = reference_uncertainty(scene, stereo, _pose(), CAM_FROM_CT, 1.0, edited_triangles=np.ones(2, bool),
+                                   options=opts)
+    assert np.allclose(edited.depth_std / plain.depth_std, 6.0)
+
+
+def test_outline_band_next_to_a_step_is_half_the_jump():
+    stereo = A.rig()
+    # A near half-plane (x < 0, in front) over a far plane: a vertical depth step.
+    near = A.box(-200.0, 0.0, -200.0, 200.0, Z - 10.0, Z - 9.0)
+    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.0, surface_voxels=0.0, outline_voxels=0.5)
+    voxel = 1.0
+    u = reference_uncertainty(_scene(A.plane(Z), near), stereo, _pose(), CAM_FROM_CT, voxel, options=opts)
+    jump = A.F * A.BASELINE * (1 / (Z - 10.0) - 1 / Z)
+    column = A.CX1  # where the step's edge is imaged (x = 0)
+    row = u.parts["outline"][288]
+    cols = np.arange(len(row))
+    # f * outline / Z at the typical (median) depth: the band's half-width in pixels
+    band = int(np.ceil(A.F * 0.5 * voxel / np.nanmedian(np.where(cols < column, Z - 10, Z))))
+    far_from_edge = np.abs(cols - column) > band + 3
+    assert np.all(row[far_from_edge] == 0.0)
+    at_edge = np.abs(cols - column) < 1.0
+    assert np.allclose(row[at_edge], 0.5 * jump, rtol=1e-6)
+    # Everything within the band, on both sides, can see the other surface.
+    assert np.all(row[np.abs(cols - column) <= band - 1] >= 0.5 * jump * (1 - 1e-6))
+
+
+def test_pose_steps_are_one_sigma_along_each_parameter():
+    pose = _pose()
+    opts = UncertaintyOptions(rotation_deg=0.05, shift_mm=0.3)
+    steps = pose_steps(pose, CAM_FROM_CT, opts)
+    assert len(steps) == 4
+    for k, (minus, plus) in enumerate(steps):
+        for sign, p in ((-1, minus), (1, plus)):
+            d = pose.params(p) - pose.params(CAM_FROM_CT)
+            expected = np.zeros(4)
+            expected[k] = sign * (np.deg2rad(0.05) if k < 3 else 0.3)
+            assert np.allclose(d, expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [dict(rotation_deg=-1), dict(surface_voxels=np.nan), dict(max_obliquity_deg=90)])
+def test_options_refuse_impossible_values(bad):
+    with pytest.raises(InputError):
+        UncertaintyOptions(**bad)
