@@ -46,10 +46,17 @@ class UncertaintyOptions:
     Attributes
     ----------
     rotation_deg : float
-        Standard deviation of the pose's rotation about each camera axis that the
-        spread of the alignments does not show (degrees).
+        The smallest standard deviation of the pose's rotation about each camera
+        axis (degrees): what the spread of the alignments and the objective's
+        curvature do not show.
     shift_mm : float
         The same for the shift along the endoscope (mm).
+    cost_noise : float
+        The rise of the alignment's objective (1 - mean ZNCC) within which poses
+        are indistinguishable: sets the pose's standard deviations from the
+        objective's curvature (:func:`curvature_sigma`).
+    max_rotation_deg, max_shift_mm : float
+        The largest pose standard deviations (a flat objective).
     surface_voxels : float
         Standard deviation of the CT surface along its normal, in voxels (the
         largest spacing), where the surface follows the CT's own profile.
@@ -66,14 +73,19 @@ class UncertaintyOptions:
 
     rotation_deg: float = 0.02
     shift_mm: float = 0.1
+    cost_noise: float = 2e-4
+    max_rotation_deg: float = 1.0
+    max_shift_mm: float = 2.0
     surface_voxels: float = 0.15
     edited_voxels: float = 0.5
     outline_voxels: float = 0.5
     max_obliquity_deg: float = 75.0
 
     def __post_init__(self):
-        for name in ("rotation_deg", "shift_mm", "surface_voxels", "edited_voxels", "outline_voxels"):
+        for name in ("rotation_deg", "shift_mm", "cost_noise", "surface_voxels", "edited_voxels", "outline_voxels"):
             check.number(name, getattr(self, name), 0)
+        check.number("max_rotation_deg", self.max_rotation_deg, self.rotation_deg)
+        check.number("max_shift_mm", self.max_shift_mm, self.shift_mm)
         check.number("max_obliquity_deg", self.max_obliquity_deg, 0, 89.9)
 
 
@@ -88,12 +100,15 @@ class Uncertainty:
     parts : dict of str -> (H, W) ndarray
         The disparity standard deviation of each part: ``spread``, ``pose``,
         ``surface``, ``outline`` (px).
+    pose_sigma : (4,) ndarray
+        The pose's standard deviations used (rx, ry, rz in radians, shift in mm).
     options : UncertaintyOptions
     """
 
     disparity_std: np.ndarray
     depth_std: np.ndarray
     parts: dict
+    pose_sigma: np.ndarray
     options: UncertaintyOptions
 
     def summary(self) -> dict:
@@ -106,12 +121,20 @@ class Uncertainty:
         return {"disparity_std_px_median": median(self.disparity_std),
                 "disparity_std_px_p90": float(np.percentile(self.disparity_std[ok], 90)) if ok.any() else None,
                 "depth_std_mm_median": median(self.depth_std),
-                "parts_px_median": {k: median(v) for k, v in self.parts.items()}}
+                "parts_px_median": {k: median(v) for k, v in self.parts.items()},
+                "pose_sigma": {"rotation_deg": np.rad2deg(self.pose_sigma[:3]).round(5).tolist(),
+                               "shift_mm": round(float(self.pose_sigma[3]), 5)}}
 
 
-def pose_steps(pose, cam_from_ct, options: UncertaintyOptions) -> list:
-    """The poses one standard deviation either side of ``cam_from_ct`` along each
-    constrained parameter: pairs ``(minus, plus)`` for rx, ry, rz and the shift.
+def floor_sigma(options: UncertaintyOptions) -> np.ndarray:
+    """The pose's standard deviations (rx, ry, rz in radians, shift in mm) below which
+    no frame goes: ``rotation_deg`` and ``shift_mm``."""
+    return np.r_[np.full(3, np.deg2rad(options.rotation_deg)), options.shift_mm]
+
+
+def pose_steps(pose, cam_from_ct, steps) -> list:
+    """The poses ``steps`` either side of ``cam_from_ct`` along each constrained
+    parameter: pairs ``(minus, plus)`` for rx, ry, rz (radians) and the shift (mm).
 
     ``pose`` is the frame's :class:`~servct_reg.pose.ConstrainedPose`; its
     parametrisation (rotations about the camera axes with the camera kept on the
@@ -120,7 +143,7 @@ def pose_steps(pose, cam_from_ct, options: UncertaintyOptions) -> list:
     p0 = pose.params(cam_from_ct)
     base = pose.cam_from_ct(p0)
     back = frames.invert(base)
-    steps = np.r_[np.full(3, np.deg2rad(options.rotation_deg)), options.shift_mm]
+    steps = np.asarray(steps, dtype=np.float64)
     out = []
     for k, step in enumerate(steps):
         pair = []
@@ -131,6 +154,45 @@ def pose_steps(pose, cam_from_ct, options: UncertaintyOptions) -> list:
             pair.append(pose.cam_from_ct(p) @ back @ np.asarray(cam_from_ct, dtype=np.float64))
         out.append(tuple(pair))
     return out
+
+
+def curvature_sigma(cost, pose, cam_from_ct, probe, options: UncertaintyOptions):
+    """The pose's standard deviations from the curvature of the alignment's objective.
+
+    With the objective ``c`` near its minimum ``c(p) = c0 + H (p - p0)^2 / 2`` along
+    each parameter, the poses whose cost lies within ``cost_noise`` of the minimum
+    are those within ``sqrt(2 cost_noise / H)``: a flat objective (a view with little
+    texture to hold the pose) gives a large standard deviation, a sharp one a small
+    one (a Laplace approximation, diagonal). Bounded below by :func:`floor_sigma`
+    and above by ``max_rotation_deg`` / ``max_shift_mm``.
+
+    Parameters
+    ----------
+    cost : callable
+        ``cost(cam_from_ct) -> float``, the objective the alignment minimised.
+    pose : ConstrainedPose
+    cam_from_ct : (4, 4) array_like
+        The reference pose.
+    probe : (4,) array_like
+        The finite-difference steps (radians, mm), e.g. half a pixel of image motion.
+    options : UncertaintyOptions
+
+    Returns
+    -------
+    sigma : (4,) ndarray
+        Radians (rx, ry, rz) and mm (shift).
+    curvature : (4,) ndarray
+        ``H`` per parameter (cost per radian^2, per mm^2).
+    """
+    c0 = float(cost(np.asarray(cam_from_ct, dtype=np.float64)))
+    probe = np.asarray(probe, dtype=np.float64)
+    curvature = np.empty(4)
+    for k, (minus, plus) in enumerate(pose_steps(pose, cam_from_ct, probe)):
+        curvature[k] = (float(cost(minus)) + float(cost(plus)) - 2.0 * c0) / probe[k] ** 2
+    cap = np.r_[np.full(3, np.deg2rad(options.max_rotation_deg)), options.max_shift_mm]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sigma = np.where(curvature > 0, np.sqrt(2.0 * options.cost_noise / curvature), cap)
+    return np.clip(sigma, floor_sigma(options), cap), curvature
 
 
 def _half_difference(minus, plus):
@@ -151,7 +213,7 @@ def _local_range(values, radius: int):
 
 def reference_uncertainty(scene: SurfaceScene, stereo: RectifiedStereo, pose, cam_from_ct, voxel_mm: float,
                           spread_disparity_std=None, spread_depth_std=None, edited_triangles=None,
-                          options: UncertaintyOptions = UncertaintyOptions()) -> Uncertainty:
+                          pose_sigma=None, options: UncertaintyOptions = UncertaintyOptions()) -> Uncertainty:
     """Per-pixel standard deviations of the reference rendered at ``cam_from_ct``.
 
     Parameters
@@ -169,6 +231,9 @@ def reference_uncertainty(scene: SurfaceScene, stereo: RectifiedStereo, pose, ca
         The spread across the inlier alignments (NaN: undefined, counted as 0).
     edited_triangles : (M,) array_like of bool, optional
         Triangles next to voxels the segmentation overruled.
+    pose_sigma : (4,) array_like, optional
+        The pose's standard deviations (radians, mm), e.g. from
+        :func:`curvature_sigma`; default :func:`floor_sigma`.
     options : UncertaintyOptions
 
     Returns
@@ -183,7 +248,8 @@ def reference_uncertainty(scene: SurfaceScene, stereo: RectifiedStereo, pose, ca
     # Pose: renders one standard deviation either side along each parameter.
     pose_d2 = np.zeros(depth.shape)
     pose_z2 = np.zeros(depth.shape)
-    for minus, plus in pose_steps(pose, cam_from_ct, options):
+    pose_sigma = floor_sigma(options) if pose_sigma is None else np.asarray(pose_sigma, dtype=np.float64)
+    for minus, plus in pose_steps(pose, cam_from_ct, pose_sigma):
         zm = scene.render_view(minus, stereo.K1, stereo.image_size).depth
         zp = scene.render_view(plus, stereo.K1, stereo.image_size).depth
         pose_z2 += _half_difference(zm, zp) ** 2
@@ -215,4 +281,4 @@ def reference_uncertainty(scene: SurfaceScene, stereo: RectifiedStereo, pose, ca
     total_d = np.sqrt(sum(p**2 for p in parts.values()))
     total_z = np.sqrt(spread_z**2 + pose_z2 + np.nan_to_num(surface_z) ** 2 + outline_z**2)
     parts = {k: np.where(has, v, np.nan) for k, v in parts.items()}
-    return Uncertainty(np.where(has, total_d, np.nan), np.where(has, total_z, np.nan), parts, options)
+    return Uncertainty(np.where(has, total_d, np.nan), np.where(has, total_z, np.nan), parts, pose_sigma, options)

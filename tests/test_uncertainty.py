@@ -10,7 +10,7 @@ from servct_reg import frames
 from servct_reg.errors import InputError
 from servct_reg.pose import ConstrainedPose
 from servct_reg.render import SurfaceScene
-from servct_reg.uncertainty import UncertaintyOptions, pose_steps, reference_uncertainty
+from servct_reg.uncertainty import UncertaintyOptions, curvature_sigma, floor_sigma, pose_steps, reference_uncertainty
 
 Z = 60.0
 CT_FROM_CAM = A.ct_from_cam_example()
@@ -93,7 +93,7 @@ def test_outline_band_next_to_a_step_is_half_the_jump():
 def test_pose_steps_are_one_sigma_along_each_parameter():
     pose = _pose()
     opts = UncertaintyOptions(rotation_deg=0.05, shift_mm=0.3)
-    steps = pose_steps(pose, CAM_FROM_CT, opts)
+    steps = pose_steps(pose, CAM_FROM_CT, floor_sigma(opts))
     assert len(steps) == 4
     for k, (minus, plus) in enumerate(steps):
         for sign, p in ((-1, minus), (1, plus)):
@@ -103,7 +103,29 @@ def test_pose_steps_are_one_sigma_along_each_parameter():
             assert np.allclose(d, expected, atol=1e-9)
 
 
-@pytest.mark.parametrize("bad", [dict(rotation_deg=-1), dict(surface_voxels=np.nan), dict(max_obliquity_deg=90)])
+def test_curvature_sigma_of_a_quadratic_objective():
+    """Analytic: c(p) = 0.1 + sum_k H_k (p_k - p0_k)^2 / 2 gives sigma_k = sqrt(2 noise / H_k),
+    whatever the probe; a flat parameter gets the cap, a very sharp one the floor."""
+    pose = _pose()
+    p0 = pose.params(CAM_FROM_CT)
+    H = np.array([4.0e3, 1.0e9, 2.5e3, 0.0])  # per rad^2 (x3), per mm^2
+    opts = UncertaintyOptions(cost_noise=2e-4, rotation_deg=0.01, shift_mm=0.05, max_rotation_deg=1.0,
+                              max_shift_mm=2.0)
+
+    def cost(cam_from_ct):
+        d = pose.params(cam_from_ct) - p0
+        return 0.1 + 0.5 * np.sum(H * d**2)
+
+    sigma, curvature = curvature_sigma(cost, pose, CAM_FROM_CT, [1e-3, 1e-3, 2e-3, 0.2], opts)
+    assert np.allclose(curvature, H, rtol=1e-5, atol=1e-3)
+    assert sigma[0] == pytest.approx(np.sqrt(2 * 2e-4 / 4.0e3), rel=1e-5)
+    assert sigma[1] == pytest.approx(np.deg2rad(0.01))  # sharper than the floor
+    assert sigma[2] == pytest.approx(np.sqrt(2 * 2e-4 / 2.5e3), rel=1e-5)
+    assert sigma[3] == 2.0  # flat: the cap
+
+
+@pytest.mark.parametrize("bad", [dict(rotation_deg=-1), dict(surface_voxels=np.nan), dict(max_obliquity_deg=90),
+                                 dict(max_shift_mm=0.01), dict(cost_noise=-1)])
 def test_options_refuse_impossible_values(bad):
     with pytest.raises(InputError):
         UncertaintyOptions(**bad)
