@@ -52,6 +52,10 @@ NAMINGS = {"reference": "Reference_", "ground_truth": "Ground_truth_"}
 VALUE_KINDS = ("DepthL", "DepthR", "Disparity")
 OCCLUSION_KINDS = ("OcclusionL", "OcclusionR")
 MAP_KINDS = VALUE_KINDS + OCCLUSION_KINDS
+#: Beside the experiments, what ``servct-reg build`` adds per frame (paper section 2.7):
+#: ``Uncertainty/<Experiment>/DisparityStd``, ``DepthStd`` and the ``Confident`` mask.
+UNCERTAINTY_DIR = "Uncertainty"
+CONFIDENT_DIR = "Confident"
 
 _EXPERIMENT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _MODALITY_NAME = re.compile(r"^[A-Za-z0-9]+$")  # servcttk splits folder names on "_"
@@ -400,6 +404,46 @@ class FrameFiles:
             occlusion_left=self.read_occlusion(modality, "OcclusionL", stereo),
             occlusion_right=self.read_occlusion(modality, "OcclusionR", stereo),
         )
+
+    @property
+    def confident_path(self) -> Path:
+        """Where the build puts this frame's confident mask:
+        ``<root>/Uncertainty/<Experiment>/Confident/<id>.png``."""
+        root = self.left.parent.parent.parent  # <root>/<Experiment>/Left_rectified/<id>.png
+        return root / UNCERTAINTY_DIR / self.experiment / CONFIDENT_DIR / f"{self.name}.png"
+
+    def read_confident(self, stereo: RectifiedStereo) -> np.ndarray:
+        """The frame's confident mask (paper sections 2.7 and 3) as a bool array.
+
+        Parameters
+        ----------
+        stereo : RectifiedStereo
+            The frame's rig (its image size is checked).
+
+        Returns
+        -------
+        (H, W) ndarray of bool
+            True where the mask holds 255.
+
+        Raises
+        ------
+        InputError
+            Missing file, not an 8-bit single-channel PNG, another size than the
+            frame's, or a value other than 0 and 255 (naming the first pixel).
+        """
+        path = self.confident_path
+        if not path.is_file():
+            raise InputError(path, "confident mask not found")
+        image = pngio.read_gray(path)
+        if image.dtype != np.uint8:
+            raise InputError(path, "expected an 8-bit single-channel PNG (0 or 255), got 16-bit 1-channel")
+        stereo.check_image_size(image.shape, path)
+        odd = (image != 0) & (image != 255)
+        if odd.any():
+            row, col = (int(i) for i in np.argwhere(odd)[0])
+            raise InputError(path, f"confident mask holds {int(image[row, col])} at row {row}, column {col} "
+                                   "(only 0 and 255 are allowed)")
+        return image == 255
 
     def load(self) -> Frame:
         """Read the whole frame: images, calibration and every modality."""

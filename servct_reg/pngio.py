@@ -151,6 +151,14 @@ def write_bgr8(path, image, force: bool = True) -> None:
     _write(path, image, force)
 
 
+def write_gray8(path, image, force: bool = True) -> None:
+    """Write an (H, W) uint8 array as an 8-bit single-channel PNG (atomic)."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 2:
+        raise InputError(path, f"image to write must be (H, W) uint8, got {image.dtype} {image.shape}")
+    _write(path, image, force)
+
+
 def write_uint16(path, array, force: bool = True) -> None:
     """Write an (H, W) uint16 array as a 16-bit single-channel PNG (atomic)."""
     array = np.asarray(array)

@@ -91,6 +91,8 @@ BAD = [
     (BuildOptions, "estimates", (["sgbm"],)),  # not a name (and unhashable)
     (BuildOptions, "surface_level_hu", NAN),
     (BuildOptions, "overlays", "no"),
+    (BuildOptions, "confident_max_std_px", 0.0),  # None (not 0) writes no mask
+    (BuildOptions, "confident_max_std_px", NAN),
     (BuildOptions, "segmentation", SurfaceOptions()),
     (BuildOptions, "surface", None),
     (BuildOptions, "endoscope", {}),

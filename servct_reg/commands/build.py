@@ -29,6 +29,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--texture", choices=("auto", "on", "off"), default=None,
                         help="use the case's textured scan in the alignment: auto (default: where the view "
                              "itself lacks texture and the scan's texture covers it), on, or off")
+    confident = parser.add_mutually_exclusive_group()
+    confident.add_argument("--confident-max-std", type=float, default=None, metavar="PX", dest="confident_max_std",
+                           help="write Uncertainty/<Experiment>/Confident/<id>.png: 255 on the black pixels with a "
+                                "reference whose DisparityStd is at most PX (default: "
+                                "BuildOptions.confident_max_std_px, 1.0)")
+    confident.add_argument("--no-confident", action="store_true", help="write no confident masks")
     parser.add_argument("--pinhole-offset", choices=("start", "hold"), default=None, dest="pinhole_offset",
                         help="with a case that names a pinhole_offset file (the calibration check's): start the "
                              "shift along the shaft there and search about it (default), or hold it there")
@@ -46,12 +52,15 @@ def options_from_args(args):
     from ..pipeline import BuildOptions
 
     options = BuildOptions()
+    confident = {"confident_max_std_px": None} if args.no_confident else _given(
+        confident_max_std_px=args.confident_max_std)
     return replace(
         options,
         align=replace(options.align, **_given(n_starts=args.starts, seed=args.seed)),
         reference=replace(options.reference, **_given(visibility=args.visibility)),
         **_given(naming=args.naming, alignment=args.alignment, overlays=False if args.no_overlays else None,
                  texture=args.texture, pinhole_offset_mode=args.pinhole_offset),
+        **confident,
     )
 
 

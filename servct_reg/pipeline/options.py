@@ -61,6 +61,10 @@ class BuildOptions:
     texture: str = "auto"
     texture_options: TextureOptions = field(default_factory=TextureOptions)
     rgb_beyond_ct_mm: float = BEYOND_CT_MM
+    # The confident mask beside the uncertainty maps (docs/dataset.md; paper 2.7 and 3): the
+    # black pixels with a reference whose disparity std over the inlier alignments is defined
+    # and at most this many px (inclusive). None writes no mask.
+    confident_max_std_px: float | None = 1.0
 
     def __post_init__(self):
         for name, cls in _NESTED.items():
@@ -79,6 +83,8 @@ class BuildOptions:
         self._check_estimates()
         if self.surface_level_hu is not None:
             check.number("surface_level_hu", self.surface_level_hu)
+        if self.confident_max_std_px is not None:
+            check.number("confident_max_std_px", self.confident_max_std_px, 0, strict=True)
         if not isinstance(self.overlays, bool):
             raise InputError("overlays", f"must be True or False, got {self.overlays!r}")
 

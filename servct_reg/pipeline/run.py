@@ -14,7 +14,7 @@ from ..errors import InputError
 from ..outputs import prepare_output
 from ..provenance import case_inputs, manifest
 from ..scan.io import read_scan
-from .extras import write_json, write_overlays, write_scan_residuals, write_uncertainty
+from .extras import frame_confident, write_json, write_overlays, write_scan_residuals, write_uncertainty
 from .frame import FrameResult, build_frame
 from .inputs import check_image_sizes, check_inputs, check_scan_units, load_calibration, scan_landmark_pairs
 from .options import BuildOptions, case_options
@@ -122,13 +122,16 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
     for case, calibration in zip(cases, calibrations):
         check_image_sizes(case, sizes[case.name], calibration)
 
-    built = []
+    built, confident = [], {}
     for case, calibration, scan, opts in zip(cases, calibrations, scans, case_opts):
         frames = []
         for inputs in case.frames:
             log.info("%s frame %03d: %s", case.name, inputs.id, inputs.ct.name)
-            frames.append(build_frame(inputs, calibration, opts, scan=scan,
-                                      scan_landmarks=scan_landmark_pairs(case, inputs)))
+            result = build_frame(inputs, calibration, opts, scan=scan,
+                                 scan_landmarks=scan_landmark_pairs(case, inputs))
+            # The confident mask from the DisparityStd the dataset gets; its share goes in the report.
+            confident[result.id] = frame_confident(result, opts.confident_max_std_px)
+            frames.append(result)
         built.append(CaseResult(case.name, calibration, tuple(frames), scan))
     report = {"cases": [_case_report(c) for c in built]}
     manifests = [manifest(c, options) for c in cases]
@@ -138,7 +141,7 @@ def build_dataset(case_paths, out, options: BuildOptions | None = None, force: b
     def extras(tmp: Path):
         for case in built:
             for result in case.frames:
-                write_uncertainty(tmp, case.name, result)
+                write_uncertainty(tmp, case.name, result, confident[result.id])
                 write_overlays(tmp, case.name, result)
                 write_scan_residuals(tmp, case.name, result, case.scan)
         write_json(tmp / "build_report.json", report)
