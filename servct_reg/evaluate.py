@@ -8,6 +8,10 @@ The per-sample metrics follow the published evaluation toolkit servcttk
   that is not blue (occlusions *included*, servcttk's ``occ``) or only the
   black pixels (occlusions *not included*, ``noc``: yellow, red and green are
   dropped too);
+* a third setting, ``confident`` (ours), keeps the black pixels that the
+  dataset's confident mask keeps (``Uncertainty/<Experiment>/Confident``, written
+  by ``servct-reg build``: the inlier alignments' disparity standard deviation
+  there is at most a threshold, paper section 2.7);
 * estimate pixels equal to 0 are ignored; for disparities so are pixels equal
   to exactly 255 (after the /256 scaling of a 16-bit PNG, i.e. the stored value
   65280; in an 8-bit PNG, which servcttk reads unscaled, the saturated value);
@@ -18,7 +22,7 @@ The per-sample metrics follow the published evaluation toolkit servcttk
   absolute error) and Bad0.5 ... Bad5 (% of pixels with ``|error| > n``);
 * Coverage = pixels scored / pixels in the valid set (a fraction, as servcttk);
 * the summary is the mean over samples per experiment, modality and
-  occlusion setting.
+  valid-pixel setting.
 
 One difference: servcttk compares against a reference of 0 where a non-blue
 pixel has no reference value; here such pixels (which only arise when a value
@@ -60,6 +64,15 @@ IGNORED_DISPARITIES = (0.0, 255.0)
 
 _STATS = ("Mean", "Median", "Std", "Max", "Min", "Q1", "Q3")
 
+OCC, NOC, CONFIDENT = "occ", "noc", "confident"
+#: The valid-pixel settings, in the order the samples are listed (servcttk's two first).
+VALID_SETTINGS = (OCC, NOC, CONFIDENT)
+#: What is scored unless told otherwise: servcttk's two settings.
+DEFAULT_VALID = (OCC, NOC)
+_TABLE_ORDER = (NOC, OCC, CONFIDENT)  # the paper's tables: not included, then included
+_TABLE_LABELS = {NOC: "not included", OCC: "included", CONFIDENT: "confident"}
+_HEADINGS = {NOC: "occlusions not included", OCC: "occlusions included", CONFIDENT: "confident pixels"}
+
 def metric_names(domain: str = DISPARITY) -> list:
     """Names of the per-sample metrics, in servcttk's column order, plus ours."""
     _check_domain(domain)
@@ -87,6 +100,56 @@ def valid_mask(occlusion, include_occlusions: bool) -> np.ndarray:
     if include_occlusions:
         return codes != Occlusion.NO_REFERENCE
     return codes == Occlusion.VALID
+
+
+def valid_settings(valid=DEFAULT_VALID) -> tuple:
+    """The valid-pixel settings asked for, checked and in :data:`VALID_SETTINGS` order.
+
+    Parameters
+    ----------
+    valid : str or iterable of str
+        ``"occ"``, ``"noc"``, ``"confident"``, several of them (a sequence, or
+        one string separated by commas) or ``"all"``.
+
+    Returns
+    -------
+    tuple of str
+
+    Raises
+    ------
+    InputError
+        An unknown name, or none.
+    """
+    names = valid.split(",") if isinstance(valid, str) else list(valid)
+    names = [n.strip() if isinstance(n, str) else n for n in names]
+    if names == ["all"]:
+        return VALID_SETTINGS
+    unknown = [n for n in names if n not in VALID_SETTINGS]
+    if unknown or not names:
+        raise InputError("valid", f"must be among {', '.join(VALID_SETTINGS)} (comma-separated) or all, "
+                                  f"got {valid!r}")
+    return tuple(n for n in VALID_SETTINGS if n in names)
+
+
+def setting_mask(occlusion, setting: str, confident=None) -> np.ndarray:
+    """The valid set of one setting (before the reference's own holes are removed).
+
+    Parameters
+    ----------
+    occlusion : (H, W) array_like of Occlusion codes
+        The left occlusion codes of the modality scored.
+    setting : {"occ", "noc", "confident"}
+    confident : (H, W) array_like of bool, optional
+        The frame's confident mask; needed by (and only used with) "confident",
+        whose set is the black pixels it keeps.
+    """
+    if setting == CONFIDENT:
+        if confident is None:
+            raise InputError("confident", "the confident setting needs the frame's confident mask")
+        return valid_mask(occlusion, False) & np.asarray(confident, dtype=bool)
+    if setting not in (OCC, NOC):
+        raise InputError("valid", f"must be one of {', '.join(VALID_SETTINGS)}, got {setting!r}")
+    return valid_mask(occlusion, setting == OCC)
 
 
 def ignored_estimates(estimate, domain: str = DISPARITY) -> np.ndarray:
@@ -143,7 +206,7 @@ def reference_points(depth, stereo: RectifiedStereo) -> np.ndarray:
 
 
 def evaluate_sample(estimate, reference: ReferenceMaps, stereo: RectifiedStereo,
-                    include_occlusions: bool, domain: str = DISPARITY) -> dict:
+                    include_occlusions: bool, domain: str = DISPARITY, confident=None) -> dict:
     """Metrics of one estimate against one reference (servcttk + paper section 3).
 
     Parameters
@@ -157,6 +220,9 @@ def evaluate_sample(estimate, reference: ReferenceMaps, stereo: RectifiedStereo,
     include_occlusions : bool
         Valid set "not blue" (True) or "black only" (False).
     domain : {"disparity", "depth"}
+    confident : (H, W) array_like of bool, optional
+        A confident mask: the black pixels it keeps are the valid set (the
+        ``confident`` setting; only with ``include_occlusions=False``).
 
     Returns
     -------
@@ -169,9 +235,14 @@ def evaluate_sample(estimate, reference: ReferenceMaps, stereo: RectifiedStereo,
     estimate = np.asarray(estimate, dtype=np.float64)
     if estimate.shape != values.shape:
         raise InputError("estimate", f"estimate has shape {estimate.shape}, reference {values.shape}")
+    if confident is not None and include_occlusions:
+        raise InputError("confident", "the confident setting keeps black pixels only: use include_occlusions=False")
+    setting = CONFIDENT if confident is not None else (OCC if include_occlusions else NOC)
+    if confident is not None and np.shape(confident) != values.shape:
+        raise InputError("confident", f"mask has shape {np.shape(confident)}, reference {values.shape}")
     points = estimate_points(estimate, stereo, domain)
     return _score(estimate, values, error_3d(points, reference.depth_left, stereo),
-                  reference.occlusion_left, include_occlusions, domain)
+                  setting_mask(reference.occlusion_left, setting, confident), domain)
 
 
 def estimate_points(estimate, stereo: RectifiedStereo, domain: str = DISPARITY) -> np.ndarray:
@@ -188,8 +259,8 @@ def error_3d(points, ref_depth, stereo: RectifiedStereo) -> np.ndarray:
     return np.linalg.norm(points - reference_points(ref_depth, stereo), axis=-1)
 
 
-def _score(estimate, ref, dist3d, occlusion, include_occlusions, domain) -> dict:
-    common = valid_mask(occlusion, include_occlusions) & np.isfinite(ref)
+def _score(estimate, ref, dist3d, valid, domain) -> dict:
+    common = valid & np.isfinite(ref)
     scored = common & ~ignored_estimates(estimate, domain)
     metrics = error_metrics(estimate[scored] - ref[scored], domain)
     n_common = int(np.count_nonzero(common))
@@ -205,13 +276,19 @@ def _score(estimate, ref, dist3d, occlusion, include_occlusions, domain) -> dict
 # --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SampleResult:
-    """Metrics of one frame, modality and occlusion setting."""
+    """Metrics of one frame, modality and valid-pixel setting (``valid``: "occ",
+    "noc" or "confident")."""
 
     experiment: str
     modality: str
     sample: str
-    include_occlusions: bool
+    valid: str
     metrics: dict
+
+    @property
+    def include_occlusions(self) -> bool:
+        """True for servcttk's "occ" setting (the others score black pixels only)."""
+        return self.valid == OCC
 
 
 @dataclass(frozen=True)
@@ -220,10 +297,15 @@ class SummaryRow:
 
     experiment: str
     modality: str
-    include_occlusions: bool
+    valid: str
     n_samples: int
     mean: dict
     std: dict
+
+    @property
+    def include_occlusions(self) -> bool:
+        """True for servcttk's "occ" setting (the others score black pixels only)."""
+        return self.valid == OCC
 
 
 def _nan_stats(values):
@@ -242,16 +324,20 @@ class Evaluation:
     ----------
     domain : {"disparity", "depth"}
     samples : list of SampleResult
-        Ordered by experiment, modality, occlusion setting (included first, as
-        servcttk), then frame.
+        Ordered by experiment, modality, setting (:data:`VALID_SETTINGS`
+        order: included first, as servcttk, then not included, then confident),
+        then frame.
     inputs : tuple of Path
         The dataset and estimate folders scored; :meth:`write` never writes
         over, inside or around them.
+    valid : tuple of str
+        The settings scored (:func:`valid_settings`); they give the table's columns.
     """
 
     domain: str
     samples: list
     inputs: tuple = ()
+    valid: tuple = DEFAULT_VALID
 
     @property
     def metric_names(self) -> list:
@@ -261,13 +347,13 @@ class Evaluation:
         """Mean (NaN-skipping, as pandas) and std over samples per group."""
         groups = {}
         for s in self.samples:
-            groups.setdefault((s.experiment, s.modality, s.include_occlusions), []).append(s)
+            groups.setdefault((s.experiment, s.modality, s.valid), []).append(s)
         rows = []
-        for (exp, mod, occ), items in groups.items():
+        for (exp, mod, setting), items in groups.items():
             mean, std = {}, {}
             for name in self.metric_names:
                 mean[name], std[name] = _nan_stats([s.metrics[name] for s in items])
-            rows.append(SummaryRow(exp, mod, occ, len(items), mean, std))
+            rows.append(SummaryRow(exp, mod, setting, len(items), mean, std))
         return rows
 
     # -- the paper's tables ------------------------------------------------
@@ -278,35 +364,39 @@ class Evaluation:
         return [("RMSE depth (mm)", "RMS"), ("RMSE 3D (mm)", "RMS 3D"),
                 ("Median abs depth error (mm)", "Median (Absolute)")]
 
+    def table_settings(self) -> list:
+        """The settings scored, in the table's order: not included, included, confident."""
+        return [s for s in _TABLE_ORDER if s in self.valid]
+
     def table_rows(self) -> list:
-        """Rows of (label, cells): for each column, "not included" then "included"."""
-        by_key = {(r.experiment, r.modality, r.include_occlusions): r for r in self.summary()}
+        """Rows of (label, cells): for each column, one cell per setting of
+        :meth:`table_settings` ("not included" then "included" by default)."""
+        by_key = {(r.experiment, r.modality, r.valid): r for r in self.summary()}
         labels = sorted({(r.experiment, r.modality) for r in by_key.values()},
                         key=lambda k: (natural_key(k[0]), k[1]))
         rows = []
         for exp, mod in labels:
             cells = []
             for _, metric in self.table_columns():
-                for occ in (False, True):
-                    r = by_key.get((exp, mod, occ))
+                for setting in self.table_settings():
+                    r = by_key.get((exp, mod, setting))
                     cells.append(_cell(r.mean[metric], r.std[metric]) if r else "-")
             rows.append((f"{exp} - {mod}", cells))
         return rows
 
     def markdown_table(self) -> str:
         """The paper-layout table (Tables 2-4) in Markdown."""
-        cols = self.table_columns()
-        head = "| | " + " | ".join(f"{h}, occlusions not included | {h}, occlusions included"
-                                     for h, _ in cols) + " |"
-        rule = "|---|" + "---:|" * (2 * len(cols))
+        cols, settings = self.table_columns(), self.table_settings()
+        head = "| | " + " | ".join(f"{h}, {_HEADINGS[s]}" for h, _ in cols for s in settings) + " |"
+        rule = "|---|" + "---:|" * (len(settings) * len(cols))
         body = ["| " + label + " | " + " | ".join(cells) + " |" for label, cells in self.table_rows()]
         return "\n".join([head, rule] + body) + "\n"
 
     def text_table(self) -> str:
         """The paper-layout table as aligned plain text (for the terminal)."""
-        cols = self.table_columns()
-        top = [""] + [c for h, _ in cols for c in (h, "")]
-        sub = ["Occlusions:"] + ["not included", "included"] * len(cols)
+        cols, settings = self.table_columns(), self.table_settings()
+        top = [""] + [c for h, _ in cols for c in [h] + [""] * (len(settings) - 1)]
+        sub = ["Occlusions:"] + [_TABLE_LABELS[s] for s in settings] * len(cols)
         lines = [top, sub] + [[label] + cells for label, cells in self.table_rows()]
         widths = [max(len(r[i]) for r in lines) for i in range(len(top))]
         out = []
@@ -318,13 +408,13 @@ class Evaluation:
     def sample_csvs(self) -> dict:
         """servcttk's per-sample files: relative path -> CSV text.
 
-        ``<Experiment>/<Modality>/disparity_error_occ.csv`` and ``..._noc.csv``
-        (``depthmap_error_...`` for depth).
+        ``<Experiment>/<Modality>/disparity_error_occ.csv``, ``..._noc.csv`` and,
+        when scored, ``..._confident.csv`` (``depthmap_error_...`` for depth).
         """
         stem = "disparity_error" if self.domain == DISPARITY else "depthmap_error"
         groups = {}
         for s in self.samples:
-            name = f"{s.experiment}/{s.modality}/{stem}_{'occ' if s.include_occlusions else 'noc'}.csv"
+            name = f"{s.experiment}/{s.modality}/{stem}_{s.valid}.csv"
             groups.setdefault(name, []).append(s)
         out = {}
         for name, items in groups.items():
@@ -337,13 +427,20 @@ class Evaluation:
         return out
 
     def summary_csv(self) -> str:
-        """Mean (and std) over samples per Experiment, Modality, occ."""
+        """Mean (and std) over samples per Experiment, Modality, setting.
+
+        The setting's column is servcttk's ``occ`` (True / False) while only its
+        two settings are scored; with ``confident`` it is ``Valid`` (occ, noc,
+        confident), so that no reader takes confident rows for ``occ = False``.
+        """
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         names = self.metric_names
-        w.writerow(["Experiment", "Modality", "occ", "Samples"] + names + [f"{n} std" for n in names])
+        by_name = CONFIDENT in self.valid
+        w.writerow(["Experiment", "Modality", "Valid" if by_name else "occ", "Samples"]
+                   + names + [f"{n} std" for n in names])
         for r in self.summary():
-            w.writerow([r.experiment, r.modality, r.include_occlusions, r.n_samples]
+            w.writerow([r.experiment, r.modality, r.valid if by_name else r.include_occlusions, r.n_samples]
                        + [_num(r.mean[n]) for n in names] + [_num(r.std[n]) for n in names])
         return buf.getvalue()
 
@@ -430,7 +527,7 @@ def unused_estimate_files(estimates_root, used) -> list:
     return sorted(extra, key=natural_key)
 
 
-def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> Evaluation:
+def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY, valid=DEFAULT_VALID) -> Evaluation:
     """Score every frame of a dataset that has a reference (paper section 3).
 
     Parameters
@@ -443,10 +540,21 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
         unscaled. The same estimate is scored against every modality.
     domain : {"disparity", "depth"}
         Disparity estimates against ``Disparity``; depth against ``DepthL``.
+    valid : str or iterable of str
+        The valid-pixel settings to score (:func:`valid_settings`): "occ" and
+        "noc" (servcttk's, the default), "confident" (the black pixels of the
+        dataset's ``Uncertainty/<Experiment>/Confident/<id>.png`` masks), or "all".
 
     Returns
     -------
     Evaluation
+
+    Raises
+    ------
+    InputError
+        Besides bad estimates: with "confident", a frame without its mask (the
+        first such file named, before any scoring) or a mask that is not 0/255
+        8-bit of the frame's size.
 
     Notes
     -----
@@ -456,9 +564,16 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
     8-bit estimates, read unscaled as servcttk does (whole pixels or mm).
     """
     _check_domain(domain)
+    settings = valid_settings(valid)
     frames = [f for _, fs in index_dataset(dataset_root) for f in fs if f.references]
     if not frames:
         raise InputError(dataset_root, "no frame has reference maps")
+    if CONFIDENT in settings:
+        missing = [f.confident_path for f in frames if not f.confident_path.is_file()]
+        if missing:
+            raise InputError(missing[0], f"confident mask not found ({len(missing)} of {len(frames)} frame(s) "
+                                         "lack one; the confident setting reads the masks servct-reg build "
+                                         "writes, Uncertainty/<Experiment>/Confident/<id>.png)")
     paths = find_estimates(estimates_root, frames)
     extra = unused_estimate_files(estimates_root, paths.values())
     if extra:
@@ -475,25 +590,27 @@ def evaluate_dataset(dataset_root, estimates_root, domain: str = DISPARITY) -> E
             eight_bit.append(Path(est_path).relative_to(estimates_root).as_posix())
         estimate = decode_estimate(raw)
         points = estimate_points(estimate, stereo, domain)
+        confident = f.read_confident(stereo) if CONFIDENT in settings else None
         for modality in f.references:
             values = f.read_values(modality, ref_kind, stereo)
             depth = values if ref_kind == "DepthL" else f.read_values(modality, "DepthL", stereo)
             occ = f.read_occlusion(modality, "OcclusionL", stereo)
             dist3d = error_3d(points, depth, stereo)
-            for include in (True, False):
-                metrics = _score(estimate, values, dist3d, occ, include, domain)
-                rows.append(SampleResult(f.experiment, modality, f.name, include, metrics))
+            for setting in settings:
+                metrics = _score(estimate, values, dist3d, setting_mask(occ, setting, confident), domain)
+                rows.append(SampleResult(f.experiment, modality, f.name, setting, metrics))
     if eight_bit:
         unit = "px" if domain == DISPARITY else "mm"
         log.warning("%s: %d estimate(s) are 8-bit PNGs, scored as whole %s unscaled (as servcttk), "
                     "not as 16-bit value/256: %s", estimates_root, len(eight_bit), unit, listed(eight_bit))
-    rows.sort(key=lambda s: (natural_key(s.experiment), s.modality, not s.include_occlusions, s.sample))
-    return Evaluation(domain=domain, samples=rows, inputs=(Path(dataset_root), Path(estimates_root)))
+    rows.sort(key=lambda s: (natural_key(s.experiment), s.modality, VALID_SETTINGS.index(s.valid), s.sample))
+    return Evaluation(domain=domain, samples=rows, inputs=(Path(dataset_root), Path(estimates_root)),
+                      valid=settings)
 
 
 __all__ = [
-    "BAD_THRESHOLDS", "DEPTH", "DISPARITY", "Evaluation", "IGNORED_DISPARITIES", "SampleResult",
-    "SummaryRow", "decode_estimate", "error_metrics", "evaluate_dataset", "evaluate_sample",
-    "error_3d", "estimate_points", "find_estimates", "ignored_estimates", "metric_names", "reference_points",
-    "unused_estimate_files", "valid_mask",
+    "BAD_THRESHOLDS", "CONFIDENT", "DEFAULT_VALID", "DEPTH", "DISPARITY", "Evaluation", "IGNORED_DISPARITIES",
+    "NOC", "OCC", "SampleResult", "SummaryRow", "VALID_SETTINGS", "decode_estimate", "error_metrics",
+    "evaluate_dataset", "evaluate_sample", "error_3d", "estimate_points", "find_estimates", "ignored_estimates",
+    "metric_names", "reference_points", "setting_mask", "unused_estimate_files", "valid_mask", "valid_settings",
 ]
