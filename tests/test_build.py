@@ -7,7 +7,8 @@ import numpy as np
 
 from servct_reg.cli import main
 from servct_reg.dataset import read_dataset
-from servct_reg.pngio import decode_subpixel, read_uint16
+from servct_reg.pngio import decode_subpixel, read_png, read_uint16
+from servct_reg.reference import Occlusion
 
 
 def _files(root):
@@ -38,6 +39,16 @@ def test_build_writes_the_dataset_and_reruns_identically(phantom_expt1, tmp_path
     assert "frames/001/ct.nii.gz" in manifest["inputs_sha256"] and manifest["options"]["align"]["n_starts"] == 2
     std = decode_subpixel(read_uint16(out / "Uncertainty/Experiment_1/DisparityStd/001.png"))
     assert np.nanmedian(std) < 0.5
+    # The confident mask (default 1 px): 8-bit 0/255, black pixels with a reference only, whose
+    # stored DisparityStd is at most the threshold (to its 1/512 rounding; 0 = below 1/512).
+    confident = read_png(out / "Uncertainty/Experiment_1/Confident/001.png")
+    assert confident.dtype == np.uint8 and set(np.unique(confident)) <= {0, 255}
+    kept = confident == 255
+    ct = frame.references["CT"]
+    assert not (kept & ((ct.occlusion_left != Occlusion.VALID) | np.isnan(ct.disparity))).any()
+    assert np.all(np.nan_to_num(std[kept]) <= 1.0 + 1 / 512)
+    assert f["confident"]["max_std_px"] == 1.0 == manifest["options"]["confident_max_std_px"]
+    assert f["confident"]["kept_px"] == kept.sum() and 0.5 < f["confident"]["kept_fraction"] <= 1
 
     # the same inputs and seed give the same bytes (timings aside)
     again = tmp_path / "again"
