@@ -1,5 +1,7 @@
 """Tissue surface meshes in CT millimetres (paper 2.3). Ground truth: analytic spheres and plates
-in an anisotropic (0.5, 0.7, 0.9 mm), oblique, off-origin volume."""
+in an anisotropic (0.5, 0.7, 0.9 mm), oblique, off-origin volume. The default surface is the
+true one (the blurred edge's half-maximum); ``edge="threshold"`` is the -700 HU iso-surface,
+``iso_offset`` outside it."""
 
 import numpy as np
 import pytest
@@ -25,17 +27,20 @@ def sphere_ct():
 
 
 def radial_errors(surface, centre, level=-700.0):
-    """Signed distance of points spread over the triangles from the analytic iso-surface sphere."""
-    r_iso = R + S.iso_offset(level, S.TISSUE, SIGMA)
+    """Signed distance of points spread over the triangles from the analytic sphere: the true one
+    for the default (half-maximum) edge, the ``level`` iso-surface for the threshold edge."""
+    r = R + (S.iso_offset(level, S.TISSUE, SIGMA) if surface.edge == "threshold" else 0.0)
     pts = S.mesh_sample_points(surface.vertices, surface.triangles)
-    return np.linalg.norm(pts - centre, axis=1) - r_iso
+    return np.linalg.norm(pts - centre, axis=1) - r
 
 
+@pytest.mark.parametrize("edge", ["half_maximum", "threshold"])
 @pytest.mark.parametrize("step", [1, 2])
-def test_sphere_surface_lies_on_the_analytic_iso_surface(sphere_ct, step):
+def test_sphere_surface_lies_on_the_true_or_the_iso_surface(sphere_ct, step, edge):
     ct, c = sphere_ct
     seg = segment(ct, SegmentationOptions(require_endoscope=False))
-    surface = surface_from_segmentation(ct, seg, SurfaceOptions(step_size=step, target_triangles=None))
+    surface = surface_from_segmentation(ct, seg, SurfaceOptions(step_size=step, target_triangles=None, edge=edge))
+    assert surface.edge == edge
     # Step 2: coarse, with full-resolution patches at most at the poles (a one-voxel summit).
     assert surface.route in (("coarse", "hybrid") if step == 2 else ("full",))
     if step == 2:
@@ -45,6 +50,9 @@ def test_sphere_surface_lies_on_the_analytic_iso_surface(sphere_ct, step):
     err = radial_errors(surface, c)
     assert np.abs(err).mean() < 0.1 * VOXEL
     assert np.abs(err).max() < 0.5 * VOXEL
+    if edge == "half_maximum":  # moved by the iso-offset (0.28 mm), not left on the iso-surface
+        assert surface.edge_moved_fraction > 0.99
+        assert -surface.edge_move_median_mm == pytest.approx(S.iso_offset(-700, S.TISSUE, SIGMA), abs=0.05)
     # Outward (into the air) orientation, checked against the analytic normal.
     tri = surface.vertices[surface.triangles]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -54,6 +62,29 @@ def test_sphere_surface_lies_on_the_analytic_iso_surface(sphere_ct, step):
     # A closed sphere: watertight and of Euler characteristic 2.
     mesh = trimesh.Trimesh(surface.vertices, surface.triangles, process=True)
     assert mesh.is_watertight and mesh.euler_number == 2 and mesh.volume > 0
+
+
+def test_threshold_and_half_maximum_edges_share_the_mesh_and_its_meshing_figures(sphere_ct):
+    # The edge rule moves the final vertices and nothing else: same triangles, and the distance
+    # figures (to the full-resolution iso-surface) are measured before the move.
+    ct, c = sphere_ct
+    opts = dict(target_triangles=5000)
+    half = extract_surface(ct, None, -700.0, SurfaceOptions(**opts))
+    iso = extract_surface(ct, None, -700.0, SurfaceOptions(edge="threshold", **opts))
+    assert half.edge == "half_maximum" and iso.edge == "threshold"
+    np.testing.assert_array_equal(half.triangles, iso.triangles)
+    for name in ("distance_mean_mm", "distance_p99_mm", "distance_max_mm"):
+        assert getattr(half, name) == getattr(iso, name)
+    move = np.linalg.norm(half.vertices - iso.vertices, axis=1)  # all inward
+    assert -half.edge_move_median_mm == pytest.approx(np.median(move[move > 0]), abs=1e-9)
+    assert -half.edge_move_median_mm == pytest.approx(S.iso_offset(-700, S.TISSUE, SIGMA), abs=0.05)
+    assert half.edge_moved_fraction > 0.99 and iso.edge_moved_fraction == 0.0
+    summary = half.summary()
+    assert len(summary["edge_blur_mm"]) == 3 and np.all(np.array(summary["edge_blur_mm"]) > SIGMA)
+    assert sum(summary["edge_left"].values()) == round((1 - half.edge_moved_fraction) * len(half.vertices))
+    assert iso.summary()["edge_blur_mm"] == [] and np.isnan(iso.edge_move_median_mm)
+    with pytest.raises(InputError, match="edge"):
+        SurfaceOptions(edge="midpoint")
 
 
 def test_decimation_meets_the_target_and_keeps_the_accuracy(sphere_ct):
@@ -156,6 +187,12 @@ def test_mask_overrules_the_threshold(sphere_ct):
     assert s.max() < 5.0 + VOXEL  # nothing beyond the cut
     cut = np.abs(s - 5.0) < 0.2 * VOXEL
     assert cut.sum() > 50  # the cut is a closed face of the mesh
+    # The cut's voxels are the mask's, not the CT's: the edge rule leaves the cut alone and
+    # moves the sphere away from it onto the true sphere.
+    assert surface.edge_left["mask_overruled"] > cut.sum()
+    r = np.linalg.norm(surface.vertices - c, axis=1)
+    ball = (s < 5.0 - 3.0) & (np.abs(r - R) < 1.5)
+    assert ball.sum() > 1000 and np.abs(r[ball] - R).mean() < 0.1 * VOXEL
     box_z = surface.vertices @ S.DIRECTION[:, 2] - S.ORIGIN @ S.DIRECTION[:, 2]
     assert np.any(np.abs(box_z - 5.5 * S.SPACING[2]) < 0.05)  # the added box's face, mid-way between voxels
 
@@ -173,7 +210,7 @@ def test_written_mesh_reads_back_and_renders(sphere_ct, tmp_path):
         surface.write(tmp_path / "surface.vtk")
     scene = SurfaceScene.from_file(tmp_path / "surface.ply")
     hits = scene.cast(c[None] + [[0, 0, 60.0]], np.array([[0, 0, -1.0]]))
-    assert hits.t[0] == pytest.approx(60.0 - R - S.iso_offset(-700, S.TISSUE, SIGMA), abs=0.1)
+    assert hits.t[0] == pytest.approx(60.0 - R, abs=0.05)  # the true surface (the default edge)
 
 
 def test_nothing_to_mesh_is_an_input_error():

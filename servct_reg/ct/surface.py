@@ -24,10 +24,22 @@ result carries its measured distance to the full-resolution iso-surface.
 Triangles are wound so that their normals point out of the tissue, into the
 air (towards the camera).
 
+The edge. The threshold (-700 HU) cuts a blurred air/tissue edge at 29 % of its
+contrast, outside the true surface (by 0.55 blur sigmas: 0.3 mm on the small
+phantom, and every depth to it is short by as much). With ``edge="half_maximum"``
+(the default) the final vertices, after decimation, move along the CT gradient
+to the half-maximum of their profile, the true edge of a blurred step, wherever
+the profile has an air and a tissue plateau and nothing the mask overruled
+nearby (:mod:`.surface_refine`); elsewhere (thin structures, crevices, edits,
+the endoscope's surroundings) they stay on the iso-surface. ``"threshold"``
+keeps the iso-surface. The distances to the full-resolution iso-surface are
+measured before the move: they are what meshing and decimation cost.
+
 The steps live by topic in :mod:`.marching` (marching cubes, the coarse and
 hybrid routes), :mod:`.mesh_weld` (closing the patches' cracks),
-:mod:`.mesh_clean` (cleaning, decimation), :mod:`.surface_accuracy` and
-:mod:`.mesh_io`; this module holds the options, the result and the field.
+:mod:`.mesh_clean` (cleaning, decimation), :mod:`.surface_refine` (the
+half-maximum edge), :mod:`.surface_accuracy` and :mod:`.mesh_io`; this module
+holds the options, the result and the field.
 """
 
 from __future__ import annotations
@@ -39,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import optioncheck as check
 from ..errors import InputError
 from .io import CTVolume
 from .marching import coarse_misses, hybrid_mesh, marching_cubes_mesh, noise_sigma, refine_on_grid_lines
@@ -46,6 +59,10 @@ from .mesh_clean import clean_and_decimate
 from .mesh_io import MESH_SUFFIXES, write_mesh  # noqa: F401 - re-exported: part of this module's API
 from .segment import bounding_box
 from .surface_accuracy import mesh_distances, outward_fraction
+from .surface_refine import HalfMaximumOptions, half_maximum_vertices
+
+#: Where the surface is put: ``"half_maximum"`` (the blurred edge's true place) or ``"threshold"`` (the iso-surface).
+EDGES = ("half_maximum", "threshold")
 
 log = logging.getLogger(__name__)
 
@@ -65,15 +82,25 @@ class SurfaceOptions:
     min_piece_diameter_mm : float
         Connected pieces whose bounding-box diagonal is smaller are removed.
     measure_accuracy : bool
-        Measure the distance from the full-resolution iso-surface to the final
-        mesh (full-resolution marching cubes plus distance queries: a few
-        seconds on a full CT).
+        Measure the distance from the full-resolution iso-surface to the
+        (decimated, not yet edge-moved) mesh: full-resolution marching cubes
+        plus distance queries, a few seconds on a full CT.
+    edge : str
+        ``"half_maximum"``: the final vertices move along the CT gradient to
+        the half-maximum of their profile, the true edge of a blurred step,
+        where the profile allows it (:mod:`.surface_refine`); the threshold's
+        iso-surface lies outside it by about 0.55 blur sigmas. ``"threshold"``:
+        the iso-surface at the level, unmoved.
+    half_maximum : HalfMaximumOptions
+        The rules of the ``"half_maximum"`` edge.
     """
 
     step_size: int = 2
     target_triangles: int | None = 200_000
     min_piece_diameter_mm: float = 5.0
     measure_accuracy: bool = True
+    edge: str = "half_maximum"
+    half_maximum: HalfMaximumOptions = field(default_factory=HalfMaximumOptions)
 
     def __post_init__(self):
         self.validate()  # refused when made, before any CT is read
@@ -85,6 +112,8 @@ class SurfaceOptions:
             raise InputError("target_triangles", "must be at least 4 (or None: no decimation)")
         if not self.min_piece_diameter_mm >= 0:
             raise InputError("min_piece_diameter_mm", "must be >= 0")
+        check.choice("edge", self.edge, EDGES)
+        check.instance("half_maximum", self.half_maximum, HalfMaximumOptions)
         return self
 
 
@@ -99,7 +128,10 @@ class Surface:
     triangles : (F, 3) ndarray of int64
         Counter-clockwise seen from the air: normals point out of the tissue.
     level_hu : float
-        Iso-value of the surface.
+        Iso-value the surface was meshed at.
+    edge : str
+        ``"half_maximum"`` (vertices moved to the half-maximum edge where the
+        profile allows it) or ``"threshold"`` (the iso-surface at ``level_hu``).
     route : str
         ``"coarse"`` (step 2, vertices on the full-resolution crossings),
         ``"hybrid"`` (coarse with full-resolution patches around thin
@@ -116,10 +148,22 @@ class Surface:
         Triangles removed with the pieces smaller than ``min_piece_diameter_mm``.
     distance_mean_mm, distance_p99_mm, distance_max_mm : float
         Distance from the full-resolution iso-surface vertices to this mesh
-        (NaN when not measured).
+        before the edge move: what meshing and decimation cost (NaN when not
+        measured).
     outward_fraction : float
         Fraction of sampled triangles whose normal points down the CT gradient
         (into the air).
+    edge_moved_fraction : float
+        Share of the vertices moved to the half-maximum (0 for ``"threshold"``).
+    edge_move_median_mm, edge_move_p5_mm, edge_move_p95_mm : float
+        Signed move of the moved vertices along the outward normal (negative:
+        into the tissue); NaN if none moved.
+    edge_blur_mm : tuple
+        Blur sigma per array axis (z, y, x) the edge rule used (empty for
+        ``"threshold"``).
+    edge_left : dict
+        Vertices the edge rule left where they were, by reason
+        (:data:`.surface_refine.REASONS`).
     seconds : dict
         Time of each step.
     """
@@ -137,6 +181,13 @@ class Surface:
     distance_p99_mm: float = float("nan")
     distance_max_mm: float = float("nan")
     outward_fraction: float = float("nan")
+    edge: str = "threshold"
+    edge_moved_fraction: float = 0.0
+    edge_move_median_mm: float = float("nan")
+    edge_move_p5_mm: float = float("nan")
+    edge_move_p95_mm: float = float("nan")
+    edge_blur_mm: tuple = ()
+    edge_left: dict = field(default_factory=dict)
     seconds: dict = field(default_factory=dict)
 
     @property
@@ -145,6 +196,8 @@ class Surface:
 
     def summary(self) -> dict:
         out = {k: v for k, v in self.__dict__.items() if k not in ("vertices", "triangles")}
+        out["edge_blur_mm"] = list(self.edge_blur_mm)
+        out["edge_left"] = dict(self.edge_left)
         out["triangles"] = self.n_triangles
         out["vertices"] = int(len(self.vertices))
         return out
@@ -283,10 +336,11 @@ def extract_surface(
         times["marching_cubes_full"] = time.perf_counter() - t0
         return out
 
+    noise = noise_sigma(f, level)
     route, coarse_missed, fine, fine_fraction = "full", -1, None, 1.0
     if options.step_size == 2:
         t0 = time.perf_counter()
-        flags = coarse_misses(f, level, 4.0 * noise_sigma(f, level))
+        flags = coarse_misses(f, level, 4.0 * noise)
         coarse_missed = int(len(flags))
         times["coarse_check"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -320,7 +374,6 @@ def extract_surface(
 
     t0 = time.perf_counter()
     v_back = ct.physical_to_zyx(vertices) - offset
-    outward = outward_fraction(v_back, triangles, f, sign)
     stats = {}
     if options.measure_accuracy:
         if fine is None:
@@ -335,6 +388,31 @@ def extract_surface(
             distance_max_mm=float(d.max()),
         )
     times["measure"] = time.perf_counter() - t0
+
+    if options.edge == "half_maximum":
+        # On the whole CT, so that profiles reach past the meshed box. Where the mask overruled
+        # the CT the field is synthetic: vertices near those voxels stay, and the others'
+        # profiles see the CT's own values.
+        t0 = time.perf_counter()
+        skip = None if mask is None else mask != (values > level)  # mask & (ct <= level) | ~mask & (ct > level)
+        v_ct = v_back + offset
+        moved_zyx, moved, edge = half_maximum_vertices(
+            v_ct, values, level, ct.spacing[::-1], skip, options.half_maximum, noise_hu=noise, triangles=triangles
+        )
+        del skip
+        vertices = vertices.copy()
+        vertices[moved] = moved_zyx[moved] @ ct_from_zyx[:3, :3].T + ct_from_zyx[:3, 3]
+        v_back[moved] = moved_zyx[moved] - offset
+        stats.update(
+            edge_moved_fraction=edge.moved_fraction,
+            edge_move_median_mm=edge.move_median_mm,
+            edge_move_p5_mm=edge.move_p5_mm,
+            edge_move_p95_mm=edge.move_p95_mm,
+            edge_blur_mm=edge.blur_mm,
+            edge_left=edge.left,
+        )
+        times["edge"] = time.perf_counter() - t0
+    outward = outward_fraction(v_back, triangles, f, sign)
     times["total"] = time.perf_counter() - t_start
 
     surface = Surface(
@@ -347,6 +425,7 @@ def extract_surface(
         fine_fraction=fine_fraction,
         small_piece_triangles=removed,
         outward_fraction=outward,
+        edge=options.edge,
         seconds={k: round(v, 3) for k, v in times.items()},
         **stats,
     )
@@ -358,6 +437,14 @@ def extract_surface(
         level, route, mc_triangles, surface.n_triangles, removed, surface.distance_mean_mm,
         surface.distance_p99_mm, surface.distance_max_mm, 100 * outward, times["total"],
     )  # fmt: skip
+    if options.edge == "half_maximum":
+        log.info(
+            "edge at the half-maximum: %.1f %% of vertices moved, median %.3f mm (p5 %.3f, p95 %.3f; negative: "
+            "into the tissue), blur sigma %s mm (z, y, x); left: %s",
+            100 * surface.edge_moved_fraction, surface.edge_move_median_mm, surface.edge_move_p5_mm,
+            surface.edge_move_p95_mm, "/".join(f"{b:.2f}" for b in surface.edge_blur_mm),
+            ", ".join(f"{k} {v}" for k, v in surface.edge_left.items() if v) or "none",
+        )  # fmt: skip
     return surface
 
 
