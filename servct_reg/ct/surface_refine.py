@@ -81,7 +81,7 @@ class HalfMaximumOptions:
 
     blur_mm: float | tuple | None = None
     plateau_sigmas: float = 2.5
-    window_sigmas: float = 1.0
+    window_sigmas: float = 0.5
     step_sigmas: float = 0.5
     min_contrast_noise: float = 10.0
     rise_noise: float = 4.0
