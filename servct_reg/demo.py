@@ -30,7 +30,7 @@ from .phantom.generate import PRESETS, PhantomOptions, generate_phantom
 from .phantom.scoring import reference_error, scoring_mask, true_maps
 from .phantom.truth import load_truth
 from .pipeline import BuildOptions, build_dataset
-from .reference import render_reference
+from .reference import Occlusion, near_depth_edges, render_reference
 from .scan.register import rotation_angle_deg
 
 log = logging.getLogger(__name__)
@@ -75,7 +75,8 @@ def reference_accuracy(case, build, truth) -> list:
         result = build.frame(inputs.id)
         calibration = result.calibration
         ft = truth.frame(inputs.id)
-        tm = true_maps(truth, ft, calibration)
+        true_scene = ft.surface().scene(source=str(ft.surface_path))
+        tm = true_maps(truth, ft, calibration, true_scene)
         true_pose = frames.rigid(calibration.R1, np.zeros(3)) @ ft.left_raw_from_ct
         voxel = max(result.ct_spacing_mm)
         mask = scoring_mask(result.scene, true_pose, calibration.rectified, tm, voxel)
@@ -85,13 +86,24 @@ def reference_accuracy(case, build, truth) -> list:
         init = render_reference(result.scene, result.initial_pose.cam_from_ct, calibration.rectified)
         start = reference_error(init.disparity, init.depth_left, init.occlusion_left, tm, mask)
         cons = result.consensus
+        smooth = ~near_depth_edges(tm.depth, 2)  # more than 2 px from a true depth discontinuity
+        # The floor: the TRUE surface at the built pose (the pose's share of the error).
+        floor = render_reference(true_scene, cons.cam_from_ct, calibration.rectified)
+        extra = {"away_from_edges": _figures(reference_error(ref.disparity, ref.depth_left, ref.occlusion_left,
+                                                             tm, smooth)),
+                 "floor_whole_image": _figures(reference_error(floor.disparity, floor.depth_left,
+                                                               floor.occlusion_left, tm)),
+                 "floor_away_from_edges": _figures(reference_error(floor.disparity, floor.depth_left,
+                                                                   floor.occlusion_left, tm, smooth))}
+        if result.uncertainty is not None:
+            extra["uncertainty"] = uncertainty_calibration(ref, result.uncertainty.disparity_std, tm)
         rows.append({"id": inputs.id, "experiment": case.name, "rms_disparity_px": scored.rms_disparity_px,
                      "rms_depth_mm": scored.rms_depth_mm, "all_rms_disparity_px": everywhere.rms_disparity_px,
                      "scored_fraction": scored.n_pixels / max(everywhere.n_pixels, 1),
                      "initial_rms_disparity_px": start.rms_disparity_px,
                      "confidence": cons.confidence, "spread_px": float(np.max(cons.spread_px[cons.inliers])),
                      "whole_image": _figures(everywhere), "pose_only": _figures(scored),
-                     "initial_pose": _figures(start)})
+                     "initial_pose": _figures(start), **extra})
         if result.reference_rgb is not None:  # the scan's reference, against the same truth
             rgb = result.reference_rgb
             rows[-1]["rgb_whole_image"] = _figures(reference_error(rgb.disparity, rgb.depth_left,
@@ -101,6 +113,22 @@ def reference_accuracy(case, build, truth) -> list:
             rows[-1]["scan_registration"] = scan_registration_error(ct_from_scan, ft.ct_from_scan,
                                                                     result.scan.scan_in_ct.vertices)
     return rows
+
+
+def uncertainty_calibration(ref, disparity_std, truth_maps) -> dict:
+    """How the reference's DisparityStd predicts its error against the truth, over every
+    pixel valid in both: the shares with ``|error| <= sigma`` and ``<= 2 sigma`` (68 % and
+    95 % for a calibrated Gaussian), the median ratio ``|error| / sigma`` and the sigma's
+    median."""
+    ok = ((np.asarray(ref.occlusion_left) == Occlusion.VALID) & np.isfinite(ref.disparity)
+          & np.isfinite(truth_maps.disparity) & np.isfinite(disparity_std))
+    if not ok.any():
+        return {"n_pixels": 0}
+    err = np.abs(ref.disparity[ok] - truth_maps.disparity[ok])
+    sigma = disparity_std[ok]
+    return {"within_1_sigma": float(np.mean(err <= sigma)), "within_2_sigma": float(np.mean(err <= 2 * sigma)),
+            "median_error_over_sigma": float(np.median(err / np.maximum(sigma, 1e-12))),
+            "sigma_px_median": float(np.median(sigma)), "n_pixels": int(ok.sum())}
 
 
 def scan_registration_error(ct_from_scan, true_ct_from_scan, scan_in_ct_vertices) -> dict:
@@ -116,6 +144,10 @@ def _figures(error) -> dict:
             "rms_depth_mm": error.rms_depth_mm, "n_pixels": error.n_pixels}
 
 
+TRUTH_ERROR_KEYS = ("whole_image", "away_from_edges", "pose_only", "initial_pose", "floor_whole_image",
+                    "floor_away_from_edges", "uncertainty", "rgb_whole_image", "scan_registration", "texture")
+
+
 def truth_error_document(rows) -> dict:
     """``truth_error.json``: each frame's reference against the phantom's truth.
 
@@ -129,9 +161,7 @@ def truth_error_document(rows) -> dict:
     """
     return {"meaning": "reference maps against the phantom's truth, per frame",
             "frames": {f"{r['id']:03d}": {"experiment": r["experiment"], "confidence": r["confidence"],
-                                          **{k: r[k] for k in ("whole_image", "pose_only", "initial_pose",
-                                                               "rgb_whole_image", "scan_registration", "texture")
-                                             if k in r}}
+                                          **{k: r[k] for k in TRUTH_ERROR_KEYS if k in r}}
                        for r in rows}}
 
 

@@ -129,3 +129,36 @@ def test_curvature_sigma_of_a_quadratic_objective():
 def test_options_refuse_impossible_values(bad):
     with pytest.raises(InputError):
         UncertaintyOptions(**bad)
+
+
+def test_predicted_error_of_a_constant_sigma_is_the_gaussian_one():
+    """Analytic: a constant sigma predicts a median |error| of 0.6745 sigma and a Bad3 of 2 Phi(-3 / sigma);
+    pixels outside the valid set do not count."""
+    from scipy.special import ndtr
+
+    from servct_reg.align.consensus import predicted_error
+
+    sigma = np.full((40, 50), 1.5)
+    sigma[:, :10] = 100.0  # not valid: ignored
+    valid = np.ones(sigma.shape, bool)
+    valid[:, :10] = False
+    p = predicted_error(sigma, valid)
+    assert p["median_abs_px"] == pytest.approx(0.6745 * 1.5, rel=1e-9)
+    assert p["bad3_pct"] == pytest.approx(100 * 2 * ndtr(-2.0), rel=1e-9)
+
+
+def test_frame_confidence_flags_a_frame_whose_uncertainty_predicts_a_large_error():
+    from servct_reg.align.consensus import Consensus, ConsensusOptions, frame_confidence
+
+    zero = np.zeros((30, 30))
+    cons = Consensus(np.eye(4), np.zeros(3), np.ones(2, bool), ["", ""], np.zeros(2), {}, zero, zero, "high")
+    valid = np.ones((30, 30), bool)
+    opts = ConsensusOptions(max_predicted_median_px=0.2, max_predicted_bad3_pct=1.0)
+    fine = frame_confidence(cons, np.full((30, 30), 0.25), valid, opts)  # median 0.169 px, Bad3 ~0
+    assert fine.confidence == "high" and fine.predicted["median_abs_px"] == pytest.approx(0.6745 * 0.25)
+    broad = frame_confidence(cons, np.full((30, 30), 0.4), valid, opts)  # median 0.27 px
+    assert broad.confidence == "low" and "median error of 0.27 px" in broad.low_confidence_reasons[0]
+    tails = np.full((30, 30), 0.1)
+    tails[:3] = 5.0  # 10 % of pixels with sigma 5 px: Bad3 5.5 %
+    edged = frame_confidence(cons, tails, valid, opts)
+    assert edged.confidence == "low" and "off by more than 3 px" in edged.low_confidence_reasons[0]

@@ -13,7 +13,7 @@ the per-pixel uncertainty and the frame's confidence.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -63,6 +63,10 @@ class ConsensusOptions:
         poses found, 0.1-0.2 a few tenths of a degree away; on the analytic
         textured plane 0.997 at the truth, 0.39 and below at the in-plane slides
         (0.4-20 degrees) that photo-consistency alone leaves.
+    max_predicted_median_px, max_predicted_bad3_pct : float
+        The build's frame is low-confidence when its per-pixel uncertainty
+        predicts a median absolute disparity error or a Bad3 above these
+        (:func:`frame_confidence`).
 
     Notes
     -----
@@ -79,6 +83,8 @@ class ConsensusOptions:
     min_scan_coverage: float = 0.25
     min_scan_textured: float = 0.1
     min_texture_zncc: float = 0.4
+    max_predicted_median_px: float = 0.2
+    max_predicted_bad3_pct: float = 1.0
 
     def __post_init__(self):
         # Refused here, when the options are made, not frames later.
@@ -90,6 +96,8 @@ class ConsensusOptions:
         check.number("min_scan_coverage", self.min_scan_coverage, 0, 1)
         check.number("min_scan_textured", self.min_scan_textured, 0, 1)
         check.number("min_texture_zncc", self.min_texture_zncc, -1, 1)
+        check.number("max_predicted_median_px", self.max_predicted_median_px, 0)
+        check.number("max_predicted_bad3_pct", self.max_predicted_bad3_pct, 0, 100)
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,6 +126,9 @@ class Consensus:
     low_confidence_reasons : list of str
     notes : list of str
         What was measured but did not decide anything (e.g. a rule not applied).
+    predicted : dict or None
+        The error the per-pixel uncertainty predicts (:func:`frame_confidence`),
+        once known.
     """
 
     cam_from_ct: np.ndarray
@@ -131,6 +142,7 @@ class Consensus:
     confidence: str
     low_confidence_reasons: list = field(default_factory=list)
     notes: list = field(default_factory=list)
+    predicted: dict | None = None
 
     def summary(self) -> dict:
         """Per-frame figures, JSON-ready."""
@@ -147,6 +159,7 @@ class Consensus:
             "confidence": self.confidence,
             "low_confidence_reasons": list(self.low_confidence_reasons),
             "notes": list(self.notes),
+            "predicted_error": self.predicted,
             "centre_ct": [float(x) for x in self.centre_ct],
         }
 
@@ -214,7 +227,7 @@ def _pixel_std(maps) -> np.ndarray:
 
 def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, texture_fraction=None,
               estimates=None, centre_ct=None, options: ConsensusOptions = ConsensusOptions(),
-              texture_zncc=None, scan_support=None) -> Consensus:
+              texture_zncc=None, scan_support=None, texture_decides: bool = True) -> Consensus:
     """Reject outliers, average the rest, and measure their spread (paper 2.7).
 
     Parameters
@@ -240,6 +253,11 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
     scan_support : (float, float), optional
         The scan's coverage of the view and its textured share
         (:meth:`~servct_reg.align.texture.TextureTarget.support`).
+    texture_decides : bool
+        Whether too little view texture makes the frame low-confidence (the
+        phantom-tuned rule of ``min_texture_fraction``). The build passes False
+        and lets the predicted error decide (:func:`frame_confidence`); the
+        texture figure is then a note.
 
     Returns
     -------
@@ -314,8 +332,9 @@ def consensus(scene: SurfaceScene, stereo: RectifiedStereo, poses, costs=None, t
         lifted, why = _texture_holds(np.asarray(texture_zncc, dtype=np.float64)[inliers], scan_support, options)
         notes.append(why)
     if texture_fraction is not None and texture_fraction < options.min_texture_fraction and not lifted:
-        low.append(f"only {100 * texture_fraction:.0f} % of the view has texture to align on "
-                   f"(below {100 * options.min_texture_fraction:.0f} %)")
+        (low if texture_decides else notes).append(
+            f"only {100 * texture_fraction:.0f} % of the view has texture to align on "
+            f"(below {100 * options.min_texture_fraction:.0f} %)")
     return Consensus(mean, centre_ct, inliers, reasons, spread, bad3, disparity_std, depth_std,
                      "low" if low else "high", low, notes)
 
@@ -334,3 +353,54 @@ def _texture_holds(inlier_zncc, scan_support, options: ConsensusOptions):
                        f"below {options.min_texture_zncc:g})")
     return True, (f"low view texture, but the scan's texture holds the alignment (coverage {100 * coverage:.0f} %, "
                   f"texture ZNCC at least {worst:.3f})")
+
+
+def predicted_error(disparity_std, valid) -> dict:
+    """What a per-pixel standard deviation map predicts of a frame's error over its
+    valid pixels, reading each pixel's error as Gaussian: the median absolute error
+    (0.674 sigma at the median pixel) and Bad3 (the mean probability of |error| > 3 px).
+    """
+    sigma = np.asarray(disparity_std, dtype=np.float64)[np.asarray(valid, bool) & np.isfinite(disparity_std)]
+    if sigma.size == 0:
+        return {"median_abs_px": float("nan"), "bad3_pct": float("nan")}
+    from scipy.special import ndtr
+
+    p_bad3 = 2.0 * ndtr(-3.0 / np.maximum(sigma, 1e-12))
+    return {"median_abs_px": float(0.6745 * np.median(sigma)), "bad3_pct": float(100.0 * np.mean(p_bad3))}
+
+
+def frame_confidence(cons: Consensus, disparity_std, valid, options: ConsensusOptions = ConsensusOptions()):
+    """The frame's confidence from what predicts its error (paper 2.7, extended).
+
+    Low when the consensus found a reason (too few inliers, inliers that disagree,
+    no alignment an independent estimate confirms), or when the reference's per-pixel
+    uncertainty (the alignments' spread, the pose's standard deviations from the
+    objective's curvature, the CT surface, the outlines;
+    :func:`~servct_reg.uncertainty.reference_uncertainty`) predicts a median absolute
+    error above ``max_predicted_median_px`` or a Bad3 above
+    ``max_predicted_bad3_pct`` on the valid pixels.
+
+    Parameters
+    ----------
+    cons : Consensus
+    disparity_std : (H, W) array_like
+        The reference's DisparityStd.
+    valid : (H, W) array_like of bool
+        The pixels the reference marks valid.
+    options : ConsensusOptions
+
+    Returns
+    -------
+    Consensus
+        ``cons`` with the confidence, its reasons and the predicted figures
+        (``predicted``) replaced.
+    """
+    predicted = predicted_error(disparity_std, valid)
+    low = list(cons.low_confidence_reasons)
+    if not predicted["median_abs_px"] <= options.max_predicted_median_px:
+        low.append(f"the uncertainty predicts a median error of {predicted['median_abs_px']:.2f} px "
+                   f"(above {options.max_predicted_median_px:g})")
+    if not predicted["bad3_pct"] <= options.max_predicted_bad3_pct:
+        low.append(f"the uncertainty predicts {predicted['bad3_pct']:.2f} % of pixels off by more than 3 px "
+                   f"(above {options.max_predicted_bad3_pct:g} %)")
+    return replace(cons, confidence="low" if low else "high", low_confidence_reasons=low, predicted=predicted)

@@ -89,8 +89,8 @@ def uncertainty_maps(result) -> dict:
     """The per-pixel standard deviations a frame's ``Uncertainty`` folder holds:
     ``DisparityStd`` (px) and ``DepthStd`` (mm), NaN = undefined (paper section 2.7).
     The one source of both files and of the confident mask."""
-    cons = result.consensus
-    return {"DisparityStd": cons.disparity_std, "DepthStd": cons.depth_std}
+    unc = result.uncertainty
+    return {"DisparityStd": unc.disparity_std, "DepthStd": unc.depth_std}
 
 
 def frame_confident(result, max_std_px: float | None):

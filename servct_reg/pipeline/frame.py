@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..align.consensus import Consensus, consensus
-from ..align.optimise import align_multistart
+from ..align.consensus import Consensus, consensus, frame_confidence
+from ..align.optimise import align_multistart, pixel_scales
 from ..align.overlay import overlay_pair
 from ..align.photo import build_pyramid, photo_score, texture_fraction
 from ..baselines import compute_disparity
@@ -19,9 +19,10 @@ from ..dataset import Frame, ReferenceMaps
 from ..initial_pose import InitialPose
 from ..manual_alignment import read_manual_alignments
 from ..pose import ConstrainedPose
-from ..reference import StereoReference, render_reference
+from ..reference import Occlusion, StereoReference, render_reference
 from ..render import SurfaceScene
 from ..stopwatch import Stopwatch
+from ..uncertainty import Uncertainty, curvature_sigma, reference_uncertainty
 from .geometry import FrameGeometry, frame_geometry
 from .inputs import check_manual_alignments, read_rectified_pair
 from .options import BuildOptions
@@ -64,6 +65,11 @@ class FrameResult:
         Whether the alignment used the scan's texture, and why (None without a scan).
     reference_rgb : StereoReference or None
         The reference rendered from the registered scan (``Reference_RGB``).
+    uncertainty : Uncertainty or None
+        The reference's per-pixel standard deviations (pose spread, pose, CT
+        surface, outline; :mod:`servct_reg.uncertainty`).
+    pose : ConstrainedPose or None
+        The frame's constrained pose (initial pose, shaft, bounds).
     """
 
     frame: Frame
@@ -81,6 +87,8 @@ class FrameResult:
     scan: ScanStage | None = None
     texture: TextureDecision | None = None
     reference_rgb: StereoReference | None = None
+    uncertainty: Uncertainty | None = None
+    pose: ConstrainedPose | None = None
 
     @property
     def id(self) -> int:
@@ -143,6 +151,22 @@ def _figures(geometry: FrameGeometry, poses, costs, cons: Consensus, ref, textur
     )
 
 
+def _pose_sigma(geometry: FrameGeometry, left, right, stereo, cam_from_ct, texture, options: BuildOptions):
+    """The pose's standard deviations from the curvature of the objective the alignment
+    minimised (photo-consistency at full resolution, plus the scan's texture when it
+    took part), probed ``probe_px`` of image motion either side of the pose."""
+    level = build_pyramid(left, right, stereo, (0,), options.align.photo)[0]
+
+    def objective(cam_from_ct):
+        cost = photo_score(geometry.scene, cam_from_ct, level, options.align.photo).cost
+        if texture is not None:
+            cost += options.align.texture_weight * texture.score(cam_from_ct, level).cost
+        return cost
+
+    probe = options.uncertainty.probe_px / pixel_scales(geometry.scene, geometry.pose, stereo)
+    return curvature_sigma(objective, geometry.pose, cam_from_ct, probe, options.uncertainty)
+
+
 def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
                 scan=None, scan_landmarks=None) -> FrameResult:
     """Run every stage on one frame (paper 2.3-2.8, and 2.6/3 with a scan).
@@ -196,8 +220,16 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     texture_terms = {}
     if target is not None:
         texture_terms = {"texture_zncc": texture_zncc, "scan_support": target.support(best, half)}
-    cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus, **texture_terms)
+    cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus,
+                     texture_decides=False, **texture_terms)
     ref = render_reference(scene, cons.cam_from_ct, stereo, options.reference)
+    pose_sigma, curvature = _pose_sigma(geometry, left, right, stereo, cons.cam_from_ct, target, options)
+    uncertainty = reference_uncertainty(scene, stereo, geometry.pose, cons.cam_from_ct, max(geometry.ct_spacing_mm),
+                                        cons.disparity_std, cons.depth_std,
+                                        getattr(geometry.surface, "edited_triangles", None), pose_sigma,
+                                        options.uncertainty)
+    cons = frame_confidence(cons, uncertainty.disparity_std, ref.occlusion_left == Occlusion.VALID,
+                            options.consensus)
     ref_rgb = None
     if stage is not None:
         ref_rgb = reference_rgb(stage, ref, cons.cam_from_ct, stereo, options.reference, options.rgb_beyond_ct_mm)
@@ -205,6 +237,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
 
     overlays = overlay_pair(scene, cons.cam_from_ct, stereo, left, right) if options.overlays else None
     figures = _figures(geometry, poses, costs, cons, ref, texture, options)
+    figures["uncertainty"] = {**uncertainty.summary(), "curvature": curvature.tolist()}
     if stage is not None:
         figures["scan"] = stage.registration.summary()
         figures["texture"] = decision.summary()
@@ -219,4 +252,5 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         references["RGB"] = ReferenceMaps.from_reference(ref_rgb)
     frame = Frame(inputs.id, left, right, stereo, references)
     return FrameResult(frame, cons, scene, geometry.endoscope, geometry.initial_pose, automatic, overlays, ref,
-                       calibration, geometry.ct_spacing_mm, figures, lap.seconds, stage, decision, ref_rgb)
+                       calibration, geometry.ct_spacing_mm, figures, lap.seconds, stage, decision, ref_rgb,
+                       uncertainty, geometry.pose)

@@ -20,10 +20,12 @@ from ..pose import PoseBounds
 from ..reference import ReferenceOptions
 from ..scan.reference import BEYOND_CT_MM
 from ..scan.register import RegistrationOptions
+from ..uncertainty import UncertaintyOptions
 
 _NESTED = {"segmentation": SegmentationOptions, "surface": SurfaceOptions, "endoscope": EndoscopeOptions,
            "bounds": PoseBounds, "align": AlignOptions, "consensus": ConsensusOptions,
-           "reference": ReferenceOptions, "registration": RegistrationOptions, "texture_options": TextureOptions}
+           "reference": ReferenceOptions, "registration": RegistrationOptions, "texture_options": TextureOptions,
+           "uncertainty": UncertaintyOptions}
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,7 @@ class BuildOptions:
     bounds: PoseBounds = field(default_factory=PoseBounds)
     align: AlignOptions = field(default_factory=AlignOptions)
     consensus: ConsensusOptions = field(default_factory=ConsensusOptions)
+    uncertainty: UncertaintyOptions = field(default_factory=UncertaintyOptions)
     reference: ReferenceOptions = field(default_factory=ReferenceOptions)
     estimates: tuple = ("sgbm", "quasidense")  # independent disparities for the Bad3 outlier rule (one or more)
     alignment: str = "auto"  # "auto" (multi-start), "manual" (the case's file), or "both" pooled
