@@ -112,7 +112,7 @@ def test_anisotropic_blur_is_measured_and_honoured():
 
 def test_noise_like_the_phantom_scanner():
     # 18 HU noise (the phantom's), 0.5 mm blur: nearly every vertex moves, and the surface is
-    # on the truth to 0.05 voxel on average (the iso-surface: 0.56 voxel out).
+    # on the truth to a few hundredths of a voxel (the iso-surface: 0.56 voxel out).
     sdf = sphere(11.0)
     arr = S.volume(SHAPE, [(sdf, S.TISSUE)], sigma=0.5, noise_hu=18.0, seed=4)
     v = iso_vertices(arr)
