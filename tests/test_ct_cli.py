@@ -44,7 +44,7 @@ def test_segment_writes_masks_surface_and_endoscope(case, tmp_path, capsys):
     assert np.linalg.norm(g.tip_face_centre - scope.face_centre) < 0.25 * S.SPACING.min()
     mesh = trimesh.load(out / "surface.ply", process=False)
     r = np.linalg.norm(mesh.vertices - (scope.face_centre + 20 * scope.axis), axis=1)  # the tissue ball
-    assert np.abs(r - 8.0 - S.iso_offset(-700, S.TISSUE, 0.5)).mean() < 0.1 * S.SPACING.min()
+    assert np.abs(r - 8.0).mean() < 0.1 * S.SPACING.min()  # the true surface: the half-maximum edge
     report = json.loads((out / "segmentation.json").read_text(encoding="utf-8"))  # strict JSON (no NaN)
     assert report["surface"]["triangles"] == len(mesh.faces)
     assert report["segmentation"]["endoscope_voxels"] == int(sitk.GetArrayFromImage(

@@ -219,3 +219,24 @@ def test_nothing_to_mesh_is_an_input_error():
         extract_surface(ct, None, -700.0)
     with pytest.raises(InputError, match="step_size"):
         SurfaceOptions(step_size=3).validate()
+
+
+def test_triangles_next_to_overruled_voxels_are_flagged(sphere_ct):
+    """Analytic sphere with a slab of the mask removed by hand (an edit): exactly the triangles
+    within a voxel of the voxels the mask overruled are flagged, none elsewhere."""
+    ct, c = sphere_ct
+    seg = segment(ct, SegmentationOptions(require_endoscope=False))
+    mask = seg.tissue.copy()
+    zyx = ct.physical_to_zyx(c)
+    cut = int(round(zyx[0])) + 8
+    mask[cut:] = False  # a cap of the sphere removed
+    surface = extract_surface(ct, mask, -700.0, SurfaceOptions(target_triangles=None))
+    flagged = surface.edited_triangles
+    assert flagged is not None and flagged.shape == (surface.n_triangles,)
+    v = ct.physical_to_zyx(surface.vertices)[surface.triangles]  # (F, 3, 3) zyx
+    # Overruled voxels: the removed cap's tissue, planes z >= cut; one voxel of reach.
+    near_cut = np.any(v[..., 0] >= cut - 1.5, axis=1)
+    far = np.all(v[..., 0] < cut - 2.5, axis=1)
+    assert flagged[far].sum() == 0
+    assert flagged.sum() > 0 and np.mean(flagged[near_cut]) > 0.95
+    assert extract_surface(ct, None, -700.0, SurfaceOptions(target_triangles=None)).edited_triangles is None

@@ -164,6 +164,11 @@ class Surface:
     edge_left : dict
         Vertices the edge rule left where they were, by reason
         (:data:`.surface_refine.REASONS`).
+    edited_triangles : (F,) ndarray of bool or None
+        Triangles with a vertex within a voxel of a voxel the mask overruled
+        (hand edits, filled cavities, the endoscope's surroundings): their place
+        comes from the mask rather than the CT's profile (the reference's
+        uncertainty counts them apart). None without a mask.
     seconds : dict
         Time of each step.
     """
@@ -188,6 +193,7 @@ class Surface:
     edge_move_p95_mm: float = float("nan")
     edge_blur_mm: tuple = ()
     edge_left: dict = field(default_factory=dict)
+    edited_triangles: np.ndarray | None = None
     seconds: dict = field(default_factory=dict)
 
     @property
@@ -195,7 +201,8 @@ class Surface:
         return int(len(self.triangles))
 
     def summary(self) -> dict:
-        out = {k: v for k, v in self.__dict__.items() if k not in ("vertices", "triangles")}
+        out = {k: v for k, v in self.__dict__.items() if k not in ("vertices", "triangles", "edited_triangles")}
+        out["edited_triangles"] = None if self.edited_triangles is None else int(self.edited_triangles.sum())
         out["edge_blur_mm"] = list(self.edge_blur_mm)
         out["edge_left"] = dict(self.edge_left)
         out["triangles"] = self.n_triangles
@@ -232,6 +239,38 @@ def masked_field(values, mask, level_hu: float, inside_hu: float, outside_hu: fl
         f[mask & (f <= level_hu)] = inside_hu
         f[~mask & (f > level_hu)] = outside_hu
     return f
+
+
+def overruled_triangles(vertices_zyx, triangles, mask, values, level_hu: float) -> np.ndarray:
+    """Triangles with a vertex within one voxel (26-neighbourhood) of a voxel where
+    ``mask`` and the threshold disagree (``mask != (values > level_hu)``).
+
+    Parameters
+    ----------
+    vertices_zyx : (V, 3) array_like
+        Vertex positions in (z, y, x) voxel indices of the whole CT.
+    triangles : (F, 3) array_like of int
+    mask : (z, y, x) array_like of bool
+    values : (z, y, x) array_like
+    level_hu : float
+
+    Returns
+    -------
+    (F,) ndarray of bool
+    """
+    from scipy import ndimage
+
+    over = np.asarray(mask, bool) != (np.asarray(values) > level_hu)
+    box = bounding_box(over, 2, over.shape)
+    if box is None:
+        return np.zeros(len(triangles), bool)
+    near = ndimage.binary_dilation(over[box], structure=np.ones((3, 3, 3), bool))
+    lo = np.array([b.start for b in box])
+    idx = np.rint(np.asarray(vertices_zyx, dtype=np.float64)).astype(np.int64) - lo
+    inside = np.all((idx >= 0) & (idx < np.array(near.shape)), axis=1)
+    flag = np.zeros(len(idx), bool)
+    flag[inside] = near[tuple(idx[inside].T)]
+    return flag[np.asarray(triangles)].any(axis=1)
 
 
 def _crop_box(region, shape, pad=2):
@@ -413,6 +452,7 @@ def extract_surface(
         )
         times["edge"] = time.perf_counter() - t0
     outward = outward_fraction(v_back, triangles, f, sign)
+    edited = None if mask is None else overruled_triangles(v_back + offset, triangles, mask, values, level)
     times["total"] = time.perf_counter() - t_start
 
     surface = Surface(
@@ -426,6 +466,7 @@ def extract_surface(
         small_piece_triangles=removed,
         outward_fraction=outward,
         edge=options.edge,
+        edited_triangles=edited,
         seconds={k: round(v, 3) for k, v in times.items()},
         **stats,
     )
