@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.special import ndtr, ndtri
+from scipy.special import ndtr
 
 SHAPE = (300, 512, 512)  # z, y, x
 SPACING = np.array([0.7, 0.7, 0.8])  # i, j, k
@@ -125,10 +125,11 @@ def child(variant: str, path: str) -> None:
     t_seg = time.perf_counter() - t0
     surface = surface_from_segmentation(ct, seg, SurfaceOptions(step_size=2 if variant == "ours" else 1))
     t_surface = surface.seconds["total"] - surface.seconds["measure"]
-    # Accuracy against the analytic iso-surface, away from the scope's margin (not timed).
+    # Accuracy against the analytic TRUE surface (the default edge is the half-maximum),
+    # away from the scope's margin (not timed).
     pts = _spread(surface.vertices, surface.triangles)
-    # (The thin membrane's iso-surface is not at the edge offset: leave it out of this figure.)
-    d = np.abs(tissue_sdf(pts) - (-SIGMA * ndtri((LEVEL - AIR) / (TISSUE - AIR))))
+    # (The thin membrane stays on its iso-surface: leave it out of this figure.)
+    d = np.abs(tissue_sdf(pts))
     d = d[(scope_sdf(pts) > 5.0) & (membrane_sdf(pts) > 2.0)]
     print(
         json.dumps(
