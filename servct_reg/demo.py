@@ -30,6 +30,7 @@ from .phantom.generate import PRESETS, PhantomOptions, generate_phantom
 from .phantom.scoring import reference_error, scoring_mask, true_maps
 from .phantom.truth import load_truth
 from .pipeline import BuildOptions, build_dataset
+from .pipeline.extras import confident_mask
 from .reference import Occlusion, near_depth_edges, render_reference
 from .scan.register import rotation_angle_deg
 
@@ -97,6 +98,12 @@ def reference_accuracy(case, build, truth) -> list:
                                                                    floor.occlusion_left, tm, smooth))}
         if result.uncertainty is not None:
             extra["uncertainty"] = uncertainty_calibration(ref, result.uncertainty.disparity_std, tm)
+            max_std = result.figures.get("confident", {}).get("max_std_px")
+            if max_std is not None:
+                kept = confident_mask(ref.occlusion_left, ref.disparity, result.uncertainty.disparity_std, max_std)
+                extra["confident"] = {**_figures(reference_error(ref.disparity, ref.depth_left, ref.occlusion_left,
+                                                                 tm, kept)),
+                                      "kept_fraction": result.figures["confident"]["kept_fraction"]}
         rows.append({"id": inputs.id, "experiment": case.name, "rms_disparity_px": scored.rms_disparity_px,
                      "rms_depth_mm": scored.rms_depth_mm, "all_rms_disparity_px": everywhere.rms_disparity_px,
                      "scored_fraction": scored.n_pixels / max(everywhere.n_pixels, 1),
@@ -145,7 +152,8 @@ def _figures(error) -> dict:
 
 
 TRUTH_ERROR_KEYS = ("whole_image", "away_from_edges", "pose_only", "initial_pose", "floor_whole_image",
-                    "floor_away_from_edges", "uncertainty", "rgb_whole_image", "scan_registration", "texture")
+                    "floor_away_from_edges", "uncertainty", "confident", "rgb_whole_image", "scan_registration",
+                    "texture")
 
 
 def truth_error_document(rows) -> dict:
@@ -153,16 +161,40 @@ def truth_error_document(rows) -> dict:
 
     Written by the demo beside the dataset (the build itself never reads truth):
     ``whole_image`` over every pixel valid (black) in both the reference and the
-    truth; ``pose_only`` on the scored pixels (the CT surface within a voxel of the
-    true surface, away from depth edges); ``initial_pose`` the same at the pose
-    from the clicked marks. With a textured scan (Experiment 2): ``rgb_whole_image``
-    for Reference_RGB, ``scan_registration`` (``ct_from_scan`` against the truth)
-    and ``texture`` (whether the alignment used the scan's texture).
+    truth; ``away_from_edges`` on those more than 2 px from a depth discontinuity of
+    the truth; ``floor_whole_image`` / ``floor_away_from_edges`` the same for the TRUE
+    surface rendered at the built pose (the pose's share of the error; the rest is
+    the CT surface's); ``pose_only`` on the scored pixels (the CT surface within a
+    voxel of the true surface, away from depth edges); ``initial_pose`` the same at
+    the pose from the clicked marks; ``uncertainty`` how the written DisparityStd
+    predicts the error (shares within one and two sigma); ``confident`` the figures
+    on the pixels the confident mask keeps, and its share of the valid ones. With a
+    textured scan (Experiment 2): ``rgb_whole_image`` for Reference_RGB,
+    ``scan_registration`` (``ct_from_scan`` against the truth) and ``texture``
+    (whether the alignment used the scan's texture).
     """
     return {"meaning": "reference maps against the phantom's truth, per frame",
             "frames": {f"{r['id']:03d}": {"experiment": r["experiment"], "confidence": r["confidence"],
                                           **{k: r[k] for k in TRUTH_ERROR_KEYS if k in r}}
                        for r in rows}}
+
+
+def whole_image_lines(rows) -> list:
+    """The demo's table of the reference over the whole image against the truth."""
+    lines = ["The reference over the whole image against the truth (every pixel valid in both; 'away': more than",
+             "2 px from a true depth edge; 'floor': the TRUE surface at the built pose, the pose's share; sigma:",
+             "the written DisparityStd; 'confident': the pixels Uncertainty/.../Confident keeps):",
+             f"{'frame':>6} {'median px':>9} {'Bad3 %':>6} {'RMS px':>6} {'away RMS':>8} {'away Bad3':>9} "
+             f"{'floor med':>9} {'in 1 sigma':>10} {'in 2 sigma':>10} {'confident':>9} {'conf Bad3':>9}"]
+    for r in rows:
+        w, a, f = r["whole_image"], r["away_from_edges"], r["floor_whole_image"]
+        u, c = r.get("uncertainty", {}), r.get("confident", {})
+        lines.append(f"{r['id']:03d}".rjust(6) + f" {w['median_abs_disparity_px']:>9.3f} {w['bad3_pct']:>6.2f} "
+                     f"{w['rms_disparity_px']:>6.2f} {a['rms_disparity_px']:>8.2f} {a['bad3_pct']:>9.2f} "
+                     f"{f['median_abs_disparity_px']:>9.3f} {100 * u.get('within_1_sigma', np.nan):>9.0f}% "
+                     f"{100 * u.get('within_2_sigma', np.nan):>9.1f}% {100 * c.get('kept_fraction', np.nan):>8.1f}% "
+                     f"{c.get('bad3_pct', np.nan):>9.2f}")
+    return lines
 
 
 def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> str:
@@ -216,6 +248,8 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
                              f"{ct['median_abs_disparity_px']:>12.3f} {ct['rms_disparity_px']:>9.3f} "
                              f"{rgb['median_abs_disparity_px']:>13.3f} {rgb['rms_disparity_px']:>10.3f} "
                              f"{rgb['bad3_pct']:>10.2f}")
+        lines.append("")
+        lines += whole_image_lines(accuracy)
         lines.append("")
         (tmp / "truth_error.json").write_text(json.dumps(to_jsonable(truth_error_document(accuracy)), indent=2)
                                               + "\n", encoding="utf-8")

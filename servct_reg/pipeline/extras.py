@@ -38,7 +38,7 @@ def reference_valid(occlusion_left, disparity) -> np.ndarray:
 
 
 def confident_mask(occlusion_left, disparity, disparity_std, max_std_px: float) -> np.ndarray:
-    """The pixels whose reference the inlier alignments agree on (paper sections 2.7 and 3).
+    """The pixels whose reference is known to within ``max_std_px`` (paper sections 2.7 and 3).
 
     Parameters
     ----------
@@ -46,8 +46,8 @@ def confident_mask(occlusion_left, disparity, disparity_std, max_std_px: float) 
     disparity : (H, W) array_like of float
         Reference disparity (px), NaN = none.
     disparity_std : (H, W) array_like of float
-        Per-pixel disparity standard deviation over the inlier alignments (px),
-        NaN = undefined (fewer than two inliers have a value there).
+        The reference's per-pixel disparity standard deviation (px,
+        :func:`~servct_reg.uncertainty.reference_uncertainty`), NaN = undefined.
     max_std_px : float
         The largest standard deviation kept (inclusive).
 
