@@ -13,9 +13,10 @@ reference disparity (and depth) is the root sum of squares of
   shift along the endoscope), from renders at the pose plus and minus that step. A
   silhouette the step moves over a pixel gives that pixel the size of the jump;
 * **surface**: the CT surface's accuracy along its normal (a share of the voxel,
-  larger on triangles the segmentation's edits or fills made rather than the CT's
-  own profile), seen along the pixel's ray (divided by the cosine of the viewing
-  angle) and converted to disparity by ``d / Z``;
+  larger on triangles placed by the segmentation's edits and fills, or left on the
+  threshold's iso-surface, rather than at the CT profile's half-maximum), seen
+  along the pixel's ray (divided by the cosine of the viewing angle) and converted
+  to disparity by ``d / Z``;
 * **outline**: within the distance an outline error of the CT surface spans in the
   image (``f * outline / Z`` pixels), a pixel next to a depth discontinuity may see
   the other surface: half the local range of the reference there.
@@ -55,14 +56,19 @@ class UncertaintyOptions:
         The rise of the alignment's objective (1 - mean ZNCC) within which poses
         are indistinguishable: sets the pose's standard deviations from the
         objective's curvature (:func:`curvature_sigma`).
+    probe_px : float
+        The curvature's finite-difference step, as image motion in full-resolution
+        pixels (wide enough that the objective's noise does not decide it).
     max_rotation_deg, max_shift_mm : float
         The largest pose standard deviations (a flat objective).
     surface_voxels : float
         Standard deviation of the CT surface along its normal, in voxels (the
         largest spacing), where the surface follows the CT's own profile.
-    edited_voxels : float
-        The same on triangles next to voxels the segmentation overruled (hand
-        edits, filled cavities): their position comes from the mask, not the CT.
+    approximate_voxels : float
+        The same on the surface's approximate triangles
+        (:attr:`~servct_reg.ct.surface.Surface.approximate_triangles`: placed by
+        the mask where it overruled the CT, or left on the threshold's
+        iso-surface, about a third of a voxel outside the true edge).
     outline_voxels : float
         Standard deviation of the CT surface's outline (silhouettes, thin edges),
         in voxels: sets the band next to depth discontinuities.
@@ -72,18 +78,21 @@ class UncertaintyOptions:
     """
 
     rotation_deg: float = 0.02
-    shift_mm: float = 0.1
+    shift_mm: float = 0.12
     cost_noise: float = 2e-4
+    probe_px: float = 2.0
     max_rotation_deg: float = 1.0
     max_shift_mm: float = 2.0
-    surface_voxels: float = 0.15
-    edited_voxels: float = 0.5
+    surface_voxels: float = 0.1
+    approximate_voxels: float = 0.5
     outline_voxels: float = 0.5
     max_obliquity_deg: float = 75.0
 
     def __post_init__(self):
-        for name in ("rotation_deg", "shift_mm", "cost_noise", "surface_voxels", "edited_voxels", "outline_voxels"):
+        for name in ("rotation_deg", "shift_mm", "cost_noise", "surface_voxels", "approximate_voxels",
+                     "outline_voxels"):
             check.number(name, getattr(self, name), 0)
+        check.number("probe_px", self.probe_px, 0, strict=True)
         check.number("max_rotation_deg", self.max_rotation_deg, self.rotation_deg)
         check.number("max_shift_mm", self.max_shift_mm, self.shift_mm)
         check.number("max_obliquity_deg", self.max_obliquity_deg, 0, 89.9)
@@ -212,7 +221,7 @@ def _local_range(values, radius: int):
 
 
 def reference_uncertainty(scene: SurfaceScene, stereo: RectifiedStereo, pose, cam_from_ct, voxel_mm: float,
-                          spread_disparity_std=None, spread_depth_std=None, edited_triangles=None,
+                          spread_disparity_std=None, spread_depth_std=None, approximate_triangles=None,
                           pose_sigma=None, options: UncertaintyOptions = UncertaintyOptions()) -> Uncertainty:
     """Per-pixel standard deviations of the reference rendered at ``cam_from_ct``.
 
@@ -229,8 +238,8 @@ def reference_uncertainty(scene: SurfaceScene, stereo: RectifiedStereo, pose, ca
         The CT's largest voxel spacing.
     spread_disparity_std, spread_depth_std : (H, W) array_like, optional
         The spread across the inlier alignments (NaN: undefined, counted as 0).
-    edited_triangles : (M,) array_like of bool, optional
-        Triangles next to voxels the segmentation overruled.
+    approximate_triangles : (M,) array_like of bool, optional
+        Triangles whose place is less certain (``approximate_voxels``).
     pose_sigma : (4,) array_like, optional
         The pose's standard deviations (radians, mm), e.g. from
         :func:`curvature_sigma`; default :func:`floor_sigma`.
@@ -257,9 +266,9 @@ def reference_uncertainty(scene: SurfaceScene, stereo: RectifiedStereo, pose, ca
 
     # Surface: its accuracy along the normal, seen along the ray.
     sigma_n = np.full(depth.shape, options.surface_voxels * voxel_mm)
-    if edited_triangles is not None:
-        edited = np.asarray(edited_triangles, bool)[np.maximum(view.triangle_ids, 0)] & has
-        sigma_n[edited] = options.edited_voxels * voxel_mm
+    if approximate_triangles is not None:
+        edited = np.asarray(approximate_triangles, bool)[np.maximum(view.triangle_ids, 0)] & has
+        sigma_n[edited] = options.approximate_voxels * voxel_mm
     rays = view.directions / np.linalg.norm(view.directions, axis=-1, keepdims=True)
     cos = np.abs(np.einsum("hwk,hwk->hw", np.nan_to_num(view.normals), rays))
     cos = np.maximum(cos, np.cos(np.deg2rad(options.max_obliquity_deg)))

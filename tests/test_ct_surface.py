@@ -193,8 +193,14 @@ def test_mask_overrules_the_threshold(sphere_ct):
     r = np.linalg.norm(surface.vertices - c, axis=1)
     ball = (s < 5.0 - 3.0) & (np.abs(r - R) < 1.5)
     assert ball.sum() > 1000 and np.abs(r[ball] - R).mean() < 0.1 * VOXEL
+    # The added box's face: mid-way between voxels, anti-aliased (within 0.1 voxel: its other faces
+    # are 4 voxels away); with the hard mask values, exactly there.
     box_z = surface.vertices @ S.DIRECTION[:, 2] - S.ORIGIN @ S.DIRECTION[:, 2]
-    assert np.any(np.abs(box_z - 5.5 * S.SPACING[2]) < 0.05)  # the added box's face, mid-way between voxels
+    assert np.min(np.abs(box_z - 5.5 * S.SPACING[2])) < 0.1 * S.SPACING[2]
+    hard = extract_surface(ct, mask | add, -700.0, SurfaceOptions(target_triangles=None, min_piece_diameter_mm=0,
+                                                                  edits="mask"))
+    box_z = hard.vertices @ S.DIRECTION[:, 2] - S.ORIGIN @ S.DIRECTION[:, 2]
+    assert np.min(np.abs(box_z - 5.5 * S.SPACING[2])) < 1e-6
 
 
 def test_written_mesh_reads_back_and_renders(sphere_ct, tmp_path):
@@ -221,7 +227,7 @@ def test_nothing_to_mesh_is_an_input_error():
         SurfaceOptions(step_size=3).validate()
 
 
-def test_triangles_next_to_overruled_voxels_are_flagged(sphere_ct):
+def test_triangles_next_to_overruled_voxels_are_approximate(sphere_ct):
     """Analytic sphere with a slab of the mask removed by hand (an edit): exactly the triangles
     within a voxel of the voxels the mask overruled are flagged, none elsewhere."""
     ct, c = sphere_ct
@@ -231,7 +237,7 @@ def test_triangles_next_to_overruled_voxels_are_flagged(sphere_ct):
     cut = int(round(zyx[0])) + 8
     mask[cut:] = False  # a cap of the sphere removed
     surface = extract_surface(ct, mask, -700.0, SurfaceOptions(target_triangles=None))
-    flagged = surface.edited_triangles
+    flagged = surface.approximate_triangles
     assert flagged is not None and flagged.shape == (surface.n_triangles,)
     v = ct.physical_to_zyx(surface.vertices)[surface.triangles]  # (F, 3, 3) zyx
     # Overruled voxels: the removed cap's tissue, planes z >= cut; one voxel of reach.
@@ -239,4 +245,7 @@ def test_triangles_next_to_overruled_voxels_are_flagged(sphere_ct):
     far = np.all(v[..., 0] < cut - 2.5, axis=1)
     assert flagged[far].sum() == 0
     assert flagged.sum() > 0 and np.mean(flagged[near_cut]) > 0.95
-    assert extract_surface(ct, None, -700.0, SurfaceOptions(target_triangles=None)).edited_triangles is None
+    plain = extract_surface(ct, None, -700.0, SurfaceOptions(target_triangles=None))
+    assert plain.approximate_triangles.mean() < 0.01  # the whole sphere at its half-maximum edge
+    iso = extract_surface(ct, None, -700.0, SurfaceOptions(target_triangles=None, edge="threshold"))
+    assert iso.approximate_triangles.all()

@@ -34,7 +34,7 @@ def _pose():
 
 def test_shift_alone_gives_the_closed_form_disparity_change():
     stereo = A.rig()
-    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.2, surface_voxels=0.0, edited_voxels=0.0,
+    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.2, surface_voxels=0.0, approximate_voxels=0.0,
                               outline_voxels=0.0)
     u = reference_uncertainty(_scene(A.plane(Z)), stereo, _pose(), CAM_FROM_CT, 0.5, options=opts)
     # A shift s along the optical axis moves the plane to Z -/+ s: half the disparity
@@ -58,13 +58,13 @@ def test_surface_part_is_the_depth_error_along_the_ray():
     assert np.nanmax(np.abs(u.depth_std - share * voxel * ray)) < 1e-6
 
 
-def test_edited_triangles_get_their_own_share():
+def test_approximate_triangles_get_their_own_share():
     stereo = A.rig()
-    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.0, surface_voxels=0.1, edited_voxels=0.6,
+    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.0, surface_voxels=0.1, approximate_voxels=0.6,
                               outline_voxels=0.0)
     scene = _scene(A.plane(Z))
     plain = reference_uncertainty(scene, stereo, _pose(), CAM_FROM_CT, 1.0, options=opts)
-    edited = reference_uncertainty(scene, stereo, _pose(), CAM_FROM_CT, 1.0, edited_triangles=np.ones(2, bool),
+    edited = reference_uncertainty(scene, stereo, _pose(), CAM_FROM_CT, 1.0, approximate_triangles=np.ones(2, bool),
                                    options=opts)
     assert np.allclose(edited.depth_std / plain.depth_std, 6.0)
 

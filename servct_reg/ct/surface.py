@@ -59,6 +59,7 @@ from .mesh_clean import clean_and_decimate
 from .mesh_io import MESH_SUFFIXES, write_mesh  # noqa: F401 - re-exported: part of this module's API
 from .segment import bounding_box
 from .surface_accuracy import mesh_distances, outward_fraction
+from .edited_field import EditedFieldOptions, edited_field
 from .surface_refine import HalfMaximumOptions, half_maximum_vertices
 
 #: Where the surface is put: ``"half_maximum"`` (the blurred edge's true place) or ``"threshold"`` (the iso-surface).
@@ -93,6 +94,13 @@ class SurfaceOptions:
         the iso-surface at the level, unmoved.
     half_maximum : HalfMaximumOptions
         The rules of the ``"half_maximum"`` edge.
+    edits : str
+        Where the mask overrules the CT: ``"subvoxel"`` places thin painted
+        structures on the CT's partial-volume ridge and anti-aliases the other
+        mask boundaries (:mod:`.edited_field`); ``"mask"`` gives the forced
+        voxels typical tissue/air values (:func:`masked_field`: a voxel staircase).
+    edited : EditedFieldOptions
+        The rules of ``"subvoxel"``.
     """
 
     step_size: int = 2
@@ -101,6 +109,8 @@ class SurfaceOptions:
     measure_accuracy: bool = True
     edge: str = "half_maximum"
     half_maximum: HalfMaximumOptions = field(default_factory=HalfMaximumOptions)
+    edits: str = "subvoxel"
+    edited: EditedFieldOptions = field(default_factory=EditedFieldOptions)
 
     def __post_init__(self):
         self.validate()  # refused when made, before any CT is read
@@ -114,6 +124,8 @@ class SurfaceOptions:
             raise InputError("min_piece_diameter_mm", "must be >= 0")
         check.choice("edge", self.edge, EDGES)
         check.instance("half_maximum", self.half_maximum, HalfMaximumOptions)
+        check.choice("edits", self.edits, ("subvoxel", "mask"))
+        check.instance("edited", self.edited, EditedFieldOptions)
         return self
 
 
@@ -164,11 +176,13 @@ class Surface:
     edge_left : dict
         Vertices the edge rule left where they were, by reason
         (:data:`.surface_refine.REASONS`).
-    edited_triangles : (F,) ndarray of bool or None
-        Triangles with a vertex within a voxel of a voxel the mask overruled
-        (hand edits, filled cavities, the endoscope's surroundings): their place
-        comes from the mask rather than the CT's profile (the reference's
-        uncertainty counts them apart). None without a mask.
+    approximate_triangles : (F,) ndarray of bool or None
+        Triangles whose place is not the CT profile's half-maximum edge: with a
+        vertex within a voxel of a voxel the mask overruled (hand edits, filled
+        cavities, the endoscope's surroundings: the mask places them), or one the
+        edge rule left on the iso-surface (thin structures, crevices; every
+        triangle with ``edge="threshold"``). The reference's uncertainty gives
+        them their own accuracy.
     seconds : dict
         Time of each step.
     """
@@ -193,7 +207,7 @@ class Surface:
     edge_move_p95_mm: float = float("nan")
     edge_blur_mm: tuple = ()
     edge_left: dict = field(default_factory=dict)
-    edited_triangles: np.ndarray | None = None
+    approximate_triangles: np.ndarray | None = None
     seconds: dict = field(default_factory=dict)
 
     @property
@@ -201,8 +215,9 @@ class Surface:
         return int(len(self.triangles))
 
     def summary(self) -> dict:
-        out = {k: v for k, v in self.__dict__.items() if k not in ("vertices", "triangles", "edited_triangles")}
-        out["edited_triangles"] = None if self.edited_triangles is None else int(self.edited_triangles.sum())
+        out = {k: v for k, v in self.__dict__.items() if k not in ("vertices", "triangles", "approximate_triangles")}
+        out["approximate_triangles"] = None if self.approximate_triangles is None else \
+            int(self.approximate_triangles.sum())
         out["edge_blur_mm"] = list(self.edge_blur_mm)
         out["edge_left"] = dict(self.edge_left)
         out["triangles"] = self.n_triangles
@@ -303,6 +318,7 @@ def extract_surface(
     options: SurfaceOptions | None = None,
     inside_hu: float | None = None,
     outside_hu: float | None = None,
+    front_mm=None,
 ) -> Surface:
     """Mesh the tissue-air surface of a CT in LPS millimetres (paper section 2.3).
 
@@ -318,6 +334,10 @@ def extract_surface(
     inside_hu, outside_hu : float, optional
         Values given to voxels the mask moves in or out (default: level -/+
         the median contrast either side, i.e. typical tissue and air).
+    front_mm : (3,) array_like, optional
+        An LPS point on the side the surface is seen from (the endoscope's tip):
+        thin painted structures put their face towards it on the true face
+        (:func:`~servct_reg.ct.edited_field.edited_field`).
 
     Returns
     -------
@@ -349,7 +369,13 @@ def extract_surface(
         raise InputError(ct.source, f"nothing above {level:g} HU to mesh")
     box, pads = _even_box(box, ct.shape, 2)
     sl = tuple(slice(lo, hi) for lo, hi in box)
-    f = masked_field(values[sl], None if mask is None else mask[sl], level, inside_hu, outside_hu)
+    if mask is None or options.edits == "mask":
+        f = masked_field(values[sl], None if mask is None else mask[sl], level, inside_hu, outside_hu)
+    else:
+        front = None if front_mm is None else ct.physical_to_zyx(np.asarray(front_mm, dtype=np.float64)) - \
+            np.array([lo for lo, _ in box], dtype=np.float64)
+        f = edited_field(values[sl], mask[sl], level, inside_hu, outside_hu, ct.spacing[::-1], options.edited,
+                         front_zyx=front)
     if any(p[1] for p in pads):
         f = np.pad(f, pads, mode="edge")
     offset = np.array([lo for lo, _ in box], dtype=np.float64)
@@ -452,7 +478,12 @@ def extract_surface(
         )
         times["edge"] = time.perf_counter() - t0
     outward = outward_fraction(v_back, triangles, f, sign)
-    edited = None if mask is None else overruled_triangles(v_back + offset, triangles, mask, values, level)
+    approximate = np.zeros(len(triangles), bool) if mask is None else \
+        overruled_triangles(v_back + offset, triangles, mask, values, level)
+    if options.edge == "half_maximum":
+        approximate |= ~moved[triangles].all(axis=1)
+    else:
+        approximate[:] = True  # every vertex on the iso-surface, outside the true edge
     times["total"] = time.perf_counter() - t_start
 
     surface = Surface(
@@ -466,7 +497,7 @@ def extract_surface(
         small_piece_triangles=removed,
         outward_fraction=outward,
         edge=options.edge,
-        edited_triangles=edited,
+        approximate_triangles=approximate,
         seconds={k: round(v, 3) for k, v in times.items()},
         **stats,
     )
@@ -489,11 +520,13 @@ def extract_surface(
     return surface
 
 
-def surface_from_segmentation(ct: CTVolume, segmentation, options: SurfaceOptions | None = None) -> Surface:
+def surface_from_segmentation(ct: CTVolume, segmentation, options: SurfaceOptions | None = None,
+                              front_mm=None) -> Surface:
     """:func:`extract_surface` of a :class:`~servct_reg.ct.segment.Segmentation`'s tissue mask at its threshold."""
     level = segmentation.options.tissue_threshold_hu
     contrast_lo = max(level - segmentation.air_hu, 50.0) if np.isfinite(segmentation.air_hu) else 300.0
     contrast_hi = max(segmentation.tissue_hu - level, 50.0) if np.isfinite(segmentation.tissue_hu) else 300.0
     return extract_surface(
-        ct, segmentation.tissue, level, options, inside_hu=level + contrast_lo, outside_hu=level - contrast_hi
+        ct, segmentation.tissue, level, options, inside_hu=level + contrast_lo, outside_hu=level - contrast_hi,
+        front_mm=front_mm,
     )

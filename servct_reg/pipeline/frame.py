@@ -226,7 +226,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     pose_sigma, curvature = _pose_sigma(geometry, left, right, stereo, cons.cam_from_ct, target, options)
     uncertainty = reference_uncertainty(scene, stereo, geometry.pose, cons.cam_from_ct, max(geometry.ct_spacing_mm),
                                         cons.disparity_std, cons.depth_std,
-                                        geometry.surface.edited_triangles, pose_sigma,
+                                        geometry.surface.approximate_triangles, pose_sigma,
                                         options.uncertainty)
     cons = frame_confidence(cons, uncertainty.disparity_std, ref.occlusion_left == Occlusion.VALID,
                             options.consensus)

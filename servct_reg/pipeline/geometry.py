@@ -125,14 +125,17 @@ def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptio
     label_map = read_edits(edits, ct) if edits is not None else None
     seg = segment(ct, segmentation, label_map)
     lap("segmentation")
-    if surface_level_hu is None:
-        mesh = surface_from_segmentation(ct, seg, surface)
-    else:
-        mesh = extract_surface(ct, seg.tissue, surface_level_hu, surface)
-    lap("surface")
     if marks is not None and endoscope.tip_near_mm is None:
         endoscope = replace(endoscope, tip_near_mm=tuple(float(x) for x in marks.left_camera))
     geometry = locate_endoscope(ct, seg.endoscope, seg.tissue, endoscope)
+    lap("endoscope")
+    # The tip is the side the surface is seen from: painted membranes put that face on the true one.
+    front = geometry.tip_face_centre
+    if surface_level_hu is None:
+        mesh = surface_from_segmentation(ct, seg, surface, front_mm=front)
+    else:
+        mesh = extract_surface(ct, seg.tissue, surface_level_hu, surface, front_mm=front)
+    lap("surface")
     return CTStage(ct, seg, mesh, geometry, marks, None if edits is None else os.fspath(edits))
 
 
@@ -214,5 +217,5 @@ def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options:
         pose = tip_pose(init.cam_from_ct, endoscope, stereo.baseline, options)
     else:  # "marks"
         pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds)
-    lap("endoscope and marks")
+    lap("marks and pose")
     return FrameGeometry(stage.segmentation, stage.surface, scene, endoscope, init, pose, stage.ct_spacing_mm)
