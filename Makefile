@@ -47,6 +47,7 @@ docs: setup
 	$(PY) examples/alignment_figures.py --out docs/figures --docs docs
 	$(PY) examples/scan_figures.py --out docs/figures --preset full --frames 8 --starts 2 --docs docs
 	$(PY) examples/reference_accuracy.py --out docs-output/accuracy --preset full --frames 8 --starts 6 --docs docs
+	$(PY) examples/whole_image_accuracy.py --out docs-output/whole_image --preset full --seed 5 --seed 0 --frames 8 --starts 3 --arrays --docs docs
 	$(PY) examples/evaluation_example.py --out docs-output/evaluation --docs docs
 	$(PY) benchmarks/tip_hint.py --docs docs
 	$(PY) benchmarks/bench_check.py --figures docs/figures

@@ -46,7 +46,7 @@ from servct_reg.phantom.generate import PhantomOptions, generate_phantom
 from servct_reg.phantom.scoring import true_maps
 from servct_reg.phantom.truth import load_truth
 from servct_reg.pipeline import BuildOptions, build_dataset
-from servct_reg.reference import render_reference
+from servct_reg.reference import depth_edges, near_depth_edges, render_reference
 
 import _common
 
@@ -92,7 +92,12 @@ def main(argv=None):
     parser.add_argument("--arrays", action="store_true", help="also write each frame's maps as .npz")
     parser.add_argument("--experiment", type=int, choices=(1, 2), action="append",
                         help="only this experiment (repeatable; default both)")
+    parser.add_argument("--tables-from", type=Path, metavar="JSON",
+                        help="print (and with --docs publish) the table of an earlier run's whole_image.json")
     args = parser.parse_args(argv)
+    if args.tables_from is not None:
+        run = json.loads(args.tables_from.read_text(encoding="utf-8"))
+        return publish(args, run["frames"], run["command"], args.tables_from.parent / "arrays")
     seeds = args.seed or [5, 0]
     if args.docs is not None and args.preset != "full":
         parser.error("--docs writes the full-preset table of docs/alignment.md: use --preset full")
@@ -124,18 +129,56 @@ def main(argv=None):
             for row in reference_accuracy(read_case(r.case_path), built, truth):
                 result = built.frame(row["id"])
                 row.update(seed=seed, low_confidence_reasons=result.consensus.low_confidence_reasons,
-                           predicted=result.figures.get("uncertainty"), pose_error=pose_error(result, truth))
+                           predicted=result.figures.get("uncertainty"), predicted_error=result.consensus.predicted,
+                           texture_fraction=result.figures["texture_fraction"], pose_error=pose_error(result, truth))
                 rows.append(row)
                 if args.arrays:
                     dump_arrays(out / "arrays" / f"seed{seed}_{row['id']:03d}.npz", result, truth)
-    (out / "whole_image.json").write_text(json.dumps({"preset": args.preset, "starts": args.starts,
-                                                      "seconds": seconds, "frames": rows}, indent=2) + "\n",
-                                          encoding="utf-8")
-    table = whole_image_table(rows)
-    print(table)
     regenerate = _common.command("whole_image_accuracy.py", args, *sum((["--seed", str(s)] for s in seeds), []),
                                  *sum((["--experiment", str(e)] for e in args.experiment or ()), []),
                                  "--frames", str(frames), "--starts", str(args.starts))
+    (out / "whole_image.json").write_text(json.dumps({"preset": args.preset, "starts": args.starts,
+                                                      "command": regenerate, "seconds": seconds, "frames": rows},
+                                                     indent=2) + "\n", encoding="utf-8")
+    publish(args, rows, regenerate, out / "arrays")
+
+
+def outline_figures(arrays_dir: Path, rows) -> list:
+    """Where the CT surface's outline differs from the truth's, per frame, from the maps
+    ``--arrays`` wrote: the pixels within 3 px of a true depth discontinuity whose
+    reference sees another surface (|error| > 3 px), per pixel of outline (the mean
+    outline offset, px), and the share of them where the reference's nearer surface
+    reaches past the true outline (an outward offset of the front surface)."""
+    out = []
+    for r in rows:
+        path = arrays_dir / f"seed{r['seed']}_{r['id']:03d}.npz"
+        if not path.is_file():
+            continue
+        a = np.load(path)
+        e = a["disparity"] - a["true_disparity"]
+        ok = (a["occlusion"] == 0) & np.isfinite(e)
+        edges = depth_edges(a["true_depth"])
+        band = near_depth_edges(a["true_depth"], 3)
+        wrong = ok & band & (np.abs(e) > 3.0)
+        length = edges.sum() / 2.0  # an edge is marked two pixels wide
+        out.append({"seed": r["seed"], "id": r["id"], "outline_px": float(length),
+                    "offset_px": float(wrong.sum() / max(length, 1.0)),
+                    "outward_share": float(np.mean(e[wrong] > 0)) if wrong.any() else float("nan")})
+    return out
+
+
+def publish(args, rows, regenerate, arrays_dir=None):
+    table = whole_image_table(rows)
+    if arrays_dir is not None and arrays_dir.is_dir():
+        figures = outline_figures(arrays_dir, rows)
+        if figures:
+            offsets = [f["offset_px"] for f in figures]
+            outward = [f["outward_share"] for f in figures if np.isfinite(f["outward_share"])]
+            table += (f"\n\nOutlines (pixels within 3 px of a true depth discontinuity whose reference sees "
+                      f"another surface, per pixel of outline): median {np.median(offsets):.2f} px, "
+                      f"{min(offsets):.2f}-{max(offsets):.2f} px over the frames; the reference's nearer surface "
+                      f"reaches past the true outline on {100 * np.median(outward):.0f} % of them (median).")
+    print(table)
     _common.publish_table(args, "alignment.md", f"whole_image_{args.preset}", table, regenerate)
 
 
@@ -164,7 +207,36 @@ def whole_image_table(rows) -> str:
     pose_only = [r["rms_disparity_px"] for r in rows]
     lines.append("")
     lines.append(f"Median over frames of the pose-only RMS: {np.median(pose_only):.3f} px.")
+    lines.append("")
+    lines += ranking_lines(rows)
     return "\n".join(lines)
+
+
+def ranking_lines(rows) -> list:
+    """How the build's predictions rank the frames by their true error (Spearman), and
+    the true errors of the frames it flags against the others."""
+    true = {"median": [r["whole_image"]["median_abs_disparity_px"] for r in rows],
+            "Bad3": [r["whole_image"]["bad3_pct"] for r in rows],
+            "RMS": [r["whole_image"]["rms_disparity_px"] for r in rows]}
+    predicted = {"predicted median": [r["predicted_error"]["median_abs_px"] for r in rows],
+                 "predicted Bad3": [r["predicted_error"]["bad3_pct"] for r in rows],
+                 "texture fraction (reversed)": [-r["texture_fraction"] for r in rows]}
+    lines = ["| rank correlation (Spearman) | " + " | ".join(f"true {k}" for k in true) + " |",
+             "|---|" + "---|" * len(true)]
+    for name, values in predicted.items():
+        lines.append(f"| {name} | " + " | ".join(f"{spearman(values, t):.2f}" for t in true.values()) + " |")
+    low = [r for r in rows if r["confidence"] == "low"]
+    high = [r for r in rows if r["confidence"] != "low"]
+    lines.append("")
+    for name, group in (("low", low), ("high", high)):
+        if group:
+            w = [r["whole_image"] for r in group]
+            lines.append(f"- {len(group)} frames {name}-confidence: true median "
+                         f"{min(x['median_abs_disparity_px'] for x in w):.3f}-"
+                         f"{max(x['median_abs_disparity_px'] for x in w):.3f} px, Bad3 "
+                         f"{min(x['bad3_pct'] for x in w):.2f}-{max(x['bad3_pct'] for x in w):.2f} %, RMS "
+                         f"{min(x['rms_disparity_px'] for x in w):.2f}-{max(x['rms_disparity_px'] for x in w):.2f} px.")
+    return lines
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ _API = {
     "servct_reg.markups": ("Marks", "read_marks", "write_marks"),
     "servct_reg.align.optimise": ("AlignOptions",),
     "servct_reg.align.consensus": ("ConsensusOptions",),
+    "servct_reg.uncertainty": ("reference_uncertainty", "UncertaintyOptions", "Uncertainty"),
     "servct_reg.reference": ("render_reference", "ReferenceOptions", "StereoReference", "Occlusion"),
     "servct_reg.dataset": ("read_dataset", "write_dataset", "index_dataset", "Experiment", "Frame",
                            "ReferenceMaps"),

@@ -240,13 +240,17 @@ def test_alignment_is_within_bounds_of_the_truth(expt1_built):
     assert np.linalg.norm(frames.camera_centre(cons.cam_from_ct) - frames.camera_centre(true_pose)) < 1.0
     assert final.n_pixels > 0.6 * int(np.count_nonzero(result.reference.occlusion_left == 0))
     # Repeated (multi-start) alignments agree: spread at most 0.2 px RMS disparity, and
-    # the frame is not flagged for spread, inliers or texture. On this view the phantom's
-    # SGBM and quasi-dense matchers have Bad3 above 20 % against every alignment, so no
-    # independent estimate confirms it: that (and only that) may flag it.
+    # the frame is not flagged for spread or inliers. On this view the phantom's SGBM and
+    # quasi-dense matchers have Bad3 above 20 % against every alignment, so no independent
+    # estimate confirms it: that flags it, and so may the error its uncertainty predicts
+    # (the small preset's 1.1 mm voxels).
     assert cons.inliers.all() and cons.spread_px.max() <= 0.2
     unconfirmed = all((v > OPTIONS.consensus.bad3_outlier_pct).all() for v in cons.bad3_pct.values())
-    other = [r for r in cons.low_confidence_reasons if "independent estimate" not in r]
-    assert not other and (cons.confidence == "low") == unconfirmed, cons.low_confidence_reasons
+    other = [r for r in cons.low_confidence_reasons
+             if "independent estimate" not in r and "uncertainty predicts" not in r]
+    assert not other, cons.low_confidence_reasons
+    assert cons.confidence == ("low" if unconfirmed or cons.low_confidence_reasons else "high")
+    assert cons.predicted is not None and cons.predicted["median_abs_px"] > 0
     # The shift puts the pinhole inside the shaft, as the paper found (2.5); on the small
     # preset it also absorbs that surface offset (0.8 mm here), so it lands within 1 mm
     # of the true offset (within 0.5 mm on the full preset, docs/alignment.md).
@@ -258,7 +262,10 @@ def test_featureless_kidney_is_accurate_or_flagged(phantom_expt2):
     scores, result, ft = _build_and_score(phantom_expt2)
     final, cons = scores["final"], result.consensus
     within = final.rms_disparity_px <= 0.3 and final.rms_depth_mm <= 0.3
-    # Outside the bounds it must be flagged, and flagged for what it is: too little texture.
-    flagged = cons.confidence == "low" and any("texture" in r for r in cons.low_confidence_reasons)
+    # Outside the bounds it must be flagged, by the error its uncertainty predicts (the flat
+    # objective of a view with little texture widens the pose's standard deviations) or for
+    # want of an independent confirmation.
+    flagged = cons.confidence == "low" and any("uncertainty predicts" in r or "independent estimate" in r
+                                               for r in cons.low_confidence_reasons)
     assert within or flagged, (final, cons.low_confidence_reasons)
     assert final.rms_disparity_px < scores["marks"].rms_disparity_px
