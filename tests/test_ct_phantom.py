@@ -11,10 +11,11 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 import ct_synthetic as S
+from servct_reg import frames
 from servct_reg.ct.endoscope import EndoscopeOptions, locate_endoscope
 from servct_reg.ct.io import read_ct
 from servct_reg.ct.segment import read_edits, segment
-from servct_reg.ct.surface import surface_from_segmentation
+from servct_reg.ct.surface import SurfaceOptions, surface_from_segmentation
 from servct_reg.ct.surface_accuracy import mesh_distances
 from servct_reg.initial_pose import cam_from_marks, initial_pose, propose_marks
 from servct_reg.markups import read_marks
@@ -90,6 +91,28 @@ def test_membranes_need_and_get_the_hand_edits(expt1):
     assert plain.mean() > 3.0
     assert edited.mean() <= 1.0 and np.mean(edited < 1.5) > 0.9
     assert m.edited.edit_added > 0
+
+
+def test_painted_membranes_lie_on_their_true_face_seen_from_the_tip(expt1):
+    """Small-preset truth: with the endoscope's tip as the front (what the build passes), the
+    painted membranes' faces towards the camera lie on the true sheet's face (within 0.3 voxel,
+    median); the hard mask values of the stroke put them about a voxel off."""
+    m = expt1
+    marks = read_marks(m.frame.marks)
+    tip = locate_endoscope(m.ct, m.edited.endoscope, m.edited.tissue,
+                           EndoscopeOptions(tip_near_mm=tuple(marks.left_camera))).tip_face_centre
+    sub = surface_from_segmentation(m.ct, m.edited, front_mm=tip)
+    hard = surface_from_segmentation(m.ct, m.edited, SurfaceOptions(edits="mask"), front_mm=tip)
+    tri = m.true_vertices[m.true_triangles]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    inside = m.ct.contains(S.mesh_sample_points(m.true_vertices, m.true_triangles, per_triangle=1, seed=0),
+                           margin_voxels=-2)
+    camera = frames.camera_centre(m.truth.left_raw_from_ct)
+    facing = np.einsum("ij,ij->i", normals[inside], camera - m.points) > 0
+    front = m.membrane & facing
+    assert front.sum() > 500
+    d_sub, d_hard = np.median(m.truth_to(sub)[front]), np.median(m.truth_to(hard)[front])
+    assert d_sub <= 0.3 and d_hard >= 0.6, (d_sub, d_hard)
 
 
 def test_endoscope_axis_and_tip_centre(measured):
