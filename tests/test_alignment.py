@@ -213,7 +213,8 @@ def _build_and_score(phantom):
         return reference_error(r.disparity, r.depth_left, r.occlusion_left, tm, mask)
 
     final = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm, mask)
-    scores = {"final": final, "marks": error(result.initial_pose.cam_from_ct), "true_pose": true_pose}
+    scores = {"final": final, "marks": error(result.initial_pose.cam_from_ct), "true_pose": true_pose,
+              "truth_maps": tm}
     return scores, result, ft
 
 
@@ -256,6 +257,26 @@ def test_alignment_is_within_bounds_of_the_truth(expt1_built):
     # of the true offset (within 0.5 mm on the full preset, docs/alignment.md).
     shift = result.figures["final_params"]["shift_mm"]
     assert abs(shift - ft.pinhole_offset_mm) < 1.0
+
+
+def test_membrane_frame_over_the_whole_image(expt1_built):
+    """Small-preset truth, the view of bowel loops, a painted membrane and fat: the reference
+    over every pixel valid in both it and the truth, the share of pixels whose error lies
+    within two of its standard deviations, and the confident mask's pixels."""
+    from servct_reg.demo import uncertainty_calibration
+    from servct_reg.pipeline.extras import confident_mask
+
+    scores, result, ft = expt1_built
+    tm, ref, sigma = scores["truth_maps"], result.reference, result.uncertainty.disparity_std
+    whole = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm)
+    calibration = uncertainty_calibration(ref, sigma, tm)
+    kept = confident_mask(ref.occlusion_left, ref.disparity, sigma, OPTIONS.confident_max_std_px)
+    confident = reference_error(ref.disparity, ref.depth_left, ref.occlusion_left, tm, kept)
+    # Measured: median 0.19 px, Bad3 1.6 %; 65 % within one sigma, 92 % within two; the
+    # confident mask keeps 92 % of the valid pixels, 0.14 % of them off by more than 3 px.
+    assert whole.median_abs_disparity_px <= 0.23 and whole.bad3_pct <= 2.0
+    assert 0.5 <= calibration["within_1_sigma"] <= 0.85 and calibration["within_2_sigma"] >= 0.88
+    assert confident.n_pixels >= 0.88 * whole.n_pixels and confident.bad3_pct <= 0.25
 
 
 def test_featureless_kidney_is_accurate_or_flagged(phantom_expt2):

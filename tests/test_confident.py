@@ -62,7 +62,7 @@ def _result(fid, occ, disparity, sigma):
     """The parts of a FrameResult the writers read."""
     maps = ReferenceMaps(disparity, disparity, disparity, occ, occ)
     return SimpleNamespace(id=fid, frame=SimpleNamespace(references={"CT": maps}),
-                           consensus=SimpleNamespace(disparity_std=sigma, depth_std=2 * sigma), figures={})
+                           uncertainty=SimpleNamespace(disparity_std=sigma, depth_std=2 * sigma), figures={})
 
 
 def test_writer_writes_the_mask_as_8bit_0_255_beside_the_std_maps(tmp_path):
