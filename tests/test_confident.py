@@ -115,7 +115,7 @@ def test_the_written_mask_reads_back_through_the_dataset_reader(tmp_path):
         assert read.dtype == bool and np.array_equal(read, masks[f.id])
         _, r = results[f.id]
         ct = r.frame.references["CT"]
-        expected = (ct.occlusion_left == V) & np.isfinite(ct.disparity) & (r.consensus.disparity_std <= 0.75)
+        expected = (ct.occlusion_left == V) & np.isfinite(ct.disparity) & (r.uncertainty.disparity_std <= 0.75)
         assert np.array_equal(read, expected) and 0 < read.sum() < (ct.occlusion_left == V).sum()
 
 
