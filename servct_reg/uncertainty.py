@@ -59,6 +59,9 @@ class UncertaintyOptions:
     probe_px : float
         The curvature's finite-difference step, as image motion in full-resolution
         pixels (wide enough that the objective's noise does not decide it).
+    probe_widenings : int
+        Where a probe finds no positive curvature, it is repeated up to this many
+        times, twice as wide each time; still none, the standard deviation is the cap.
     max_rotation_deg, max_shift_mm : float
         The largest pose standard deviations (a flat objective).
     surface_voxels : float
@@ -81,10 +84,11 @@ class UncertaintyOptions:
     shift_mm: float = 0.12
     cost_noise: float = 2e-4
     probe_px: float = 2.0
+    probe_widenings: int = 2
     max_rotation_deg: float = 1.0
     max_shift_mm: float = 2.0
-    surface_voxels: float = 0.1
-    approximate_voxels: float = 0.5
+    surface_voxels: float = 0.03
+    approximate_voxels: float = 0.15
     outline_voxels: float = 0.5
     max_obliquity_deg: float = 75.0
 
@@ -93,6 +97,7 @@ class UncertaintyOptions:
                      "outline_voxels"):
             check.number(name, getattr(self, name), 0)
         check.number("probe_px", self.probe_px, 0, strict=True)
+        check.integer("probe_widenings", self.probe_widenings, 0)
         check.number("max_rotation_deg", self.max_rotation_deg, self.rotation_deg)
         check.number("max_shift_mm", self.max_shift_mm, self.shift_mm)
         check.number("max_obliquity_deg", self.max_obliquity_deg, 0, 89.9)
@@ -183,7 +188,8 @@ def curvature_sigma(cost, pose, cam_from_ct, probe, options: UncertaintyOptions)
     cam_from_ct : (4, 4) array_like
         The reference pose.
     probe : (4,) array_like
-        The finite-difference steps (radians, mm), e.g. half a pixel of image motion.
+        The finite-difference steps (radians, mm), e.g. two pixels of image motion
+        (widened where no bowl is found: ``probe_widenings``).
     options : UncertaintyOptions
 
     Returns
@@ -195,9 +201,17 @@ def curvature_sigma(cost, pose, cam_from_ct, probe, options: UncertaintyOptions)
     """
     c0 = float(cost(np.asarray(cam_from_ct, dtype=np.float64)))
     probe = np.asarray(probe, dtype=np.float64)
-    curvature = np.empty(4)
-    for k, (minus, plus) in enumerate(pose_steps(pose, cam_from_ct, probe)):
-        curvature[k] = (float(cost(minus)) + float(cost(plus)) - 2.0 * c0) / probe[k] ** 2
+    curvature = np.full(4, np.nan)
+    for widen in 2.0 ** np.arange(options.probe_widenings + 1):
+        # A parameter whose probe found no bowl (the objective's texture-scale noise, a
+        # local bump) is probed again twice as wide.
+        again = ~(curvature > 0)
+        if not again.any():
+            break
+        step = probe * widen
+        for k, (minus, plus) in enumerate(pose_steps(pose, cam_from_ct, step)):
+            if again[k]:
+                curvature[k] = (float(cost(minus)) + float(cost(plus)) - 2.0 * c0) / step[k] ** 2
     cap = np.r_[np.full(3, np.deg2rad(options.max_rotation_deg)), options.max_shift_mm]
     with np.errstate(divide="ignore", invalid="ignore"):
         sigma = np.where(curvature > 0, np.sqrt(2.0 * options.cost_noise / curvature), cap)

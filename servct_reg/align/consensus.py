@@ -84,7 +84,7 @@ class ConsensusOptions:
     min_scan_textured: float = 0.1
     min_texture_zncc: float = 0.4
     max_predicted_median_px: float = 0.2
-    max_predicted_bad3_pct: float = 4.0
+    max_predicted_bad3_pct: float = 4.4
 
     def __post_init__(self):
         # Refused here, when the options are made, not frames later.
