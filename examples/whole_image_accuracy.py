@@ -95,6 +95,8 @@ def main(argv=None):
     parser.add_argument("--tables-from", type=Path, metavar="JSON",
                         help="print (and with --docs publish) the table of an earlier run's whole_image.json")
     args = parser.parse_args(argv)
+    if args.docs is not None:  # before a long run, not after it
+        _common.check_markers(args.docs / "alignment.md", f"whole_image_{args.preset}")
     if args.tables_from is not None:
         run = json.loads(args.tables_from.read_text(encoding="utf-8"))
         return publish(args, run["frames"], run["command"], args.tables_from.parent / "arrays")
@@ -136,7 +138,8 @@ def main(argv=None):
                     dump_arrays(out / "arrays" / f"seed{seed}_{row['id']:03d}.npz", result, truth)
     regenerate = _common.command("whole_image_accuracy.py", args, *sum((["--seed", str(s)] for s in seeds), []),
                                  *sum((["--experiment", str(e)] for e in args.experiment or ()), []),
-                                 "--frames", str(frames), "--starts", str(args.starts))
+                                 "--frames", str(frames), "--starts", str(args.starts),
+                                 *(["--arrays"] if args.arrays else []))
     (out / "whole_image.json").write_text(json.dumps({"preset": args.preset, "starts": args.starts,
                                                       "command": regenerate, "seconds": seconds, "frames": rows},
                                                      indent=2) + "\n", encoding="utf-8")
