@@ -193,8 +193,8 @@ def whole_image_table(rows) -> str:
     """The per-frame table and a ranking line."""
     lines = ["| seed | frame | expt | median px | Bad1 % | Bad3 % | RMS px | away: RMS px | away: Bad3 % "
              "| floor median px | floor away RMS px | pose-only RMS px | within 1 sigma | within 2 sigma "
-             "| sigma median px | confidence |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| sigma median px | confident: kept | confident: Bad3 % | confidence |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         w, a, fw, fa, u = (r[k] for k in ("whole_image", "away_from_edges", "floor_whole_image",
                                           "floor_away_from_edges", "uncertainty"))
@@ -206,7 +206,9 @@ def whole_image_table(rows) -> str:
             f"| {_f(fa['rms_disparity_px'], '.2f')} | {_f(r['rms_disparity_px'], '.3f')} "
             f"| {_f(100 * u.get('within_1_sigma', np.nan), '.0f')} % "
             f"| {_f(100 * u.get('within_2_sigma', np.nan), '.1f')} % "
-            f"| {_f(u.get('sigma_px_median', np.nan), '.3f')} | {r['confidence']} |")
+            f"| {_f(u.get('sigma_px_median', np.nan), '.3f')} "
+            f"| {_f(100 * r.get('confident', {}).get('kept_fraction', np.nan), '.1f')} % "
+            f"| {_f(r.get('confident', {}).get('bad3_pct', np.nan), '.3f')} | {r['confidence']} |")
     pose_only = [r["rms_disparity_px"] for r in rows]
     lines.append("")
     lines.append(f"Median over frames of the pose-only RMS: {np.median(pose_only):.3f} px.")
