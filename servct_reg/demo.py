@@ -30,8 +30,8 @@ from .phantom.generate import PRESETS, PhantomOptions, generate_phantom
 from .phantom.scoring import reference_error, scoring_mask, true_maps
 from .phantom.truth import load_truth
 from .pipeline import BuildOptions, build_dataset
-from .pipeline.extras import confident_mask
-from .reference import Occlusion, near_depth_edges, render_reference
+from .pipeline.extras import confident_mask, reference_valid
+from .reference import near_depth_edges, render_reference
 from .scan.register import rotation_angle_deg
 
 log = logging.getLogger(__name__)
@@ -127,8 +127,8 @@ def uncertainty_calibration(ref, disparity_std, truth_maps) -> dict:
     pixel valid in both: the shares with ``|error| <= sigma`` and ``<= 2 sigma`` (68 % and
     95 % for a calibrated Gaussian), the median ratio ``|error| / sigma`` and the sigma's
     median."""
-    ok = ((np.asarray(ref.occlusion_left) == Occlusion.VALID) & np.isfinite(ref.disparity)
-          & np.isfinite(truth_maps.disparity) & np.isfinite(disparity_std))
+    ok = (reference_valid(ref.occlusion_left, ref.disparity) & np.isfinite(truth_maps.disparity)
+          & np.isfinite(disparity_std))
     if not ok.any():
         return {"n_pixels": 0}
     err = np.abs(ref.disparity[ok] - truth_maps.disparity[ok])

@@ -11,7 +11,8 @@ reference disparity (and depth) is the root sum of squares of
 * **pose**: the change of the pixel's value when the pose moves by one standard
   deviation of each constrained parameter (rotations about the camera axes, the
   shift along the endoscope), from renders at the pose plus and minus that step. A
-  silhouette the step moves over a pixel gives that pixel the size of the jump;
+  silhouette between two surfaces that the step moves over a pixel gives that pixel
+  the size of the jump;
 * **surface**: the CT surface's accuracy along its normal (a share of the voxel,
   larger on triangles placed by the segmentation's edits and fills, or left on the
   threshold's iso-surface, rather than at the CT profile's half-maximum), seen
@@ -219,7 +220,11 @@ def curvature_sigma(cost, pose, cam_from_ct, probe, options: UncertaintyOptions)
 
 
 def _half_difference(minus, plus):
-    """Half the difference of two maps; where one is missing, the one-sided difference is unknown: 0."""
+    """Half the difference of two maps; where one is missing, the one-sided difference is unknown: 0.
+
+    So a pixel that one of the steps moves off the surface's edge (into no reference)
+    gets no pose part there: the outline part covers edges between two surfaces, and
+    past the surface's own edge the truth usually has no value either."""
     with np.errstate(invalid="ignore"):
         d = 0.5 * (plus - minus)
     return np.where(np.isfinite(d), d, 0.0)
@@ -286,16 +291,19 @@ def reference_uncertainty(scene: SurfaceScene, stereo: RectifiedStereo, pose, ca
     rays = view.directions / np.linalg.norm(view.directions, axis=-1, keepdims=True)
     cos = np.abs(np.einsum("hwk,hwk->hw", np.nan_to_num(view.normals), rays))
     cos = np.maximum(cos, np.cos(np.deg2rad(options.max_obliquity_deg)))
-    surface_z = sigma_n / cos
+    # Moved sigma_n along its normal, the hit moves sigma_n / cos along the ray: its z-depth by r_z times that.
+    surface_z = sigma_n / cos * rays[..., 2]
     with np.errstate(invalid="ignore", divide="ignore"):
         surface_d = np.abs(disparity - stereo.doffs) / depth * surface_z
 
     # Outline: next to a depth discontinuity, half the local range within the band.
     z_typical = float(np.median(depth[has])) if has.any() else 1.0
-    radius = max(1, int(np.ceil(stereo.f * options.outline_voxels * voxel_mm / z_typical)))
-    near = cv2.dilate(depth_edges(depth).astype(np.uint8), np.ones((2 * radius + 1,) * 2, np.uint8)) > 0
-    outline_d = np.where(near, 0.5 * np.nan_to_num(_local_range(disparity, radius), posinf=0.0, neginf=0.0), 0.0)
-    outline_z = np.where(near, 0.5 * np.nan_to_num(_local_range(depth, radius), posinf=0.0, neginf=0.0), 0.0)
+    radius = int(np.ceil(stereo.f * options.outline_voxels * voxel_mm / z_typical))
+    outline_d = outline_z = np.zeros(depth.shape)
+    if radius > 0:
+        near = cv2.dilate(depth_edges(depth).astype(np.uint8), np.ones((2 * radius + 1,) * 2, np.uint8)) > 0
+        outline_d = np.where(near, 0.5 * np.nan_to_num(_local_range(disparity, radius), posinf=0.0, neginf=0.0), 0.0)
+        outline_z = np.where(near, 0.5 * np.nan_to_num(_local_range(depth, radius), posinf=0.0, neginf=0.0), 0.0)
 
     spread_d = np.zeros(depth.shape) if spread_disparity_std is None else np.nan_to_num(spread_disparity_std)
     spread_z = np.zeros(depth.shape) if spread_depth_std is None else np.nan_to_num(spread_depth_std)

@@ -53,9 +53,12 @@ def test_surface_part_is_the_depth_error_along_the_ray():
     h, w = u.disparity_std.shape
     v, uu = np.mgrid[0:h, 0:w]
     ray = np.sqrt(((uu - A.CX1) / A.F) ** 2 + ((v - A.CY) / A.F) ** 2 + 1.0)  # 1 / cos of the viewing angle
+    # Moved along its normal (the optical axis) by sigma, the plane's z-depth changes by sigma at
+    # every pixel: the ray's longer path to it at the corners does not count.
     d = A.F * A.BASELINE / Z
-    assert np.nanmax(np.abs(u.disparity_std - d / Z * share * voxel * ray)) < 1e-6
-    assert np.nanmax(np.abs(u.depth_std - share * voxel * ray)) < 1e-6
+    assert ray.max() > 1.1  # the corners are oblique enough to tell z-depth from range
+    assert np.nanmax(np.abs(u.disparity_std - d / Z * share * voxel)) < 1e-6
+    assert np.nanmax(np.abs(u.depth_std - share * voxel)) < 1e-6
 
 
 def test_approximate_triangles_get_their_own_share():
@@ -64,9 +67,13 @@ def test_approximate_triangles_get_their_own_share():
                               outline_voxels=0.0)
     scene = _scene(A.plane(Z))
     plain = reference_uncertainty(scene, stereo, _pose(), CAM_FROM_CT, 1.0, options=opts)
-    edited = reference_uncertainty(scene, stereo, _pose(), CAM_FROM_CT, 1.0, approximate_triangles=np.ones(2, bool),
-                                   options=opts)
-    assert np.allclose(edited.depth_std / plain.depth_std, 6.0)
+    # One of the plane's two triangles (split along its diagonal) approximate: only its pixels change.
+    edited = reference_uncertainty(scene, stereo, _pose(), CAM_FROM_CT, 1.0,
+                                   approximate_triangles=np.array([True, False]), options=opts)
+    ids = scene.render_view(CAM_FROM_CT, stereo.K1, stereo.image_size).triangle_ids
+    ratio = edited.depth_std / plain.depth_std
+    assert (ids == 0).sum() > 1000 and (ids == 1).sum() > 1000
+    assert np.allclose(ratio[ids == 0], 6.0) and np.allclose(ratio[ids == 1], 1.0)
 
 
 def test_outline_band_next_to_a_step_is_half_the_jump():
@@ -88,6 +95,14 @@ def test_outline_band_next_to_a_step_is_half_the_jump():
     assert np.allclose(row[at_edge], 0.5 * jump, rtol=1e-6)
     # Everything within the band, on both sides, can see the other surface.
     assert np.all(row[np.abs(cols - column) <= band - 1] >= 0.5 * jump * (1 - 1e-6))
+
+
+def test_no_outline_band_when_its_share_is_zero():
+    stereo = A.rig()
+    near = A.box(-200.0, 0.0, -200.0, 200.0, Z - 10.0, Z - 9.0)
+    opts = UncertaintyOptions(rotation_deg=0.0, shift_mm=0.0, surface_voxels=0.0, outline_voxels=0.0)
+    u = reference_uncertainty(_scene(A.plane(Z), near), stereo, _pose(), CAM_FROM_CT, 1.0, options=opts)
+    assert np.nanmax(u.parts["outline"]) == 0.0
 
 
 def test_pose_steps_are_one_sigma_along_each_parameter():

@@ -42,7 +42,9 @@ class ConsensusOptions:
         The frame is low-confidence when an inlier's RMS disparity difference
         from the mean pose exceeds this.
     min_texture_fraction : float
-        The frame is low-confidence when fewer of the pixels with a reference
+        With ``consensus(..., texture_decides=True)`` (the function's default;
+        the build passes False and records it as a note) the frame is
+        low-confidence when fewer of the pixels with a reference
         than this carry texture to align on (see
         :func:`~servct_reg.align.photo.texture_fraction`). On the phantom the
         view of bowel, membrane and fat has 0.31, the bare specular kidney 0.20

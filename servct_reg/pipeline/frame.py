@@ -19,10 +19,11 @@ from ..dataset import Frame, ReferenceMaps
 from ..initial_pose import InitialPose
 from ..manual_alignment import read_manual_alignments
 from ..pose import ConstrainedPose
-from ..reference import Occlusion, StereoReference, render_reference
+from ..reference import StereoReference, render_reference
 from ..render import SurfaceScene
 from ..stopwatch import Stopwatch
 from ..uncertainty import Uncertainty, curvature_sigma, reference_uncertainty
+from .extras import reference_valid
 from .geometry import FrameGeometry, frame_geometry
 from .inputs import check_manual_alignments, read_rectified_pair
 from .options import BuildOptions
@@ -228,7 +229,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
                                         cons.disparity_std, cons.depth_std,
                                         geometry.surface.approximate_triangles, pose_sigma,
                                         options.uncertainty)
-    cons = frame_confidence(cons, uncertainty.disparity_std, ref.occlusion_left == Occlusion.VALID,
+    cons = frame_confidence(cons, uncertainty.disparity_std, reference_valid(ref.occlusion_left, ref.disparity),
                             options.consensus)
     ref_rgb = None
     if stage is not None:
