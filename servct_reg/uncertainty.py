@@ -16,8 +16,8 @@ reference disparity (and depth) is the root sum of squares of
 * **surface**: the CT surface's accuracy along its normal (a share of the voxel,
   larger on triangles placed by the segmentation's edits and fills, or left on the
   threshold's iso-surface, rather than at the CT profile's half-maximum), seen
-  along the pixel's ray (divided by the cosine of the viewing angle) and converted
-  to disparity by ``d / Z``;
+  along the pixel's ray (divided by the cosine of the viewing angle), taken in
+  z-depth (times the ray's z-component) and converted to disparity by ``d / Z``;
 * **outline**: within the distance an outline error of the CT surface spans in the
   image (``f * outline / Z`` pixels), a pixel next to a depth discontinuity may see
   the other surface: half the local range of the reference there.
