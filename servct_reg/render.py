@@ -161,11 +161,23 @@ class SurfaceScene:
             self.face_normals = np.where(norms > 0, normals / norms, 0.0)
         # n . x of each triangle's plane, for exact float64 hit distances.
         self.plane_offsets = np.einsum("ij,ij->i", self.face_normals, v0)
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(
-            o3c.Tensor(np.ascontiguousarray(vertices - self.origin, dtype=np.float32)),
+        self._scene = self._raycasting_scene()
+
+    def _raycasting_scene(self):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3c.Tensor(np.ascontiguousarray(self.vertices - self.origin, dtype=np.float32)),
             o3c.Tensor(np.ascontiguousarray(self.triangles, dtype=np.uint32)),
         )
+        return scene
+
+    # Open3D's scene does not pickle; frames built on Dask workers travel without it and rebuild it.
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_scene"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._scene = self._raycasting_scene()
 
     @classmethod
     def from_file(cls, path) -> SurfaceScene:

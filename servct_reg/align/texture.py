@@ -140,6 +140,14 @@ class TextureTarget:
         self.options = options
         self._levels = weakref.WeakKeyDictionary()
 
+    # The per-level features are a cache: a target sent to another process starts without them.
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_levels"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._levels = weakref.WeakKeyDictionary()
+
     def _prepare(self, level: PyramidLevel) -> _Prepared:
         prep = self._levels.get(level)
         if prep is None:
