@@ -32,6 +32,38 @@ def phantom_expt2(tmp_path_factory):
     return PhantomCase(generate_phantom(out, PhantomOptions(experiment=2, frames=1, seed=0, preset="small")))
 
 
+class SmallBuild:
+    """The dataset built from both small-preset phantom cases (two frames, two starts each).
+
+    Attributes: ``case_paths`` (the two case.toml files), ``options`` (the BuildOptions),
+    ``out`` (the dataset folder), ``result`` (the BuildResult).
+    """
+
+    def __init__(self, case_paths, options, out, result):
+        self.case_paths, self.options, self.out, self.result = case_paths, options, out, result
+
+
+def small_build_options():
+    """The options of :func:`small_build` (two starts: the suite's budget)."""
+    from dataclasses import replace
+
+    from servct_reg.align.optimise import AlignOptions
+    from servct_reg.pipeline import BuildOptions
+
+    return replace(BuildOptions(), align=replace(AlignOptions(), n_starts=2, seed=0))
+
+
+@pytest.fixture(scope="session")
+def small_build(phantom_expt1, phantom_expt2, tmp_path_factory):
+    """One build per session shared by the tests of the build at scale and of the report."""
+    from servct_reg.pipeline import build_dataset
+
+    case_paths = [phantom_expt1.result.case_path, phantom_expt2.result.case_path]
+    options = small_build_options()
+    out = tmp_path_factory.mktemp("small_build") / "dataset"
+    return SmallBuild(case_paths, options, out, build_dataset(case_paths, out, options))
+
+
 class CheckSfM:
     """Small-preset photos of the calibration object, their COLMAP model and the beads measured.
 
