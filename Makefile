@@ -8,6 +8,7 @@ PYTHON ?= python3
 
 setup: $(STAMP)
 	@scripts/ensure-libusb.sh
+	@scripts/ensure-chromium.sh
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
