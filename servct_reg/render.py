@@ -50,6 +50,41 @@ class RayHits:
 
 
 @dataclass(frozen=True, eq=False)
+class HitPlanes:
+    """The planes of the hit triangles of a view, as the exact cast used them.
+
+    One entry per hit pixel, in C order of the image (``index`` increases). The
+    reference maps decide which side of each plane a camera is on from these,
+    instead of testing all the mesh's triangles (docs/rendering.md).
+
+    Attributes
+    ----------
+    index : (K,) ndarray of int64
+        Flat (row-major) pixel index of each hit.
+    normals : (K, 3) ndarray of float64
+        Unit normal of the hit triangle, CT frame.
+    offsets : (K,) ndarray of float64
+        ``n . x`` of the triangle's plane (CT mm).
+    numerator : (K,) ndarray of float64
+        ``offset - n . c`` for the camera centre ``c``: negative exactly where
+        :meth:`SurfaceScene.facing` of ``c`` is True for the triangle.
+    denominator : (K,) ndarray of float64
+        ``n . direction`` of the pixel's ray (camera and CT frames alike).
+    """
+
+    index: np.ndarray
+    normals: np.ndarray
+    offsets: np.ndarray
+    numerator: np.ndarray
+    denominator: np.ndarray
+
+    def select(self, keep) -> HitPlanes:
+        """The entries where the boolean or integer index ``keep`` selects."""
+        return HitPlanes(self.index[keep], self.normals[keep], self.offsets[keep], self.numerator[keep],
+                         self.denominator[keep])
+
+
+@dataclass(frozen=True, eq=False)
 class ViewRender:
     """What one pinhole camera sees of the surface.
 
@@ -223,6 +258,10 @@ class SurfaceScene:
         -------
         RayHits
         """
+        return self._cast(origins, directions, exact)[0]
+
+    def _cast(self, origins, directions, exact: bool):
+        """:meth:`cast`, and with ``exact`` the :class:`HitPlanes` of the hits (else None)."""
         origins = np.asarray(origins, dtype=np.float64)
         directions = np.asarray(directions, dtype=np.float64)
         result = self._scene.cast_rays(self._rays(origins, directions))
@@ -232,20 +271,23 @@ class SurfaceScene:
         if not exact:
             t = result["t_hit"].numpy().astype(np.float64)
             t[~hit] = np.inf
-            return RayHits(t, ids, result["primitive_uvs"].numpy())
+            return RayHits(t, ids, result["primitive_uvs"].numpy()), None
         # Embree finds the triangle in float32; the distance to its plane is then
         # recomputed in float64 so that depth does not inherit float32 rounding of
         # large triangles or of coordinates far from the scene origin.
-        tri = ids[hit]
+        index = np.flatnonzero(hit)
+        tri = ids.ravel()[index]
         normal = self.face_normals[tri]
+        offsets = self.plane_offsets[tri]
         if origins.ndim == 1:
-            num = self.plane_offsets[tri] - np.einsum("ij,j->i", normal, origins)
+            num = offsets - np.einsum("ij,j->i", normal, origins)
         else:
-            starts = np.broadcast_to(origins, directions.shape)[hit]
-            num = self.plane_offsets[tri] - np.einsum("ij,ij->i", normal, starts)
+            starts = np.broadcast_to(origins, directions.shape).reshape(-1, 3)[index]
+            num = offsets - np.einsum("ij,ij->i", normal, starts)
+        den = np.einsum("ij,ij->i", normal, directions.reshape(-1, 3)[index])
         t = np.full(ids.shape, np.inf)
-        t[hit] = num / np.einsum("ij,ij->i", normal, directions[hit])
-        return RayHits(t, ids, result["primitive_uvs"].numpy())
+        t.ravel()[index] = num / den
+        return RayHits(t, ids, result["primitive_uvs"].numpy()), HitPlanes(index, normal, offsets, num, den)
 
     def segment_blocked(self, origins, targets, tolerance_mm: float) -> np.ndarray:
         """Whether the segment from each origin to each target hits the surface
@@ -309,12 +351,24 @@ class SurfaceScene:
         -------
         ViewRender
         """
+        return self._render_view(cam_from_ct, K, image_size, directions, exact)[0]
+
+    def render_view_planes(self, cam_from_ct, K, image_size) -> tuple[ViewRender, HitPlanes]:
+        """:meth:`render_view` (exact), and the :class:`HitPlanes` of its hits.
+
+        The reference maps use the planes to decide which side of each hit triangle
+        the other camera is on (paper section 2.8), without a pass over all triangles.
+        """
+        return self._render_view(cam_from_ct, K, image_size, None, True)
+
+    def _render_view(self, cam_from_ct, K, image_size, directions, exact):
         cam_from_ct = frames.validate_rigid(cam_from_ct, "cam_from_ct")
         if directions is None:
             directions = pinhole_directions(K, image_size)
         ct_from_cam = frames.invert(cam_from_ct)
         directions = np.asarray(directions, dtype=np.float64)
-        hits = self.cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions), exact=exact)
+        hits, planes = self._cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions), exact)
         depth = hits.t * directions[..., 2]
         depth[~hits.hit] = np.nan
-        return ViewRender(depth, hits.triangle_ids, hits.barycentric, directions, cam_from_ct, self.face_normals)
+        view = ViewRender(depth, hits.triangle_ids, hits.barycentric, directions, cam_from_ct, self.face_normals)
+        return view, planes
