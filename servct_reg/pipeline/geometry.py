@@ -5,6 +5,10 @@
 hand edits, extracts the tissue surface and measures the endoscope; with marks,
 the left-camera mark tells which end of the endoscope is the tip (docs/ct.md
 measures this rule against the tip rules that use the scan alone).
+With a :class:`~servct_reg.cache.StageCache` the segmentation, the endoscope
+and the surface are each looked up by their inputs' content first; the
+endoscope's key holds the end the marks choose, not the marks themselves
+(:func:`_cached_ct`), so that moving a mark on the tip face recomputes no CT step.
 :func:`frame_geometry` adds what the alignment starts from: the initial pose
 from the marks (or marks proposed from the tip) and the constrained pose.
 """
@@ -17,6 +21,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..cache import StageCache, file_digest
 from ..calibration import StereoCalibration
 from ..case import FrameInputs
 from ..ct.endoscope import EndoscopeGeometry, EndoscopeOptions, locate_endoscope
@@ -88,7 +93,7 @@ class CTStage:
 
 def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptions | None = None,
              surface: SurfaceOptions | None = None, endoscope: EndoscopeOptions | None = None,
-             surface_level_hu: float | None = None, lap=_no_lap) -> CTStage:
+             surface_level_hu: float | None = None, lap=_no_lap, cache: StageCache | None = None) -> CTStage:
     """Read a CT and run the CT half of the method on it (paper 2.3-2.4).
 
     Parameters
@@ -106,6 +111,10 @@ def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptio
         Iso-level of the surface; None: the segmentation's tissue threshold.
     lap : callable, optional
         Called with a step name after each step (the build's timings).
+    cache : StageCache, optional
+        Reuse the segmentation, endoscope and surface computed before from the
+        same CT and edits bytes, options and source (the CT is still read: the
+        stage holds it).
 
     Returns
     -------
@@ -119,6 +128,10 @@ def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptio
     segmentation = segmentation or SegmentationOptions()
     surface = surface or SurfaceOptions()
     endoscope = endoscope or EndoscopeOptions()
+    if cache is not None:
+        parts = _cached_ct(ct_path, edits, marks, segmentation, surface, endoscope, surface_level_hu, lap, cache)
+        return CTStage(parts.ct(), parts.segmentation, parts.surface, parts.endoscope, parts.marks,
+                       None if edits is None else os.fspath(edits))
     ct = read_ct(ct_path)
     if marks is not None:
         marks = (marks if isinstance(marks, Marks) else read_marks(marks)).check_inside(ct)
@@ -137,6 +150,140 @@ def ct_stage(ct_path, edits=None, marks=None, *, segmentation: SegmentationOptio
         mesh = extract_surface(ct, seg.tissue, surface_level_hu, surface, front_mm=front)
     lap("surface")
     return CTStage(ct, seg, mesh, geometry, marks, None if edits is None else os.fspath(edits))
+
+
+class _LazyCT:
+    """The CT, read the first time a step that is not cached needs its voxels."""
+
+    def __init__(self, path):
+        self.path, self._ct = path, None
+
+    def __call__(self) -> CTVolume:
+        if self._ct is None:
+            self._ct = read_ct(self.path)
+        return self._ct
+
+
+def _ct_geometry(ct: CTVolume) -> dict:
+    return {"shape": tuple(int(n) for n in ct.shape), "origin": ct.origin, "spacing": ct.spacing,
+            "direction": ct.direction}
+
+
+def _header_volume(geometry: dict, source) -> CTVolume:
+    """A volume with the CT's geometry and no voxels (one zero, broadcast to its
+    shape): what checking the marks against the CT needs, without reading it."""
+    array = np.broadcast_to(np.zeros((), dtype=np.int16), geometry["shape"])
+    return CTVolume(array, geometry["origin"], geometry["spacing"], geometry["direction"], os.fspath(source))
+
+
+def shaft_ends(ct: CTVolume, endoscope_mask, geometry: EndoscopeGeometry) -> np.ndarray:
+    """The two ends of the endoscope segment along its measured shaft axis, (2, 3) LPS mm,
+    in lexicographic (x, y, z) order: the candidates the tip rule chooses between.
+
+    :func:`~servct_reg.ct.endoscope.locate_endoscope` takes the segment's extent
+    along its axis line (``axis_point``, ``axis``: the line is the same whichever
+    end is the tip, only its direction flips), and a hint point picks the end
+    nearer to it; these are the same two points.
+    """
+    points = ct.zyx_to_physical(np.argwhere(np.asarray(endoscope_mask, bool)).astype(np.float64))
+    c, a = np.asarray(geometry.axis_point, np.float64), np.asarray(geometry.axis, np.float64)
+    s = (points - c) @ a
+    ends = np.stack([c + s.min() * a, c + s.max() * a])
+    return ends[np.lexsort(ends.T[::-1])]
+
+
+@dataclass(frozen=True, eq=False)
+class _CTParts:
+    ct: _LazyCT
+    segmentation: Segmentation
+    surface: Surface
+    endoscope: EndoscopeGeometry
+    marks: Marks | None
+    ct_spacing_mm: tuple
+    keys: dict | None  # None: the steps after these cannot be keyed (and are not cached)
+
+
+def _cached_ct(ct_path, edits, marks, seg_options: SegmentationOptions, surf_options: SurfaceOptions,
+               endo_options: EndoscopeOptions, surface_level_hu, lap, cache: StageCache) -> _CTParts:
+    """:func:`ct_stage`'s steps, each looked up in ``cache`` first (the CT read only if one is not there).
+
+    Keys: the segmentation's is the CT's and the edits' bytes and its options;
+    the endoscope's and the surface's add the upstream keys and their own options.
+    The marks change the endoscope only through the end they choose as the tip
+    (the end nearer to the left camera mark: ``tip_near_mm``), so the endoscope
+    is keyed by that end, found from the two candidate ends stored under the
+    segmentation's key (:func:`shaft_ends`), and located with the end itself as
+    the hint. A mark moved on the tip face then changes no CT key; a mark moved
+    to the other end of the shaft does.
+    """
+    ct = _LazyCT(ct_path)
+    edits_digest = None if edits is None else file_digest(edits)
+    seg_key = cache.key("segmentation", ct=file_digest(ct_path), edits=edits_digest, options=seg_options)
+
+    def segmentation():
+        volume = ct()
+        label_map = read_edits(edits, volume) if edits is not None else None
+        return {"segmentation": segment(volume, seg_options, label_map), "ct": _ct_geometry(volume)}
+
+    entry = cache.get_or_compute("segmentation", seg_key, segmentation)
+    seg, geometry = entry["segmentation"], entry["ct"]
+    if marks is not None:
+        marks = (marks if isinstance(marks, Marks) else read_marks(marks)).check_inside(_header_volume(geometry,
+                                                                                                      ct_path))
+    lap("segmentation")
+
+    hint = endo_options.tip_near_mm
+    if hint is None and marks is not None:
+        hint = tuple(float(x) for x in marks.left_camera)
+    base = replace(endo_options, tip_near_mm=None)
+    endo = None
+    if hint is None:
+        endo_key = cache.key("endoscope", segmentation=seg_key, options=base, tip_end="rule")
+        endo = cache.get_or_compute("endoscope", endo_key,
+                                    lambda: locate_endoscope(ct(), seg.endoscope, seg.tissue, base))
+    else:
+        ends_key = cache.key("endoscope_ends", segmentation=seg_key, options=base)
+        ends = cache.lookup("endoscope_ends", ends_key)
+        located = None
+        if ends is None:
+            # First time for this segmentation: locate with the hint as given, then store the candidates.
+            located = locate_endoscope(ct(), seg.endoscope, seg.tissue, replace(base, tip_near_mm=hint))
+            ends = shaft_ends(ct(), seg.endoscope, located)
+            if int(np.argmax(ends @ located.axis)) == _nearest(ends, hint):  # the tip is the end the hint chose
+                cache.store("endoscope_ends", ends_key, ends)
+            else:  # not the two candidates this rule assumes: nothing is stored under an end
+                log.warning("%s: the endoscope's tip is not the segment end nearest the marks; its CT steps "
+                            "are not cached", ct_path)
+                endo_key = None
+                endo = located
+        if endo is None:
+            end = _nearest(ends, hint)
+            endo_key = cache.key("endoscope", segmentation=seg_key, options=base, tip_end=end)
+            near = replace(base, tip_near_mm=tuple(float(x) for x in ends[end]))
+            endo = cache.get_or_compute(
+                "endoscope", endo_key,
+                (lambda: located) if located is not None else
+                (lambda: locate_endoscope(ct(), seg.endoscope, seg.tissue, near)))
+    lap("endoscope")
+
+    front = endo.tip_face_centre
+    surf_key = cache.key("surface", segmentation=seg_key, endoscope=endo_key, level_hu=surface_level_hu,
+                         options=surf_options)
+
+    def surface():
+        if surface_level_hu is None:
+            return surface_from_segmentation(ct(), seg, surf_options, front_mm=front)
+        return extract_surface(ct(), seg.tissue, surface_level_hu, surf_options, front_mm=front)
+
+    mesh = surface() if endo_key is None else cache.get_or_compute("surface", surf_key, surface)
+    lap("surface")
+    spacing = tuple(float(x) for x in geometry["spacing"])
+    keys = None if endo_key is None else {"segmentation": seg_key, "endoscope": endo_key, "surface": surf_key}
+    return _CTParts(ct, seg, mesh, endo, marks, spacing, keys)
+
+
+def _nearest(ends, point) -> int:
+    return int(np.argmin(np.linalg.norm(np.asarray(ends) - np.asarray(point, np.float64), axis=1)))
 
 
 def tip_pose(initial_cam_from_ct, endoscope: EndoscopeGeometry, baseline_mm: float,
@@ -183,10 +330,11 @@ class FrameGeometry:
     initial_pose: InitialPose
     pose: ConstrainedPose  # the initial pose with the shaft axis and the bounds
     ct_spacing_mm: tuple  # the CT's voxel size (x, y, z), the scale of the surface's own error
+    cache_keys: dict | None = None  # the CT steps' stage-cache keys (None: built without a cache)
 
 
 def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
-                   lap=_no_lap) -> FrameGeometry:
+                   lap=_no_lap, cache: StageCache | None = None) -> FrameGeometry:
     """The CT stage of a frame, its surface as a scene, and its initial and constrained pose.
 
     Parameters
@@ -198,15 +346,24 @@ def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options:
     options : BuildOptions
     lap : callable, optional
         Called with a stage name after each stage (the build's timings).
+    cache : StageCache, optional
+        Look the segmentation, endoscope and surface up first (:func:`_cached_ct`;
+        the CT is then read only when one of them is computed).
 
     Returns
     -------
     FrameGeometry
     """
     stereo = calibration.rectified
-    stage = ct_stage(inputs.ct, inputs.segmentation_edits, inputs.marks, segmentation=options.segmentation,
-                     surface=options.surface, endoscope=options.endoscope,
-                     surface_level_hu=options.surface_level_hu, lap=lap)
+    if cache is None:
+        stage = ct_stage(inputs.ct, inputs.segmentation_edits, inputs.marks, segmentation=options.segmentation,
+                         surface=options.surface, endoscope=options.endoscope,
+                         surface_level_hu=options.surface_level_hu, lap=lap)
+        keys = None
+    else:
+        stage = _cached_ct(inputs.ct, inputs.segmentation_edits, inputs.marks, options.segmentation,
+                           options.surface, options.endoscope, options.surface_level_hu, lap, cache)
+        keys = stage.keys
     scene = SurfaceScene(stage.surface.vertices, stage.surface.triangles, source=f"{inputs.ct} surface")
     endoscope, marks = stage.endoscope, stage.marks
     if marks is None:
@@ -218,4 +375,5 @@ def frame_geometry(inputs: FrameInputs, calibration: StereoCalibration, options:
     else:  # "marks"
         pose = ConstrainedPose(init.cam_from_ct, endoscope.axis, options.bounds)
     lap("marks and pose")
-    return FrameGeometry(stage.segmentation, stage.surface, scene, endoscope, init, pose, stage.ct_spacing_mm)
+    return FrameGeometry(stage.segmentation, stage.surface, scene, endoscope, init, pose, stage.ct_spacing_mm,
+                         keys)

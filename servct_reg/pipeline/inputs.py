@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 
 from .. import pngio
+from ..cache import StageCache, file_digest
 from ..calibration import CalibrationOptions, StereoCalibration, calibrate_stereo_folder
 from ..case import Case, FrameInputs
 from ..ct.io import volume_corners, volume_size
@@ -142,15 +143,54 @@ def check_image_sizes(case: Case, sizes: dict, calibration: StereoCalibration) -
         calibration.rectified.check_image_size((h, w), inputs.left)
 
 
-def load_calibration(case: Case) -> StereoCalibration:
-    """The case's stereo calibration: read from its file, or computed from its chessboards."""
+def load_calibration(case: Case, cache: StageCache | None = None) -> StereoCalibration:
+    """The case's stereo calibration: read from its file, or computed from its chessboards (paper 2.2).
+
+    Parameters
+    ----------
+    case : Case
+    cache : StageCache, optional
+        Reuse the calibration computed before from the same chessboard images
+        (their bytes and names), board and square size, and source (stage
+        ``"calibration"``). A calibration file is read as it is.
+
+    Returns
+    -------
+    StereoCalibration
+    """
     src = case.calibration
     if src.file is not None:
         return StereoCalibration.read_json(src.file)
     options = CalibrationOptions(board=src.board, square_mm=src.square_mm)
-    calibration = calibrate_stereo_folder(src.chessboard_dir, options)
+    if cache is None:
+        calibration = calibrate_stereo_folder(src.chessboard_dir, options)
+    else:
+        key = cache.key("calibration", chessboards=file_digest(src.chessboard_dir), options=options)
+        calibration = cache.get_or_compute("calibration", key,
+                                           lambda: calibrate_stereo_folder(src.chessboard_dir, options))
     log.info("calibration from %s:\n%s", src.chessboard_dir, calibration.report())
     return calibration
+
+
+def load_scan(case: Case, cache: StageCache | None = None):
+    """The case's textured scan (:func:`~servct_reg.scan.io.read_scan`), or None without a ``[scan]``.
+
+    With ``cache``, the mesh read before from the same files' bytes (mesh,
+    material library, texture) is reused (stage ``"scan"``); its ``source`` is
+    this case's path, wherever the bytes were first read from.
+    """
+    if case.scan is None:
+        return None
+    from dataclasses import replace
+
+    from ..scan.io import read_scan, scan_files
+
+    if cache is None:
+        return read_scan(case.scan)
+    files = scan_files(case.scan)  # a missing material or texture is refused here, as by read_scan
+    key = cache.key("scan", kind=case.scan.suffix.lower(), files=[file_digest(p) for p in files])
+    scan = cache.get_or_compute("scan", key, lambda: read_scan(case.scan))
+    return scan if scan.source == str(case.scan) else replace(scan, source=str(case.scan))
 
 
 def read_rectified_pair(inputs: FrameInputs, calibration: StereoCalibration):
