@@ -1,9 +1,16 @@
-"""One frame through every stage (paper 2.3-2.8): :func:`build_frame` -> :class:`FrameResult`."""
+"""One frame through every stage (paper 2.3-2.8): :func:`build_frame` -> :class:`FrameResult`.
+
+With a :class:`~servct_reg.cache.StageCache` every stage is looked up by its
+key first (:func:`frame_keys`, docs/scale.md): a rerun after no change reads
+every stage back, and one after editing a frame's marks recomputes that frame
+from its alignment on (the CT steps, the independent estimates and the scan's
+registration do not depend on the marks).
+"""
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -12,6 +19,7 @@ from ..align.optimise import align_multistart, pixel_scales
 from ..align.overlay import overlay_pair
 from ..align.photo import build_pyramid, photo_score, texture_fraction
 from ..baselines import compute_disparity
+from ..cache import StageCache, file_digest, value_digest
 from ..calibration import StereoCalibration
 from ..case import FrameInputs
 from ..ct.endoscope import EndoscopeGeometry
@@ -71,6 +79,9 @@ class FrameResult:
         surface, outline; :mod:`servct_reg.uncertainty`).
     pose : ConstrainedPose or None
         The frame's constrained pose (initial pose, shaft, bounds).
+    cache_record : dict
+        Per stage, the stage-cache lookups of this frame, ``{"hits": n, "misses": n}``
+        (:meth:`~servct_reg.cache.StageCache.record`; empty without a cache).
     """
 
     frame: Frame
@@ -90,6 +101,7 @@ class FrameResult:
     reference_rgb: StereoReference | None = None
     uncertainty: Uncertainty | None = None
     pose: ConstrainedPose | None = None
+    cache_record: dict = field(default_factory=dict)
 
     @property
     def id(self) -> int:
@@ -168,8 +180,107 @@ def _pose_sigma(geometry: FrameGeometry, left, right, stereo, cam_from_ct, textu
     return curvature_sigma(objective, geometry.pose, cam_from_ct, probe, options.uncertainty)
 
 
+#: The :class:`BuildOptions` fields the stages' keys hold (:func:`frame_keys`) and those
+#: that change nothing a stage computes (the dataset's naming, the confident mask's
+#: threshold, whether the overlays stage runs at all). Every field is one or the other.
+KEYED_OPTIONS = ("segmentation", "surface", "endoscope", "surface_level_hu", "bounds", "camera_centre",
+                 "pinhole_offset_mm", "pinhole_offset_mode", "align", "alignment", "texture", "texture_options",
+                 "registration", "consensus", "estimates", "reference", "uncertainty", "rgb_beyond_ct_mm")
+UNKEYED_OPTIONS = ("naming", "confident_max_std_px", "overlays")
+
+
+def frame_keys(cache: StageCache, inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
+               geometry: FrameGeometry, scan=None, scan_landmarks=None) -> dict:
+    """The stage-cache keys of a frame's stages after its CT steps (docs/scale.md).
+
+    Each key holds what the stage's result depends on, and nothing else, so
+    that an edit recomputes the stages it changes and only those:
+
+    - ``view``: the image files' bytes, their kind and the calibration's content;
+    - ``pose``: the endoscope's key (the CT steps' own keys are in
+      ``geometry.cache_keys``), the marks' bytes, the calibration (its baseline)
+      and the camera-centre options: the constrained pose the alignment searches;
+    - ``estimates``: the view and the methods;
+    - ``scan_registration``: the surface's key, the scan's and the landmark
+      pairs' content and the registration and texture options;
+    - ``texture_decision``: the registration, the surface, the pose, the view,
+      the texture mode, the photo-consistency and consensus options;
+    - ``alignment``: the surface, the pose, the view, the manual alignments'
+      bytes, the texture decision and the alignment options;
+    - ``consensus`` (alignment, estimates), ``reference``, ``pose_sigma``,
+      ``uncertainty``, ``reference_rgb`` and ``overlays``: their upstream keys
+      and their own options.
+
+    Every option of :class:`BuildOptions` is in a key or in :data:`UNKEYED_OPTIONS`.
+    """
+    k = dict(geometry.cache_keys)
+    calibration_digest = value_digest(calibration)
+    k["view"] = cache.key("view", left=file_digest(inputs.left), right=file_digest(inputs.right),
+                          images=inputs.images, calibration=calibration_digest)
+    k["pose"] = cache.key("pose", endoscope=k["endoscope"], calibration=calibration_digest,
+                          marks=None if inputs.marks is None else file_digest(inputs.marks),
+                          camera_centre=options.camera_centre, pinhole_offset_mm=options.pinhole_offset_mm,
+                          pinhole_offset_mode=options.pinhole_offset_mode, bounds=options.bounds)
+    k["estimates"] = cache.key("estimates", view=k["view"], methods=options.estimates)
+    decision = None
+    if scan is not None:
+        k["scan_registration"] = cache.key(
+            "scan_registration", surface=k["surface"], scan=value_digest(scan),
+            landmarks=None if scan_landmarks is None else value_digest(tuple(scan_landmarks)),
+            registration=options.registration, texture_options=options.texture_options)
+        decision = k["texture_decision"] = cache.key(
+            "texture_decision", scan=k["scan_registration"], surface=k["surface"], pose=k["pose"], view=k["view"],
+            texture=options.texture, photo=options.align.photo, consensus=options.consensus)
+    manual = None if inputs.manual_alignments is None else file_digest(inputs.manual_alignments)
+    k["alignment"] = cache.key("alignment", surface=k["surface"], pose=k["pose"], view=k["view"], manual=manual,
+                               texture=decision, alignment=options.alignment, align=options.align)
+    k["consensus"] = cache.key("consensus", alignment=k["alignment"], estimates=k["estimates"],
+                               options=options.consensus)
+    k["reference"] = cache.key("reference", consensus=k["consensus"], options=options.reference)
+    k["pose_sigma"] = cache.key("pose_sigma", consensus=k["consensus"], options=options.uncertainty)
+    k["uncertainty"] = cache.key("uncertainty", pose_sigma=k["pose_sigma"], options=options.uncertainty)
+    if scan is not None:
+        k["reference_rgb"] = cache.key("reference_rgb", reference=k["reference"], scan=k["scan_registration"],
+                                       options=options.reference, beyond_ct_mm=options.rgb_beyond_ct_mm)
+    k["overlays"] = cache.key("overlays", consensus=k["consensus"])
+    return k
+
+
+def _check_option_coverage():
+    names = {f.name for f in fields(BuildOptions)}
+    listed = set(KEYED_OPTIONS) | set(UNKEYED_OPTIONS)
+    if names != listed:  # a new option must be put in a key (or said to change no stage)
+        raise RuntimeError(f"BuildOptions fields not classified for the stage cache: {sorted(names ^ listed)}")
+
+
+class _Once:
+    """A value computed the first time it is asked for (only a stage that is not cached asks)."""
+
+    def __init__(self, compute):
+        self._compute, self._value, self._done = compute, None, False
+
+    def __call__(self):
+        if not self._done:
+            self._value, self._done = self._compute(), True
+        return self._value
+
+
+class _Stages:
+    """Runs a frame's stage through the cache (when there is one) under its key."""
+
+    def __init__(self, cache: StageCache | None, keys: dict | None):
+        self.cache, self.keys = cache, keys
+        if cache is not None:
+            _check_option_coverage()
+
+    def __call__(self, stage: str, compute):
+        if self.cache is None:
+            return compute()
+        return self.cache.get_or_compute(stage, self.keys[stage], compute)
+
+
 def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
-                scan=None, scan_landmarks=None) -> FrameResult:
+                scan=None, scan_landmarks=None, cache: StageCache | None = None) -> FrameResult:
     """Run every stage on one frame (paper 2.3-2.8, and 2.6/3 with a scan).
 
     Parameters
@@ -187,6 +298,14 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     scan_landmarks : (scan_points, ct_points), optional
         Landmark pairs for this frame's registration, replacing its feature-based
         global step (:func:`~servct_reg.pipeline.scan_landmark_pairs`).
+    cache : StageCache, optional
+        Look every stage up first (:func:`frame_keys`): the CT steps, the
+        independent estimates, the scan's registration, the texture decision,
+        the alignments and what follows them. The result is the same, to the
+        byte, with or without it. The frame's lookups are in the result's
+        ``cache_record`` (``cache``'s own counters are left alone: the frame
+        may run in another process, on a copy of it; merge with
+        :meth:`StageCache.merge`).
 
     Returns
     -------
@@ -195,48 +314,66 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     check_manual_alignments(inputs, options)  # before the CT work, also when called alone
     stereo = calibration.rectified
     lap = Stopwatch()
-    geometry = frame_geometry(inputs, calibration, options, lap)
+    frame_cache = None if cache is None else cache.fork()
+    geometry = frame_geometry(inputs, calibration, options, lap, cache=frame_cache)
+    keys = None
+    if frame_cache is not None and geometry.cache_keys is not None:
+        keys = frame_keys(frame_cache, inputs, calibration, options, geometry, scan, scan_landmarks)
+    stages = _Stages(frame_cache if keys is not None else None, keys)
     left, right = read_rectified_pair(inputs, calibration)
-    estimates = {name: compute_disparity(name, left, right, stereo) for name in options.estimates}
+    half = _Once(lambda: build_pyramid(left, right, stereo, (1,), options.align.photo)[1])  # texture's scale
+    estimates = stages("estimates", lambda: {name: compute_disparity(name, left, right, stereo)
+                                             for name in options.estimates})
     lap("independent estimates")
-    stage = decision = half = None
+    stage = decision = None
     if scan is not None:
-        stage = scan_stage(scan, geometry, options.registration, options.texture_options, scan_landmarks)
-        if options.texture != "off":  # texture_fraction's scale, for the scan's support
-            half = build_pyramid(left, right, stereo, (1,), options.align.photo)[1]
-        decision = decide_texture(options.texture, stage, geometry, left, half, stereo, options.align.photo,
-                                  options.consensus)
+        stage = stages("scan_registration", lambda: scan_stage(scan, geometry, options.registration,
+                                                                options.texture_options, scan_landmarks))
+        decision = stages("texture_decision", lambda: decide_texture(
+            options.texture, stage, geometry, left, half() if options.texture != "off" else None, stereo,
+            options.align.photo, options.consensus))
         log.info("frame %03d: scan registered (%s, inlier RMSE %.3f mm, overlap %.0f %%); texture %s",
                  inputs.id, stage.registration.method, stage.registration.inlier_rmse_mm,
                  100 * stage.registration.overlap_fraction, "on" if decision.used else "off")
         lap("scan registration")
     target = stage.target if decision is not None and decision.used else None
-    poses, costs, automatic, texture_zncc = _alignments(inputs, geometry, left, right, stereo, options,
-                                                        texture=target)
+    aligned = stages("alignment", lambda: dict(zip(("poses", "costs", "automatic", "zncc"), _alignments(
+        inputs, geometry, left, right, stereo, options, texture=target))))
+    poses, costs, automatic, texture_zncc = (aligned[k] for k in ("poses", "costs", "automatic", "zncc"))
     lap("alignment")
 
     scene = geometry.scene
-    best = poses[int(np.argmin(costs))]
-    texture = texture_fraction(left, scene.render_view(best, stereo.K1, stereo.image_size).hit, options.align.photo)
-    texture_terms = {}
-    if target is not None:
-        texture_terms = {"texture_zncc": texture_zncc, "scan_support": target.support(best, half)}
-    cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus,
-                     texture_decides=False, **texture_terms)
-    ref = render_reference(scene, cons.cam_from_ct, stereo, options.reference)
-    pose_sigma, curvature = _pose_sigma(geometry, left, right, stereo, cons.cam_from_ct, target, options)
-    uncertainty = reference_uncertainty(scene, stereo, geometry.pose, cons.cam_from_ct, max(geometry.ct_spacing_mm),
-                                        cons.disparity_std, cons.depth_std,
-                                        geometry.surface.approximate_triangles, pose_sigma,
-                                        options.uncertainty)
+
+    def averaged():
+        best = poses[int(np.argmin(costs))]
+        texture = texture_fraction(left, scene.render_view(best, stereo.K1, stereo.image_size).hit,
+                                   options.align.photo)
+        texture_terms = {}
+        if target is not None:
+            texture_terms = {"texture_zncc": texture_zncc, "scan_support": target.support(best, half())}
+        cons = consensus(scene, stereo, poses, costs, texture, estimates, options=options.consensus,
+                         texture_decides=False, **texture_terms)
+        return {"texture": texture, "consensus": cons}
+
+    averaged = stages("consensus", averaged)
+    texture, cons = averaged["texture"], averaged["consensus"]
+    ref = stages("reference", lambda: render_reference(scene, cons.cam_from_ct, stereo, options.reference))
+    pose_sigma, curvature = stages("pose_sigma", lambda: _pose_sigma(geometry, left, right, stereo, cons.cam_from_ct,
+                                                                     target, options))
+    uncertainty = stages("uncertainty", lambda: reference_uncertainty(
+        scene, stereo, geometry.pose, cons.cam_from_ct, max(geometry.ct_spacing_mm), cons.disparity_std,
+        cons.depth_std, geometry.surface.approximate_triangles, pose_sigma, options.uncertainty))
     cons = frame_confidence(cons, uncertainty.disparity_std, reference_valid(ref.occlusion_left, ref.disparity),
                             options.consensus)
     ref_rgb = None
     if stage is not None:
-        ref_rgb = reference_rgb(stage, ref, cons.cam_from_ct, stereo, options.reference, options.rgb_beyond_ct_mm)
+        ref_rgb = stages("reference_rgb", lambda: reference_rgb(stage, ref, cons.cam_from_ct, stereo,
+                                                                options.reference, options.rgb_beyond_ct_mm))
     lap("averaging and reference")
 
-    overlays = overlay_pair(scene, cons.cam_from_ct, stereo, left, right) if options.overlays else None
+    overlays = None
+    if options.overlays:
+        overlays = stages("overlays", lambda: overlay_pair(scene, cons.cam_from_ct, stereo, left, right))
     figures = _figures(geometry, poses, costs, cons, ref, texture, options)
     figures["uncertainty"] = {**uncertainty.summary(), "curvature": curvature.tolist()}
     if stage is not None:
@@ -254,4 +391,4 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     frame = Frame(inputs.id, left, right, stereo, references)
     return FrameResult(frame, cons, scene, geometry.endoscope, geometry.initial_pose, automatic, overlays, ref,
                        calibration, geometry.ct_spacing_mm, figures, lap.seconds, stage, decision, ref_rgb,
-                       uncertainty, geometry.pose)
+                       uncertainty, geometry.pose, {} if frame_cache is None else frame_cache.record())
