@@ -27,7 +27,8 @@ th, td { border: 1px solid #ccc; padding: 0.2em 0.5em; }
 td { text-align: right; font-variant-numeric: tabular-nums; }
 th { background: #f0f0f0; }
 tbody th { text-align: left; font-weight: normal; }
-.grid { display: grid; grid-template-columns: repeat(auto-fill, minmax(340px, 1fr)); gap: 0.8em; }
+.grid { display: grid; grid-template-columns: repeat(auto-fill, minmax(340px, 1fr)); gap: 0.8em;
+        margin-bottom: 0.8em; }
 figure.wide { grid-column: span 2; }
 figure.scale { display: inline-block; }
 figure { margin: 0; background: #fff; border: 1px solid #ddd; padding: 0.4em; }

@@ -478,12 +478,13 @@ def _error_block(files, stereo, images: _Images, estimate_sets) -> str:
     """Each estimate's signed disparity error against each reference (paper Figs. 9-11)."""
     if not estimate_sets or not files.references:
         return ""
-    figs = []
+    rows = []
     for i, est in enumerate(estimate_sets, start=1):
         path = est.files[files.id]
         raw = pngio.read_gray(path)
         stereo.check_image_size(raw.shape, path)
         estimate = decode_estimate(raw)
+        figs = []
         for modality in sorted(files.references):
             reference = files.read_values(modality, "Disparity", stereo)
             occlusion = files.read_occlusion(modality, "OcclusionL", stereo)
@@ -496,12 +497,13 @@ def _error_block(files, stereo, images: _Images, estimate_sets) -> str:
             figs.append(figure(*images.bgr(f"{files.name}_error_{i}_{modality}.png", image),
                                caption=f"{est.label} - Reference_{modality}: signed disparity error "
                                        f"(estimate - reference, clipped to ±{figures.ERROR_LIMIT_PX:g} px)"))
+        rows.append('<div class="grid">' + "".join(figs) + "</div>")  # a row per estimate
     bar = error_colour_bar()
     bar = figure(ERROR_BAR, (bar.shape[1], bar.shape[0]), "The error images' colour scale (px).", link=False,
                  class_="scale")
     return (f'<h3 id="frame-{esc(files.name)}-errors">Disparity error of the estimates</h3>'
             "<p>Grey: not scored with occlusions included (no reference, blue in OcclusionL, or no estimate).</p>"
-            + bar + '<div class="grid">' + "".join(figs) + "</div>")
+            + bar + "".join(rows))
 
 
 ERROR_BAR = "error_colour_bar.png"
