@@ -12,11 +12,17 @@ disparity ``d = f*b/Z_left + (cx1 - cx2)``, and classify every pixel of each vie
   visible from the other camera;
 * valid (black): visible in both.
 
-Visibility is decided exactly by default: a segment is cast from the other
-camera's centre to the surface point, and any hit before the point (beyond a
-small tolerance) hides it; a point whose triangle faces one camera and turns
-its back on the other is hidden too. The paper's test, comparing the left depth
-with the right depth at the corresponding pixel, is available as
+Visibility follows the exact test: a segment is cast from the other camera's
+centre to the surface point, and any hit before the point (beyond a small
+tolerance) hides it; a point whose triangle faces one camera and turns its back
+on the other is hidden too. By default (``visibility="hybrid"``) the segment is
+cast only where the paper's depth comparison cannot settle the pixel: where the
+other camera's two rays bracketing the point's projection agree with the point
+and its triangle's plane, the point is seen; where both stop well in front of
+it, it is hidden; everywhere else (depth edges, grazing planes, the image
+border, no depth in the other view) the segment decides. ``visibility="exact"``
+casts every segment (the oracle of the tests), and the paper's test, comparing
+the left depth with the right depth at the corresponding pixel, is available as
 ``visibility="depth"`` for comparison.
 """
 
@@ -30,7 +36,7 @@ import numpy as np
 
 from . import frames
 from .errors import InputError
-from .render import SurfaceScene, ViewRender
+from .render import HitPlanes, SurfaceScene, ViewRender
 from .stereo import RectifiedStereo
 
 
@@ -131,30 +137,44 @@ def occlusion_from_bgr(image, side: str, source="occlusion image") -> np.ndarray
     return codes
 
 
+VISIBILITY = ("hybrid", "exact", "depth")
+
+
 @dataclass(frozen=True)
 class ReferenceOptions:
     """How visibility between the two views is decided.
 
     Attributes
     ----------
-    visibility : {"exact", "depth"}
+    visibility : {"hybrid", "exact", "depth"}
         "exact": cast from the other camera's centre to each surface point.
+        "hybrid" (default): the same test, with the segment cast only where the
+        other view's depth does not settle the pixel (docs/rendering.md,
+        "Visibility"). A point is seen where the other view's two rays that
+        bracket its projection agree with it: the chord between their depths
+        passes within ``ray_tolerance_mm / 2`` of the point, and each lies at
+        most ``ray_tolerance_mm / 2`` in front of the point's triangle plane and
+        ``2 * ray_tolerance_mm`` behind it; hidden where both stop more than
+        ``depth_tolerance_mm`` in front of the point and of that plane.
         "depth": the paper's test, ``|Z_left - Z_right(u - d, v)| > depth_tolerance_mm``
         with the other view's depth interpolated linearly along the row.
     ray_tolerance_mm : float
-        In "exact" mode, hits closer than this to the surface point are the
-        point itself (float32 ray casting is good to about 1e-5 mm).
+        In "exact" and "hybrid" mode, hits closer than this to the surface point
+        are the point itself (float32 ray casting is good to about 1e-5 mm).
     depth_tolerance_mm : float
-        In "depth" mode, the largest depth difference still counted as visible.
+        In "depth" mode, the largest depth difference still counted as visible;
+        in "hybrid" mode, how far in front of a point the other view must see
+        to hide it without a cast.
     """
 
-    visibility: str = "exact"
+    visibility: str = "hybrid"
     ray_tolerance_mm: float = 0.01
     depth_tolerance_mm: float = 0.5
 
     def __post_init__(self):
-        if self.visibility not in ("exact", "depth"):
-            raise InputError("visibility", f"must be 'exact' or 'depth', got {self.visibility!r}")
+        if self.visibility not in VISIBILITY:
+            raise InputError("visibility", f"must be one of {', '.join(map(repr, VISIBILITY))}, "
+                                           f"got {self.visibility!r}")
         for name in ("ray_tolerance_mm", "depth_tolerance_mm"):
             if not 0 < getattr(self, name) < float("inf"):
                 raise InputError(name, f"must be a positive number, got {getattr(self, name)!r}")
@@ -218,35 +238,157 @@ def _classify(view: ViewRender, other_columns, width, hidden) -> np.ndarray:
     return codes
 
 
-def _hidden_exact(scene, view, ct_from_view, other_centre_ct, other_facing, candidates, tol):
-    hidden = np.zeros(view.depth.shape, dtype=bool)
-    if not np.any(candidates):
-        return hidden
-    # Points on the ray and on the hit triangle's plane, in float64.
-    points = frames.apply(ct_from_view, view.points()[candidates])
-    # A triangle seen from the front by this camera (all hits are, see
-    # _front_faces_only) and from the back by the other hides the point behind
-    # tissue even on an open surface.
-    back = ~other_facing[view.triangle_ids[candidates]]
-    hidden[candidates] = back | scene.segment_blocked(other_centre_ct, points, tol)
-    return hidden
+# Rows per block of the visibility pass: the temporaries of a block stay in cache and
+# in memory the allocator keeps, where image-sized ones each cost hundreds of page faults.
+_BLOCK_ROWS = 64
 
 
-def _front_faces_only(view: ViewRender, facing, source) -> ViewRender:
+def _settled(todo, index, slope_of, disparity, other_disparity, columns, stereo, options):
+    """The paper's depth comparison made strict, on a block of rows: masks of the
+    points of ``todo`` certainly seen and certainly hidden by the other camera;
+    elsewhere only a cast can tell.
+
+    The rectified rig keeps a point's segment to the other camera in the epipolar
+    plane that the point's image row and the other image's same row look along.
+    The other view's rays through the columns ``c0 = floor(col)`` and ``c0 + 1``
+    that bracket the point's projection ``col`` are compared, in disparity, with the
+    point and with its own triangle's plane where they would meet it:
+
+    * seen: the chord between the two samples passes within half the ray tolerance
+      of the point, and neither sample lies more than half the ray tolerance in
+      front of the plane (a facet there could overhang the point by more than the
+      tolerance) nor more than twice the tolerance behind it (a step between the
+      samples, or the point at its own outline). No obstacle can then cross the
+      segment unless it is narrower than a pixel of the other view.
+    * hidden: both samples are more than ``depth_tolerance_mm`` in front of the
+      point and of its plane; the segment could only pass through a gap narrower
+      than a pixel.
+
+    ``index`` gives the block's hits (flat, within the block), ``slope_of`` their
+    plane's disparity change per column of the other image.
+    """
+    h, w = disparity.shape
+    slope = np.full(h * w, np.nan)
+    slope[index] = slope_of
+    slope = slope.reshape(h, w)
+    # The other view's disparity at the bracketing columns (NaN beyond its edges),
+    # gathered from a copy padded with a NaN column on either side.
+    padded = np.full((h, w + 2), np.nan)
+    padded[:, 1:-1] = other_disparity
+    c0 = np.floor(columns)
+    frac = columns - c0
+    with np.errstate(invalid="ignore"):
+        at = c0.astype(np.intp)  # garbage where NaN: clipped, and no candidate there
+    np.clip(at, -1, w - 1, out=at)
+    at += np.arange(1, h * (w + 2), w + 2)[:, None]
+    flat = padded.ravel()
+    gap0 = flat.take(at)
+    gap0 -= disparity  # the other view's disparity minus the point's at c0 (positive: in front)
+    gap1 = flat[1:].take(at)
+    gap1 -= disparity
+    chord = gap1 - gap0
+    chord *= frac
+    chord += gap0  # ... interpolated at col
+    frac *= slope
+    plane0 = gap0 + frac  # ... minus the plane's, at c0 and at c0 + 1
+    plane1 = gap1 + frac
+    plane1 -= slope
+    # Depth tolerances as disparity at the point's depth: f b tol / z^2.
+    scale = disparity - stereo.doffs
+    scale *= scale
+    scale *= 1.0 / (stereo.f * stereo.baseline)
+    tol = options.ray_tolerance_mm
+    with np.errstate(invalid="ignore"):
+        near = (0.5 * tol) * scale
+        seen = np.abs(chord) <= near
+        seen &= plane0 <= near
+        seen &= plane1 <= near
+        near *= -4.0  # behind the plane: the surface curving away, up to twice the tolerance
+        seen &= plane0 >= near
+        seen &= plane1 >= near
+        rest = np.flatnonzero(todo & ~seen)
+        far = options.depth_tolerance_mm * scale.ravel()[rest]
+        behind = ((plane0.ravel()[rest] > far) & (plane1.ravel()[rest] > far)
+                  & (gap0.ravel()[rest] > far) & (gap1.ravel()[rest] > far))
+    hidden = np.zeros(todo.shape, dtype=bool)
+    hidden.ravel()[rest[behind]] = True
+    return seen, hidden
+
+
+def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, disparity, other_disparity,
+                     columns_of, ct_from_view, other_centre_ct, other_x, stereo: RectifiedStereo,
+                     options: ReferenceOptions) -> np.ndarray:
+    """The view's :class:`Occlusion` codes with the exact or the hybrid visibility test.
+
+    ``columns_of(rows)`` gives where those rows' pixels land in the other image;
+    the other camera sits at ``(other_x, 0, 0)`` in this camera's frame.
+    """
+    h, w = view.depth.shape
+    codes = np.full((h, w), Occlusion.VALID, dtype=np.uint8)
+    hybrid = options.visibility == "hybrid"
+    bounds = np.searchsorted(planes.index, np.arange(0, h + _BLOCK_ROWS, _BLOCK_ROWS).clip(max=h) * w)
+    to_cast = []
+    for block, r0 in enumerate(range(0, h, _BLOCK_ROWS)):
+        rows = slice(r0, min(h, r0 + _BLOCK_ROWS))
+        lo, hi = bounds[block], bounds[block + 1]
+        index = planes.index[lo:hi] - r0 * w
+        columns = columns_of(rows)
+        outside = _outside(columns, w)
+        # A triangle seen from the front by this camera (every hit left, see
+        # _front_faces_only) and from the back by the other hides the point behind
+        # tissue even on an open surface. Same arithmetic as SurfaceScene.facing.
+        back = ~(np.einsum("ij,j->i", planes.normals[lo:hi], other_centre_ct) > planes.offsets[lo:hi])
+        hidden = np.zeros(columns.shape, dtype=bool)
+        hidden.ravel()[index[back]] = True
+        todo = np.zeros(columns.shape, dtype=bool)
+        todo.ravel()[index[~back]] = True
+        todo &= ~outside
+        if hybrid:
+            # Disparity slope of each hit's plane along the other row, b n_x / n.(p - o):
+            # the plane seen through the other camera's rays (n_x: camera-frame x of n).
+            r = view.cam_from_ct[0, :3]
+            nrm = planes.normals[lo:hi]
+            n_x = nrm[:, 0] * r[0] + nrm[:, 1] * r[1] + nrm[:, 2] * r[2]  # column-wise: einsum is 5x slower
+            q = view.depth.ravel()[planes.index[lo:hi]] * planes.denominator[lo:hi] - other_x * n_x
+            with np.errstate(divide="ignore", invalid="ignore"):
+                slope = stereo.baseline * n_x / q
+            seen, settled = _settled(todo, index, slope, disparity[rows], other_disparity[rows], columns, stereo,
+                                     options)
+            hidden |= settled
+            todo &= ~(seen | settled)
+        to_cast.append(np.flatnonzero(todo) + r0 * w)
+        block_codes = codes[rows]
+        block_codes[hidden] = Occlusion.OCCLUDED
+        block_codes[outside] = Occlusion.OUTSIDE
+        block_codes[view.triangle_ids[rows] < 0] = Occlusion.NO_REFERENCE
+    index = np.concatenate(to_cast)
+    if len(index):
+        # Points on the ray and on the hit triangle's plane, in float64.
+        directions = view.directions.reshape(-1, 3)[index]
+        points = frames.apply(ct_from_view, view.depth.ravel()[index][:, None] * directions)
+        blocked = scene.segment_blocked(other_centre_ct, points, options.ray_tolerance_mm)
+        codes.ravel()[index[blocked]] = Occlusion.OCCLUDED
+    return codes
+
+
+def _front_faces_only(view: ViewRender, planes: HitPlanes, source) -> tuple[ViewRender, HitPlanes]:
     """The view with back-face hits removed: a ray that reaches the inside of the
     tissue (through the opening where the scan ends) sees no tissue surface.
-    ``facing`` is :meth:`SurfaceScene.facing` of this camera's centre."""
-    hit = view.hit
-    front = facing[np.maximum(view.triangle_ids, 0)]
-    back = hit & ~front
-    if not back.any():
-        return view
-    if np.count_nonzero(back) > np.count_nonzero(hit & front):
+    A hit triangle faces its camera where the plane numerator is negative."""
+    front = planes.numerator < 0
+    n_back = len(front) - np.count_nonzero(front)
+    if not n_back:
+        return view, planes
+    if n_back > len(front) - n_back:
         raise InputError(source, "most visible triangles face away from the camera: the mesh normals point "
                                  "into the tissue (flip the triangles' orientation)")
-    depth = np.where(back, np.nan, view.depth)
-    ids = np.where(back, -1, view.triangle_ids)
-    return ViewRender(depth, ids, view.barycentric, view.directions, view.cam_from_ct, view.face_normals)
+    back = planes.index[~front]
+    depth = view.depth.copy()
+    depth.ravel()[back] = np.nan
+    ids = view.triangle_ids.copy()
+    ids.ravel()[back] = -1
+    view = ViewRender(depth, ids, view.barycentric, view.directions, view.cam_from_ct, view.face_normals)
+    return view, planes.select(front)
 
 
 def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
@@ -274,36 +416,38 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
     size = stereo.image_size
     ct_from_left = frames.invert(cam_from_ct)
     ct_from_right = frames.invert(right_from_ct)
-    facing_l = scene.facing(ct_from_left[:3, 3])
-    facing_r = scene.facing(ct_from_right[:3, 3])
-    left = _front_faces_only(scene.render_view(cam_from_ct, stereo.K1, size), facing_l, scene.source)
-    right = _front_faces_only(scene.render_view(right_from_ct, stereo.K2, size), facing_r, scene.source)
+    left, planes_l = _front_faces_only(*scene.render_view_planes(cam_from_ct, stereo.K1, size), scene.source)
+    right, planes_r = _front_faces_only(*scene.render_view_planes(right_from_ct, stereo.K2, size), scene.source)
 
     disparity = stereo.depth_to_disparity(left.depth)
     disparity_right = stereo.depth_to_disparity(right.depth)
     w = stereo.width
     u = np.arange(w, dtype=np.float64)[None, :]
-    right_columns = u - disparity  # where each left pixel lands in the right image
-    left_columns = u + disparity_right  # where each right pixel lands in the left image
 
-    if options.visibility == "exact":
-        cand_l = left.hit & ~_outside(right_columns, w)
-        cand_r = right.hit & ~_outside(left_columns, w)
-        tol = options.ray_tolerance_mm
-        hidden_l = _hidden_exact(scene, left, ct_from_left, ct_from_right[:3, 3], facing_r, cand_l, tol)
-        hidden_r = _hidden_exact(scene, right, ct_from_right, ct_from_left[:3, 3], facing_l, cand_r, tol)
-    else:
+    if options.visibility == "depth":
+        right_columns = u - disparity  # where each left pixel lands in the right image
+        left_columns = u + disparity_right  # where each right pixel lands in the left image
         tol = options.depth_tolerance_mm
         with np.errstate(invalid="ignore"):
             hidden_l = ~(np.abs(left.depth - _interpolate_row(right.depth, right_columns)) <= tol)
             hidden_r = ~(np.abs(right.depth - _interpolate_row(left.depth, left_columns)) <= tol)
+        occlusion_left = _classify(left, right_columns, w, hidden_l)
+        occlusion_right = _classify(right, left_columns, w, hidden_r)
+    else:
+        b = stereo.baseline
+        occlusion_left = _occlusion_codes(scene, left, planes_l, disparity, disparity_right,
+                                          lambda rows: u - disparity[rows], ct_from_left, ct_from_right[:3, 3], b,
+                                          stereo, options)
+        occlusion_right = _occlusion_codes(scene, right, planes_r, disparity_right, disparity,
+                                           lambda rows: u + disparity_right[rows], ct_from_right,
+                                           ct_from_left[:3, 3], -b, stereo, options)
 
     return StereoReference(
         depth_left=left.depth,
         depth_right=right.depth,
         disparity=disparity,
-        occlusion_left=_classify(left, right_columns, w, hidden_l),
-        occlusion_right=_classify(right, left_columns, w, hidden_r),
+        occlusion_left=occlusion_left,
+        occlusion_right=occlusion_right,
         left=left,
         right=right,
     )

@@ -70,7 +70,9 @@ def _box_scene_ref(options=None):
 
 @pytest.fixture(scope="module")
 def box_refs():
-    return _box_scene_ref(), _box_scene_ref(ReferenceOptions(visibility="depth"))
+    # The exact test (every segment cast) and the paper's; the default, hybrid test is checked
+    # against both and against closed-form occlusions in test_reference_fast.py.
+    return _box_scene_ref(ReferenceOptions(visibility="exact")), _box_scene_ref(ReferenceOptions(visibility="depth"))
 
 
 def _band(mask_row):
