@@ -33,6 +33,7 @@ file stores them as RAS, and SimpleITK converts back on reading).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
@@ -222,7 +223,101 @@ def _texture(points, rng_values) -> np.ndarray:
     return np.sin(np.einsum("nk,wk->nw", points, waves) + phases) @ amps
 
 
-def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed: int, block: int = 32) -> CTVolume:
+def _block_layout(grid: Grid, block: int, model: CTModel):
+    """The blocks of a scan, their centres and the reach beyond which a block is
+    plain air for a surface at the block centre's distance."""
+    half_diag = 0.5 * block * float(np.linalg.norm(grid.spacing))
+    reach = 1.5 * half_diag + float(np.max(grid.spacing)) * (1.0 + 6.0 * model.psf_sigma_voxels) + 2.0
+    starts = list(_blocks(grid, block))
+    centres = grid.points(np.array([s + (n - 1) / 2.0 for s, n in starts]))
+    return starts, centres, reach
+
+
+@dataclass(frozen=True, eq=False)
+class TissueOccupancy:
+    """The part of a scan that the endoscope does not change: per block of voxels
+    near tissue, the tissue's partial-volume occupancy and material.
+
+    It depends on the anatomy state (fascia), the grid, the block size and the
+    point spread only, so every frame of an experiment in the same state shares
+    it (:func:`tissue_occupancy`); :func:`synthesize_ct` with it gives the same
+    bytes as without.
+
+    Attributes
+    ----------
+    fascia : bool
+    block : int
+    psf_sigma_voxels : float
+    near : (B,) ndarray of bool
+        Blocks (in :func:`synthesize_ct`'s order) near tissue.
+    offsets : (B + 1,) ndarray of int64
+        Where each block's voxels (i slowest, as ``Grid.block_points``) start in
+        the flat arrays; a block that is not near tissue has none.
+    occupancy : (N,) ndarray of float64
+    material : (N,) ndarray of uint8
+    """
+
+    fascia: bool
+    block: int
+    psf_sigma_voxels: float
+    near: np.ndarray
+    offsets: np.ndarray
+    occupancy: np.ndarray = field(repr=False)
+    material: np.ndarray = field(repr=False)
+
+    def of_block(self, index: int):
+        """(occupancy, material) of block ``index``."""
+        sl = slice(int(self.offsets[index]), int(self.offsets[index + 1]))
+        return self.occupancy[sl], self.material[sl]
+
+
+def tissue_layout(anatomy, fascia: bool, grid: Grid, model: CTModel, block: int = 32):
+    """Which blocks of a scan are near tissue, and the flat offsets of their voxels.
+
+    Returns
+    -------
+    near : (B,) ndarray of bool
+    offsets : (B + 1,) ndarray of int64
+    """
+    starts, centres, reach = _block_layout(grid, block, model)
+    near = anatomy.distance(centres, fascia=fascia)[0] < reach
+    counts = np.array([int(np.prod(shape)) for _, shape in starts], dtype=np.int64) * near
+    return near, np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+
+def fill_tissue_blocks(anatomy, fascia: bool, grid: Grid, model: CTModel, block: int, indices, offsets,
+                       occupancy, material) -> None:
+    """Compute the tissue occupancy and material of the blocks ``indices`` into the
+    flat arrays (or ``.npy`` paths, opened read-write) of :class:`TissueOccupancy`."""
+    if isinstance(occupancy, (str, Path)):
+        occupancy = np.load(occupancy, mmap_mode="r+")
+        material = np.load(material, mmap_mode="r+")
+    starts = list(_blocks(grid, block))
+    for index in indices:
+        start, shape = starts[index]
+        response = _BlockResponse(shape, grid, model.psf_sigma_voxels)
+        occ, mat = anatomy.occupancy(grid.block_points(start, shape), response, fascia=fascia)
+        sl = slice(int(offsets[index]), int(offsets[index + 1]))
+        occupancy[sl] = occ
+        material[sl] = mat
+    if isinstance(occupancy, np.memmap):
+        occupancy.flush()
+        material.flush()
+
+
+def tissue_occupancy(anatomy, fascia: bool, grid: Grid, model: CTModel, block: int = 32) -> TissueOccupancy:
+    """The frame-independent part of the scans of one anatomy state (see
+    :class:`TissueOccupancy`), computed here in one process."""
+    near, offsets = tissue_layout(anatomy, fascia, grid, model, block)
+    occupancy = np.empty(int(offsets[-1]), dtype=np.float64)
+    material = np.empty(int(offsets[-1]), dtype=np.uint8)
+    fill_tissue_blocks(anatomy, fascia, grid, model, block, np.flatnonzero(near), offsets, occupancy, material)
+    return TissueOccupancy(bool(fascia), int(block), float(model.psf_sigma_voxels), near, offsets, occupancy,
+                           material)
+
+
+def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed: int, block: int = 32,
+                  tissue: TissueOccupancy | None = None) -> CTVolume:
     """Synthesise one frame's scan (paper sections 2.1, 2.3).
 
     Parameters
@@ -238,11 +333,17 @@ def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed:
         Seed of this scan's texture, streak phases and noise.
     block : int
         Voxels per block edge (blocks far from every surface are plain air).
+    tissue : TissueOccupancy, optional
+        The tissue part of this anatomy state on this grid (:func:`tissue_occupancy`),
+        shared by the frames; None computes it here. Same bytes either way.
 
     Returns
     -------
     CTVolume
     """
+    if tissue is not None and (tissue.fascia != bool(fascia) or tissue.block != int(block)
+                               or tissue.psf_sigma_voxels != float(model.psf_sigma_voxels)):
+        raise ValueError("the tissue occupancy is of another anatomy state, block size or point spread")
     rng = np.random.default_rng([int(seed), 303])
     n_waves = 3
     waves = rng.normal(size=(n_waves, 3))
@@ -255,14 +356,15 @@ def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed:
     size = tuple(grid.size)
     hu = np.full(size[::-1], HU_AIR, dtype=np.float32)
     metal = np.zeros(size[::-1], dtype=np.float32)
-    half_diag = 0.5 * block * float(np.linalg.norm(grid.spacing))
-    reach = 1.5 * half_diag + float(np.max(grid.spacing)) * (1.0 + 6.0 * model.psf_sigma_voxels) + 2.0
-    starts = list(_blocks(grid, block))
-    centres = grid.points(np.array([s + (n - 1) / 2.0 for s, n in starts]))
-    d_tissue = anatomy.distance(centres, fascia=fascia)[0]
+    starts, centres, reach = _block_layout(grid, block, model)
+    if tissue is None:
+        d_tissue = anatomy.distance(centres, fascia=fascia)[0]
+        near_tissue_blocks = d_tissue < reach
+    else:
+        near_tissue_blocks = tissue.near
     d_metal = pose.distance(centres) if pose is not None else np.full(len(centres), np.inf)
-    for (start, shape), dt, dm in zip(starts, d_tissue, d_metal):
-        near_tissue, near_metal = dt < reach, dm < reach
+    for index, ((start, shape), near_tissue, dm) in enumerate(zip(starts, near_tissue_blocks, d_metal)):
+        near_metal = dm < reach
         if not (near_tissue or near_metal):
             continue  # air
         points = grid.block_points(start, shape)
@@ -270,9 +372,12 @@ def synthesize_ct(anatomy, fascia: bool, pose, grid: Grid, model: CTModel, seed:
         value = np.full(len(points), HU_AIR)
         response = _BlockResponse(shape, grid, model.psf_sigma_voxels)
         if near_tissue:
-            occ, material = anatomy.occupancy(points, response, fascia=fascia)
-            tissue = hu_table[material] + _texture(points, texture)
-            value = HU_AIR + occ * (tissue - HU_AIR)
+            if tissue is None:
+                occ, material = anatomy.occupancy(points, response, fascia=fascia)
+            else:
+                occ, material = tissue.of_block(index)
+            tissue_hu = hu_table[material] + _texture(points, texture)
+            value = HU_AIR + occ * (tissue_hu - HU_AIR)
         if near_metal:
             d_metal = pose.distance(points)
             occ_m = response(d_metal).fraction(-d_metal)
