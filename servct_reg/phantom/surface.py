@@ -18,6 +18,7 @@ read it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -195,7 +196,20 @@ def sample_block(distance, grid: Grid, start, shape, block: int, coarse: int = 4
     return estimate
 
 
-def mesh_distance_field(distance, grid: Grid, block: int = _BLOCK):
+def _mesh_block(distance, grid: Grid, block: int, start):
+    """Marching cubes of one block (vertices in grid indices, triangles), or None
+    when the block has no zero level."""
+    shape = np.minimum(block + 1, np.asarray(grid.size) - start)
+    if np.any(shape < 2):
+        return None
+    values = sample_block(distance, grid, start, shape, block)
+    if values is None or not (values.min() < 0.0 < values.max()):
+        return None
+    v, f, _, _ = marching_cubes(values, level=0.0, allow_degenerate=False)
+    return v + start, f
+
+
+def mesh_distance_field(distance, grid: Grid, block: int = _BLOCK, mapper=map):
     """Marching cubes of a signed distance over ``grid``, block by block.
 
     Parameters
@@ -207,6 +221,10 @@ def mesh_distance_field(distance, grid: Grid, block: int = _BLOCK):
     grid : Grid
     block : int
         Cells per block edge (a multiple of 4).
+    mapper : callable
+        ``mapper(function, items)`` yielding ``function(item)`` in order (the
+        builtin ``map``, or a process pool's, with a picklable ``distance``):
+        blocks are independent, so the mesh is the same either way.
 
     Returns
     -------
@@ -222,15 +240,11 @@ def mesh_distance_field(distance, grid: Grid, block: int = _BLOCK):
     near = np.abs(distance(centres)) <= 1.5 * half_diag + 1.0
     verts, tris = [], []
     n_verts = 0
-    for start in starts[near]:
-        shape = np.minimum(block + 1, size - start)
-        if np.any(shape < 2):
+    for part in mapper(partial(_mesh_block, distance, grid, block), list(starts[near])):
+        if part is None:
             continue
-        values = sample_block(distance, grid, start, shape, block)
-        if values is None or not (values.min() < 0.0 < values.max()):
-            continue
-        v, f, _, _ = marching_cubes(values, level=0.0, allow_degenerate=False)
-        verts.append(v + start)
+        v, f = part
+        verts.append(v)
         tris.append(f + n_verts)
         n_verts += len(v)
     if not verts:
@@ -293,7 +307,13 @@ def sheet_mesh(sheet, rings: int, sectors: int):
     return vertices, triangles
 
 
-def true_surface(anatomy, grid: Grid, spacing_mm: float, fascia: bool) -> TrueSurface:
+def anatomy_distance(anatomy, fascia: bool, points) -> np.ndarray:
+    """The anatomy's signed distance (:meth:`.anatomy.Anatomy.distance`) alone: a
+    picklable ``distance`` for :func:`mesh_distance_field` through ``functools.partial``."""
+    return anatomy.distance(points, fascia=fascia)[0]
+
+
+def true_surface(anatomy, grid: Grid, spacing_mm: float, fascia: bool, mapper=map) -> TrueSurface:
     """The true surface of ``anatomy`` over the field of view of ``grid``.
 
     Parameters
@@ -306,17 +326,15 @@ def true_surface(anatomy, grid: Grid, spacing_mm: float, fascia: bool) -> TrueSu
         from the exact level set is far below that).
     fascia : bool
         Whether the kidney fascia is present in this frame.
+    mapper : callable
+        How the marching-cubes blocks are mapped (see :func:`mesh_distance_field`).
 
     Returns
     -------
     TrueSurface
     """
     fine = grid.resampled(spacing_mm)
-
-    def distance(points):
-        return anatomy.distance(points, fascia=fascia)[0]
-
-    vertices, triangles = mesh_distance_field(distance, fine)
+    vertices, triangles = mesh_distance_field(partial(anatomy_distance, anatomy, fascia), fine, mapper=mapper)
     _, nearest = anatomy.distance(vertices[triangles].mean(axis=1), fascia=fascia)
     materials = anatomy.materials_of(nearest, fascia)
     parts_v, parts_t, parts_m = [vertices], [triangles], [materials]
