@@ -282,12 +282,34 @@ def render_chessboard_pairs(rig: RawStereoRig, board=(9, 6), square_mm: float = 
     -------
     list of ChessboardPair
     """
+    poses = pair_poses(rig, board, square_mm, n_poses, seed, depth_range_mm, max_tilt_deg)
+    return [render_numbered_pair(rig, board, square_mm, seed, options, numbered) for numbered in enumerate(poses)]
+
+
+def pair_poses(rig: RawStereoRig, board=(9, 6), square_mm: float = 2.5, n_poses: int = 16, seed: int = 0,
+               depth_range_mm=(30.0, 100.0), max_tilt_deg: float = 40.0) -> list:
+    """The board poses of :func:`render_chessboard_pairs` (same arguments), drawn
+    before any rendering: with :func:`render_numbered_pair` the pairs can be
+    rendered in any order or process and stay the same.
+
+    Returns
+    -------
+    list of (4, 4) ndarray
+        ``left_raw_from_board`` per pair.
+    """
     cols, rows = (int(b) for b in board)
     if cols < 3 or rows < 3:
         raise InputError("chessboard", f"board needs at least 3x3 inner corners, got {cols}x{rows}")
     if not square_mm > 0 or n_poses < 1:
         raise InputError("chessboard", "square size and number of poses must be positive")
     rng = np.random.default_rng([int(seed), 0x0C4E55])
-    poses = chessboard_poses(rig, (cols, rows), square_mm, n_poses, rng, depth_range_mm, max_tilt_deg)
-    return [render_chessboard_pair(rig, pose, (cols, rows), square_mm, seed=int(seed) * 1000 + k, options=options)
-            for k, pose in enumerate(poses)]
+    return chessboard_poses(rig, (cols, rows), square_mm, n_poses, rng, depth_range_mm, max_tilt_deg)
+
+
+def render_numbered_pair(rig: RawStereoRig, board, square_mm: float, seed: int, options: ImagingOptions,
+                         numbered_pose) -> ChessboardPair:
+    """Pair ``k`` of :func:`render_chessboard_pairs`, ``numbered_pose = (k, pose)``
+    (its sensor noise is seeded by ``seed * 1000 + k``)."""
+    k, pose = numbered_pose
+    board = tuple(int(b) for b in board)
+    return render_chessboard_pair(rig, pose, board, square_mm, seed=int(seed) * 1000 + int(k), options=options)
