@@ -35,6 +35,25 @@ def add_arguments(parser) -> None:
                                 "reference whose DisparityStd is at most PX (default: "
                                 "BuildOptions.confident_max_std_px, 1.0)")
     confident.add_argument("--no-confident", action="store_true", help="write no confident masks")
+    scale = parser.add_argument_group("where the frames run (docs/scale.md; none of it changes the dataset's bytes)")
+    scale.add_argument("--jobs", type=int, default=1, metavar="N",
+                       help="frames in parallel on a local Dask cluster of N worker processes (default 1: in this "
+                            "process, one after another)")
+    scale.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                       help="run the frames on the workers of this running Dask scheduler (they must see the case "
+                            "files at the same paths); --jobs is then ignored")
+    scale.add_argument("--threads-per-task", type=int, default=None, metavar="N",
+                       help="threads each frame may use (default: the cores divided among the jobs)")
+    scale.add_argument("--keep-going", action="store_true",
+                       help="when frames fail, still write the dataset of the others (exit status 1, failures "
+                            "listed in build_report.json)")
+    cache = scale.add_mutually_exclusive_group()
+    cache.add_argument("--cache", default=None, metavar="DIR",
+                       help="stage cache folder (default: $SERVCT_REG_CACHE, else $XDG_CACHE_HOME/servct-reg or "
+                            "~/.cache/servct-reg)")
+    cache.add_argument("--no-cache", action="store_true", help="compute every stage, read and write no cache")
+    scale.add_argument("--progress", choices=("auto", "bars", "log", "off"), default="auto",
+                       help="progress bars (auto: on a terminal), log lines (auto: otherwise) or neither")
     parser.add_argument("--pinhole-offset", choices=("start", "hold"), default=None, dest="pinhole_offset",
                         help="with a case that names a pinhole_offset file (the calibration check's): start the "
                              "shift along the shaft there and search about it (default), or hold it there")
@@ -76,12 +95,32 @@ def _line(case: str, f: dict) -> str:
             f"confidence {c['confidence']}{reasons}")
 
 
+def execution_from_args(args):
+    """The :class:`~servct_reg.pipeline.ExecutionOptions` and the stage cache the arguments ask for."""
+    from ..cache import StageCache, default_cache_dir
+    from ..pipeline import ExecutionOptions
+
+    execution = ExecutionOptions(jobs=args.jobs, scheduler=args.scheduler, keep_going=args.keep_going,
+                                 threads_per_task=args.threads_per_task, progress=args.progress)
+    cache = None if args.no_cache else StageCache(args.cache if args.cache is not None else default_cache_dir())
+    return execution, cache
+
+
 def run(args) -> int:
+    import sys
+
     from ..pipeline import build_dataset
 
-    result = build_dataset(args.cases, args.out, options_from_args(args), force=args.force)
+    execution, cache = execution_from_args(args)
+    result = build_dataset(args.cases, args.out, options_from_args(args), force=args.force, execution=execution,
+                           cache=cache)
     for case in result.report["cases"]:
         for f in case["frames"]:
             print(_line(case["case"], f))
     print(f"wrote {result.out}")
+    for failure in result.failures:
+        print(f"servct-reg: error: {failure}", file=sys.stderr)
+    if result.failures:
+        print(f"servct-reg: {len(result.failures)} frame(s) failed; the dataset holds the others", file=sys.stderr)
+        return 1
     return 0

@@ -16,7 +16,8 @@ Modules: :mod:`.options` (:class:`BuildOptions`), :mod:`.inputs` (checks
 before any work, calibration, image pairs), :mod:`.geometry` (the CT stage,
 shared with ``servct-reg segment``, which writes it with :mod:`.ct_outputs`),
 :mod:`.frame` (one frame), :mod:`.scan_stage` (the scan's part of a frame),
-:mod:`.extras` (what is written beside the SERV-CT folders) and :mod:`.run`
+:mod:`.extras` (what is written beside the SERV-CT folders), :mod:`.parallel`
+(the frames as tasks: in-process or on Dask workers) and :mod:`.run`
 (:func:`build_dataset`); manual alignments are read by
 :mod:`servct_reg.manual_alignment` and the manifest made by
 :mod:`servct_reg.provenance`. The public names are all importable from here.
@@ -38,6 +39,7 @@ from .inputs import (
     scan_landmark_pairs,
 )
 from .options import BuildOptions, case_options
+from .parallel import ExecutionOptions, FrameFailed, FrameTask, pinned_threads, run_frames
 from .run import BuildResult, CaseResult, build_dataset
 from .scan_stage import ScanStage, TextureDecision, decide_texture, scan_stage
 
@@ -46,5 +48,6 @@ __all__ = [
     "UNCERTAINTY_DIR", "build_dataset", "build_frame", "case_options", "check_frame_inputs", "check_image_sizes",
     "check_inputs", "check_manual_alignments", "ct_stage", "frame_geometry", "load_calibration", "manifest",
     "parse_manual_alignments", "read_manual_alignments", "read_rectified_pair", "write_ct_stage",
-    "SCAN_DIR", "ScanStage", "TextureDecision", "decide_texture", "scan_landmark_pairs", "scan_stage",
+    "SCAN_DIR", "ScanStage", "ExecutionOptions", "FrameFailed", "FrameTask", "pinned_threads", "run_frames",
+    "TextureDecision", "decide_texture", "scan_landmark_pairs", "scan_stage",
 ]

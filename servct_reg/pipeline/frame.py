@@ -280,7 +280,7 @@ class _Stages:
 
 
 def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
-                scan=None, scan_landmarks=None, cache: StageCache | None = None) -> FrameResult:
+                scan=None, scan_landmarks=None, cache: StageCache | None = None, progress=None) -> FrameResult:
     """Run every stage on one frame (paper 2.3-2.8, and 2.6/3 with a scan).
 
     Parameters
@@ -306,6 +306,9 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         ``cache_record`` (``cache``'s own counters are left alone: the frame
         may run in another process, on a copy of it; merge with
         :meth:`StageCache.merge`).
+    progress : callable, optional
+        ``progress(stage, **info)`` at the end of each stage (the build's
+        :class:`~servct_reg.progress.BuildProgress`, here or through Dask).
 
     Returns
     -------
@@ -313,7 +316,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     """
     check_manual_alignments(inputs, options)  # before the CT work, also when called alone
     stereo = calibration.rectified
-    lap = Stopwatch()
+    lap = Stopwatch(on_lap=progress)
     frame_cache = None if cache is None else cache.fork()
     geometry = frame_geometry(inputs, calibration, options, lap, cache=frame_cache)
     keys = None
