@@ -29,9 +29,10 @@ from .outputs import atomic_dir
 from .phantom.generate import PRESETS, PhantomOptions, generate_phantom
 from .phantom.scoring import reference_error, scoring_mask, true_maps
 from .phantom.truth import load_truth
-from .pipeline import BuildOptions, build_dataset
+from .pipeline import BuildOptions, ExecutionOptions, build_dataset
 from .pipeline.extras import confident_mask, reference_valid
 from .reference import near_depth_edges, render_reference
+from .report import write_report
 from .scan.register import rotation_angle_deg
 
 log = logging.getLogger(__name__)
@@ -45,6 +46,7 @@ class DemoOptions:
     preset: str = "small"
     starts: int = 3
     seed: int = 0
+    jobs: int = 1  # frames built in parallel (a local Dask cluster when > 1; docs/scale.md)
 
     def __post_init__(self):
         # Checked before minutes of phantom generation, not after.
@@ -52,6 +54,7 @@ class DemoOptions:
         optioncheck.choice("preset", self.preset, tuple(PRESETS))
         optioncheck.integer("starts", self.starts, minimum=1)
         optioncheck.integer("seed", self.seed, minimum=0)
+        optioncheck.integer("jobs", self.jobs, minimum=1)
 
     def build_options(self) -> BuildOptions:
         return replace(BuildOptions(), align=replace(AlignOptions(), n_starts=self.starts, seed=self.seed))
@@ -197,8 +200,15 @@ def whole_image_lines(rows) -> list:
     return lines
 
 
-def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> str:
-    """Run the demonstration into ``out`` and return the printed report."""
+def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False, cache=None,
+             progress: str = "off") -> str:
+    """Run the demonstration into ``out`` and return the printed report.
+
+    ``cache`` (a :class:`~servct_reg.cache.StageCache`) lets a rerun reuse the
+    build's stages (the phantom is the same bytes for the same options);
+    ``progress`` is the build's :class:`~servct_reg.progress.BuildProgress` mode.
+    The QA report goes to ``out/dataset/report/index.html``.
+    """
     out = Path(out)
     build = options.build_options()  # every option checked before the phantoms are made
     lines = []
@@ -213,7 +223,8 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
             cases.append(result.case_path)
             truths.append(result.truth_dir)
         # Experiment 2's ids must follow Experiment 1's (ids are global in SERV-CT).
-        built = build_dataset(cases, tmp / "dataset", build)
+        built = build_dataset(cases, tmp / "dataset", build, cache=cache,
+                              execution=ExecutionOptions(jobs=options.jobs, progress=progress))
 
         accuracy = []
         for case_path, truth_dir in zip(cases, truths):
@@ -260,6 +271,9 @@ def run_demo(out, options: DemoOptions = DemoOptions(), force: bool = False) -> 
             evaluation.write(tmp / "evaluation" / method)
             lines.append(f"Baseline {method} against the built reference (paper Tables 2-4 layout):")
             lines.append(evaluation.text_table())
+        write_report(tmp / "dataset", [tmp / "estimates" / m for m in ("sgbm", "quasidense")],
+                     truth_error=tmp / "truth_error.json")
+        lines.append(f"QA report: {out / 'dataset' / 'report' / 'index.html'}")
         lines.append(f"total {time.perf_counter() - t0:.0f} s; outputs in {out}")
         text = "\n".join(lines) + "\n"
         (tmp / "demo_report.txt").write_text(text, encoding="utf-8")

@@ -18,12 +18,23 @@ def add_arguments(parser) -> None:
                         help="phantom CT preset (default %(default)s; full is O-arm-like and slower)")
     parser.add_argument("--starts", type=int, default=STARTS, help="alignments per frame (default %(default)s)")
     parser.add_argument("--seed", type=int, default=SEED)
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="frames built in parallel on a local Dask cluster of N workers (default 1)")
+    cache = parser.add_mutually_exclusive_group()
+    cache.add_argument("--cache", default=None, metavar="DIR",
+                       help="the build's stage cache (default: as servct-reg build's)")
+    cache.add_argument("--no-cache", action="store_true", help="compute every stage of the build")
+    parser.add_argument("--progress", choices=("auto", "bars", "log", "off"), default="auto",
+                        help="the build's progress bars or log lines (default: bars on a terminal)")
 
 
 def run(args) -> int:
+    from ..cache import StageCache, default_cache_dir
     from ..demo import DemoOptions, run_demo
     from ..outputs import prepare_output
 
+    options = DemoOptions(args.frames, args.preset, args.starts, args.seed, args.jobs)
     prepare_output(args.out, force=args.force)  # before the phantom, the build and the baselines
-    print(run_demo(args.out, DemoOptions(args.frames, args.preset, args.starts, args.seed), force=args.force), end="")
+    cache = None if args.no_cache else StageCache(args.cache if args.cache is not None else default_cache_dir())
+    print(run_demo(args.out, options, force=args.force, cache=cache, progress=args.progress), end="")
     return 0
