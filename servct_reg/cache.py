@@ -1,9 +1,9 @@
 """A build's stages cached by the content of what they depend on (docs/scale.md).
 
 A stage's key is the SHA-256 of its name, this module's format version, the
-digest of the package's own source (:func:`source_digest`), the bytes of the
-input files it reads, the full ``repr`` of its options and its upstream
-stages' keys; the value is stored once per key in a folder
+digest of the package's own source (:func:`source_digest`), the Python and
+library versions (:func:`environment`), the bytes of the input files it reads,
+the full ``repr`` of its options and its upstream stages' keys; the value is stored once per key in a folder
 (:func:`default_cache_dir`), so that a rerun recomputes only the stages whose
 inputs, options or code changed.
 
@@ -34,6 +34,7 @@ import io
 import json
 import logging
 import os
+import platform
 import socket
 import tempfile
 import threading
@@ -89,6 +90,29 @@ def source_digest() -> str:
                 h.update(data)
             _source_digest = h.hexdigest()
         return _source_digest
+
+
+#: The distributions whose results the stages depend on: an upgrade of one changes every key.
+LIBRARIES = ("numpy", "scipy", "opencv-contrib-python-headless", "open3d", "SimpleITK", "scikit-image",
+             "pymeshlab", "trimesh")
+_environment = None
+
+
+def environment() -> dict:
+    """The Python version, the machine and the versions of :data:`LIBRARIES` (None where not
+    installed): part of every key beside the source digest (read once per process)."""
+    global _environment
+    if _environment is None:
+        from importlib import metadata
+
+        versions = {}
+        for name in LIBRARIES:
+            try:
+                versions[name] = metadata.version(name)
+            except metadata.PackageNotFoundError:
+                versions[name] = None
+        _environment = {"python": platform.python_version(), "machine": platform.machine(), **versions}
+    return dict(_environment)
 
 
 def file_digest(path) -> str:
@@ -390,7 +414,7 @@ class StageCache:
     def key(self, stage: str, **parts) -> str:
         """The key of ``stage`` from its parts: file digests (:func:`file_digest`), the
         options (their full ``repr``), upstream keys, other values."""
-        doc = ["servct-reg stage cache", FORMAT_VERSION, stage, self.source or source_digest(),
+        doc = ["servct-reg stage cache", FORMAT_VERSION, stage, self.source or source_digest(), environment(),
                {k: _key_part(v) for k, v in sorted(parts.items())}]
         return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
