@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,18 +40,19 @@ from ..outputs import atomic_dir, atomic_file, refuse_existing
 from ..reference import render_reference
 from .anatomy import make_anatomy
 from .case import case_toml, write_case_toml
-from .chessboard import render_chessboard_pairs
-from .ct import (PRESET_GEOMETRY, TISSUE_HU, CTGeometry, CTModel, ct_grid, synthesize_ct, threshold_offsets,
-                 to_image, write_nifti)
+from .chessboard import pair_poses, render_chessboard_pairs, render_numbered_pair
+from .ct import (PRESET_GEOMETRY, TISSUE_HU, CTGeometry, CTModel, TissueOccupancy, ct_grid, fill_tissue_blocks,
+                 synthesize_ct, threshold_offsets, tissue_layout, tissue_occupancy, to_image, write_nifti)
 from .edits import hand_edits
 from .endoscope import Endoscope
 from .imaging import ImagingOptions, render_raw_pair
 from .marks import clicked_marks, true_marks
 from .optics import da_vinci_rig
 from .scan import ScanOptions, simulate_scan, write_scan
-from .surface import true_surface
+from .surface import TrueSurface, true_surface
 from .truth import FORMAT_VERSION, TRUTH_FILE, write_truth
 from .views import VIEWS, sample_view_or_fallback
+from .workers import PhantomPool, context, default_workers, resource
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +60,7 @@ SCOPE_ANGLE_DEG = {1: 30.0, 2: 0.0}  # the paper used both; Expt. 1: 30 degrees,
 CALIBRATION_PAIRS = {1: 18, 2: 14}  # paper section 2.2
 BOARD, SQUARE_MM = (9, 6), 2.5
 RECTIFY_ALPHA, RECTIFY_FLAGS = 0.0, cv2.CALIB_ZERO_DISPARITY
+CT_BLOCK = 32  # voxels per block edge of the CT synthesis
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,9 @@ class PhantomOptions:
     scan : bool or None
         Write the textured structured-light scan (:mod:`.scan`) under ``case/scan/``;
         None: yes for Experiment 2 (the paper scanned the second sample), no for 1.
+    workers : int or None
+        Worker processes (:mod:`.workers`; None: one per core, at most 4; 1: everything
+        in the calling process). Any number gives the same bytes.
     """
 
     experiment: int = 1
@@ -131,6 +137,7 @@ class PhantomOptions:
     ct_model: CTModel = field(default_factory=CTModel)
     imaging: ImagingOptions = field(default_factory=ImagingOptions)
     scan: bool | None = None
+    workers: int | None = None
 
     def __post_init__(self):
         if self.experiment not in (1, 2):
@@ -145,11 +152,17 @@ class PhantomOptions:
             raise InputError("--seed", f"must be a non-negative integer, got {self.seed!r}")
         if self.scan not in (None, True, False):
             raise InputError("--scan", f"must be true, false or unset, got {self.scan!r}")
+        if self.workers is not None and not (isinstance(self.workers, int) and 1 <= self.workers <= 64):
+            raise InputError("workers", f"must be an integer from 1 to 64, got {self.workers!r}")
 
     @property
     def with_scan(self) -> bool:
         """Whether the phantom gets a textured scan (default: Experiment 2 only)."""
         return self.experiment == 2 if self.scan is None else bool(self.scan)
+
+    @property
+    def n_workers(self) -> int:
+        return self.workers if self.workers is not None else default_workers()
 
     @property
     def n_frames(self) -> int:
@@ -275,110 +288,52 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
     model = options.ct_model
     texture_seed = _seed(seed, exp, 5)
     name = f"Experiment_{exp}"
+    frame_ids = options.frame_ids()
+    specs = [VIEWS[exp][index % len(VIEWS[exp])] for index in range(len(frame_ids))]
+    workers = options.n_workers
     lap("setup")
-    log.info("phantom %s (%s preset, seed %d): %d frames", name, preset.name, seed, options.n_frames)
+    log.info("phantom %s (%s preset, seed %d): %d frames, %d worker process%s", name, preset.name, seed,
+             options.n_frames, workers, "" if workers == 1 else "es")
 
-    with atomic_dir(out, force=force) as tmp:
+    context = {"options": options, "rig": rig, "rect": rect, "anatomy": anatomy, "grid": grid, "scope": scope,
+               "texture_seed": texture_seed}
+    with atomic_dir(out, force=force) as tmp, tempfile.TemporaryDirectory(prefix="servct-phantom-") as scratch, \
+            PhantomPool(workers, context) as pool:
         case_dir, truth_dir = tmp / "case", tmp / "truth"
-        surfaces = {}  # fascia state -> (TrueSurface, SurfaceScene, file name)
-        case_frames, truth_frames, dataset_frames = [], [], []
-        for index, frame_id in enumerate(options.frame_ids()):
-            spec = VIEWS[exp][index % len(VIEWS[exp])]
-            fid = f"{frame_id:03d}"
-            if spec.fascia not in surfaces:
-                surface = true_surface(anatomy, grid, surface_spacing, spec.fascia)
-                surface_name = f"surface_{fid}.ply"
-                surface.write_ply(truth_dir / surface_name)
-                surfaces[spec.fascia] = (surface, surface.scene(), surface_name)
-                log.info("true surface (fascia %s): %d triangles", spec.fascia, surface.n_triangles)
-                lap("surface")
-            surface, scene, surface_name = surfaces[spec.fascia]
+        scratch = Path(scratch)
+        # The anatomy states in the order the frames first show them (the bare one last for the scan):
+        # one true surface and one tissue occupancy of the CT each, shared by the frames.
+        states = {}
+        for frame_id, spec in zip(frame_ids, specs):
+            states.setdefault(spec.fascia, f"surface_{frame_id:03d}.ply")
+        if options.with_scan and False not in states:
+            states[False] = "surface_scan.ply"
+        surfaces, keys = {}, {}  # fascia state -> TrueSurface; -> (surface key, tissue key)
+        for fascia, surface_name in states.items():
+            surface = true_surface(anatomy, grid, surface_spacing, fascia, mapper=pool.mapper(chunksize=8))
+            surface.write_ply(truth_dir / surface_name)
+            surfaces[fascia] = surface
+            keys[fascia] = (_share_surface(pool, scratch, fascia, surface), None)
+            log.info("true surface (fascia %s): %d triangles", fascia, surface.n_triangles)
+        lap("surface")
+        for fascia in states:
+            if fascia in [spec.fascia for spec in specs]:
+                keys[fascia] = (keys[fascia][0], _share_tissue(pool, scratch, anatomy, fascia, grid, model))
+        lap("ct")
 
-            view = sample_view_or_fallback(anatomy, scene, rig, scope, spec, _rng(seed, exp, frame_id, 4))
-            if view.requested is not None:
-                log.warning("frame %s: no pose for %r in this layout; using %r instead", fid, spec.name,
-                            f"{view.spec.name} ({view.spec.landmark}, must see {list(view.spec.must_see)})")
-            pose = view.pose
-            lap("views")
-
-            frame_dir = case_dir / "frames" / fid
-            volume = synthesize_ct(anatomy, spec.fascia, pose, grid, model, _seed(seed, exp, frame_id, 6))
-            write_nifti(volume.image(), frame_dir / "ct.nii.gz")
-            edits = hand_edits(anatomy, spec.fascia, pose, grid, _rng(seed, exp, frame_id, 7))
-            write_nifti(to_image(edits.labels, grid), frame_dir / "edits.nii.gz")
-            lap("ct")
-
-            marks = true_marks(pose, scene)
-            clicked = clicked_marks(marks, pose, scene, _rng(seed, exp, frame_id, 8))
-            write_marks(frame_dir / "marks.mrk.json", clicked, force=True)
-
-            image_seed = _seed(seed, exp, frame_id, 9)
-            pair = render_raw_pair(scene, surface.materials, rig, pose.left_raw_from_ct,
-                                   image_seed, options.imaging, texture_seed=texture_seed)
-            pngio.write_bgr8(frame_dir / "left.png", pair.left_bgr)
-            pngio.write_bgr8(frame_dir / "right.png", pair.right_bgr)
-            lap("images")
-
-            cam_from_ct = rect.rect_from_raw_left @ pose.left_raw_from_ct
-            reference = render_reference(scene, cam_from_ct, rect.stereo)
-            left_rect, right_rect = rect.rectify_pair(pair.left_bgr, pair.right_bgr)
-            dataset_frames.append(Frame(frame_id, left_rect, right_rect, rect.stereo,
-                                        {"CT": ReferenceMaps.from_reference(reference)}))
-            alignments, bias = simulated_alignments(cam_from_ct, pose.axis, _rng(seed, exp, frame_id, 10),
-                                                    options.n_alignments)
-            with atomic_file(frame_dir / "alignments.json") as path:
-                path.write_text(json.dumps({"alignments": [{"cam_from_ct": a.tolist()} for a in alignments]},
-                                           indent=1) + "\n", encoding="utf-8")
-            lap("reference")
-
-            valid = reference.disparity[np.isfinite(reference.disparity)]
-            case_frames.append({
-                "id": frame_id, "ct": f"frames/{fid}/ct.nii.gz", "left": f"frames/{fid}/left.png",
-                "right": f"frames/{fid}/right.png", "images": "raw", "marks": f"frames/{fid}/marks.mrk.json",
-                "segmentation_edits": f"frames/{fid}/edits.nii.gz",
-                "manual_alignments": f"frames/{fid}/alignments.json",
-            })
-            truth_frames.append({
-                "id": frame_id,
-                "view": {"name": view.spec.name, "landmark": view.spec.landmark,
-                         "must_see": list(view.spec.must_see), "aim_point": view.aim_point,
-                         "coverage": view.coverage, "depth_p2_p98_mm": view.depth_range_mm,
-                         "attempts": view.attempts,
-                         "requested": None if view.requested is None else view.requested.name},
-                "fascia": spec.fascia,
-                "surface": surface_name,
-                "left_raw_from_ct": pose.left_raw_from_ct,
-                "right_raw_from_ct": rig.cam_from_ct("right", pose.left_raw_from_ct),
-                "cam_from_ct": cam_from_ct,
-                "shaft_axis": {"point": pose.tip_centre, "direction": pose.axis},
-                "tip_face": {"centre": pose.tip_centre, "normal": pose.face_normal},
-                "pupils": pose.pupils,
-                "pinholes": pose.pinholes,
-                "pinhole_offset_mm": scope.pinhole_offset_mm,
-                "marks_true": marks.points(),
-                "marks_clicked": clicked.points(),
-                "edits": edits.regions,
-                "manual_alignments": {"bias": bias, "n": len(alignments)},
-                "image_seed": image_seed,
-                "exposure": pair.exposure,
-                "reference": {
-                    "coverage": float(np.mean(np.isfinite(reference.depth_left))),
-                    "depth_left_mm": [float(np.nanmin(reference.depth_left)), float(np.nanmax(reference.depth_left))],
-                    "disparity_px": [float(valid.min()), float(valid.max())] if len(valid) else None,
-                },
-            })
-            log.info("frame %s: %s, %d pose attempts, depth %.0f-%.0f mm", fid, view.spec.name, view.attempts,
-                     *view.depth_range_mm)
+        jobs = [_FrameJob(index, frame_id, spec, *keys[spec.fascia], states[spec.fascia], case_dir)
+                for index, (frame_id, spec) in enumerate(zip(frame_ids, specs))]
+        frame_futures = [pool.submit(_frame_task, job) for job in jobs]
+        board_seed = _seed(seed, exp, 11)
+        poses = pair_poses(rig, BOARD, SQUARE_MM, options.n_calibration_pairs, seed=board_seed)
+        pair_futures = [pool.submit(_calibration_task, (k, pose, case_dir)) for k, pose in enumerate(poses)]
 
         scan_truth = None
         if options.with_scan:
             # The scan is of the state without the fascia, as most Experiment 2 frames are.
-            if False not in surfaces:
-                bare = true_surface(anatomy, grid, surface_spacing, False)
-                bare.write_ply(truth_dir / "surface_scan.ply")
-                surfaces[False] = (bare, bare.scene(), "surface_scan.ply")
-            bare, bare_scene, bare_name = surfaces[False]
-            scan = simulate_scan(anatomy, bare, bare_scene, texture_seed, _rng(seed, exp, 12),
+            bare, bare_name = surfaces[False], states[False]
+            clock_scan = time.perf_counter()
+            scan = simulate_scan(anatomy, bare, bare.scene(), texture_seed, _rng(seed, exp, 12),
                                  ScanOptions(spacing_mm=preset.scan_spacing_mm))
             files = write_scan(case_dir / "scan", scan)
             stats = {k: v for k, v in scan.stats.items() if k != "seconds"}  # truth bytes stay deterministic
@@ -389,19 +344,28 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                             "kidney fascia: noisy vertices in the scanner's frame; ct_from_scan maps them to CT"),
                 "figures": stats,
             }
-            for frame in truth_frames:
-                frame["ct_from_scan"] = scan.ct_from_scan
             log.info("scan: %d vertices at %.2f mm, %.0f%% holes, %.1f s", stats["n_vertices"],
                      stats["spacing_mm"], 100 * stats["hole_fraction"], scan.stats["seconds"])
-            lap("scan")
+            timings["scan"] = time.perf_counter() - clock_scan
 
-        pairs = calibration_chessboards(exp, seed, options.n_calibration_pairs, options.imaging)
+        case_frames, truth_frames, dataset_frames = [], [], []
+        for future in frame_futures:
+            done = future.result()
+            for level, message in done.messages:
+                log.log(level, message)
+            for stage, seconds in done.seconds.items():
+                timings[stage] = timings.get(stage, 0.0) + seconds
+            case_frames.append(done.case_frame)
+            truth_frames.append(done.truth_frame)
+            dataset_frames.append(done.dataset_frame)
+            if scan_truth is not None:
+                done.truth_frame["ct_from_scan"] = scan_truth["ct_from_scan"]
         board_poses = []
-        for k, pair in enumerate(pairs, start=1):
-            pngio.write_bgr8(case_dir / "calibration" / "left" / f"{k:02d}.png", pair.left_bgr)
-            pngio.write_bgr8(case_dir / "calibration" / "right" / f"{k:02d}.png", pair.right_bgr)
-            board_poses.append(pair.left_raw_from_board)
-        lap("calibration")
+        for future in pair_futures:
+            board_pose, seconds = future.result()
+            board_poses.append(board_pose)
+            timings["calibration"] = timings.get("calibration", 0.0) + seconds
+        clock = time.perf_counter()  # the stages above ran side by side: each counts its own seconds
 
         write_dataset(truth_dir / "reference", [Experiment(name, dataset_frames)])
         calibration = {"chessboard_dir": "calibration", "board": f"{BOARD[0]}x{BOARD[1]}", "square_mm": SQUARE_MM}
@@ -435,7 +399,7 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
                             "distance with enclosed air pockets filled, plus the thin membranes at their true "
                             "thickness; the endoscope is not part of it"),
                 "spacing_mm": surface_spacing,
-                "files": {("fascia" if k else "no_fascia"): v[2] for k, v in surfaces.items()},
+                "files": {("fascia" if k else "no_fascia"): v for k, v in states.items()},
             },
             "anatomy": {
                 "ct_from_anatomy": anatomy.ct_from_anatomy,
@@ -447,12 +411,196 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
             },
             "imaging": {"texture_seed": texture_seed,
                         "options": {k: getattr(options.imaging, k) for k in options.imaging.__dataclass_fields__}},
-            "calibration": {"board": f"{BOARD[0]}x{BOARD[1]}", "square_mm": SQUARE_MM, "n_pairs": len(pairs),
+            "calibration": {"board": f"{BOARD[0]}x{BOARD[1]}", "square_mm": SQUARE_MM, "n_pairs": len(board_poses),
                             "left_raw_from_board": board_poses},
             "reference": {"root": "reference", "experiment": name, "modality": "CT"},
             "frames": truth_frames,
         })
         lap("write")
     log.info("phantom written to %s (%s)", out, ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
-    return PhantomResult(out, out / "case" / "case.toml", out / "truth", options.frame_ids(), timings)
+    return PhantomResult(out, out / "case" / "case.toml", out / "truth", frame_ids, timings)
 
+
+# -- the pieces of work (run in the pool's workers, or in this process with one worker) ----------
+def _share_surface(pool: PhantomPool, scratch: Path, fascia: bool, surface) -> str:
+    """Hand a true surface to the workers (as ``.npy`` files); returns its resource key."""
+    key = str(scratch / f"surface_{int(fascia)}")
+    if pool.parallel:
+        Path(key).mkdir()
+        for part in ("vertices", "triangles", "materials"):
+            np.save(Path(key) / f"{part}.npy", getattr(surface, part))
+    else:
+        pool.put(key, (surface, surface.scene()))
+    return key
+
+
+def _load_surface(key: str):
+    surface = TrueSurface(*(np.load(Path(key) / f"{part}.npy") for part in ("vertices", "triangles", "materials")))
+    return surface, surface.scene()
+
+
+def _share_tissue(pool: PhantomPool, scratch: Path, anatomy, fascia: bool, grid, model) -> str:
+    """Compute the tissue occupancy of one anatomy state (:class:`~.ct.TissueOccupancy`),
+    in the workers when there are several; returns its resource key."""
+    key = str(scratch / f"tissue_{int(fascia)}")
+    if not pool.parallel:
+        pool.put(key, tissue_occupancy(anatomy, fascia, grid, model, CT_BLOCK))
+        return key
+    near, offsets = tissue_layout(anatomy, fascia, grid, model, CT_BLOCK)
+    Path(key).mkdir()
+    np.savez(Path(key) / "layout.npz", near=near, offsets=offsets, fascia=bool(fascia))
+    n = max(int(offsets[-1]), 1)
+    for part, dtype in (("occupancy", np.float64), ("material", np.uint8)):
+        np.lib.format.open_memmap(Path(key) / f"{part}.npy", mode="w+", dtype=dtype, shape=(n,)).flush()
+    blocks = np.flatnonzero(near)
+    chunks = [(key, bool(fascia), blocks[i : i + 8]) for i in range(0, len(blocks), 8)]
+    pool.map(_tissue_task, chunks)
+    return key
+
+
+def _tissue_task(chunk) -> None:
+    key, fascia, blocks = chunk
+    ctx = context()
+    offsets = np.load(Path(key) / "layout.npz")["offsets"]
+    fill_tissue_blocks(ctx["anatomy"], fascia, ctx["grid"], ctx["options"].ct_model, CT_BLOCK, blocks, offsets,
+                       Path(key) / "occupancy.npy", Path(key) / "material.npy")
+
+
+def _load_tissue(key: str) -> TissueOccupancy:
+    ctx = context()
+    layout = np.load(Path(key) / "layout.npz")
+    near, offsets, fascia = layout["near"], layout["offsets"], bool(layout["fascia"])
+    occupancy, material = (np.load(Path(key) / f"{part}.npy", mmap_mode="r") for part in ("occupancy", "material"))
+    return TissueOccupancy(fascia, CT_BLOCK, float(ctx["options"].ct_model.psf_sigma_voxels), near, offsets,
+                           occupancy, material)
+
+
+@dataclass(frozen=True)
+class _FrameJob:
+    index: int
+    frame_id: int
+    spec: object
+    surface_key: str
+    tissue_key: str
+    surface_name: str
+    case_dir: Path
+
+
+@dataclass(frozen=True)
+class _FrameDone:
+    case_frame: dict
+    truth_frame: dict
+    dataset_frame: Frame
+    messages: list
+    seconds: dict
+
+
+def _frame_task(job: _FrameJob) -> _FrameDone:
+    """Everything of one frame: its view, CT, edits, marks, raw pair, reference maps and
+    manual alignments (files under ``case/frames/NNN``), and its truth."""
+    ctx = context()
+    options, rig, rect, anatomy, grid, scope = (ctx[k] for k in ("options", "rig", "rect", "anatomy", "grid", "scope"))
+    exp, seed, model = options.experiment, options.seed, options.ct_model
+    frame_id, spec, fid = job.frame_id, job.spec, f"{job.frame_id:03d}"
+    surface, scene = resource(job.surface_key, _load_surface)
+    tissue = resource(job.tissue_key, _load_tissue)
+    seconds, messages = {}, []
+    clock = time.perf_counter()
+
+    def lap(name):
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[name] = seconds.get(name, 0.0) + now - clock
+        clock = now
+
+    view = sample_view_or_fallback(anatomy, scene, rig, scope, spec, _rng(seed, exp, frame_id, 4))
+    if view.requested is not None:
+        used = f"{view.spec.name} ({view.spec.landmark}, must see {list(view.spec.must_see)})"
+        messages.append((logging.WARNING,
+                         f"frame {fid}: no pose for {spec.name!r} in this layout; using {used!r} instead"))
+    pose = view.pose
+    lap("views")
+
+    frame_dir = job.case_dir / "frames" / fid
+    volume = synthesize_ct(anatomy, spec.fascia, pose, grid, model, _seed(seed, exp, frame_id, 6), CT_BLOCK, tissue)
+    write_nifti(volume.image(), frame_dir / "ct.nii.gz")
+    del volume
+    edits = hand_edits(anatomy, spec.fascia, pose, grid, _rng(seed, exp, frame_id, 7))
+    write_nifti(to_image(edits.labels, grid), frame_dir / "edits.nii.gz")
+    lap("ct")
+
+    marks = true_marks(pose, scene)
+    clicked = clicked_marks(marks, pose, scene, _rng(seed, exp, frame_id, 8))
+    write_marks(frame_dir / "marks.mrk.json", clicked, force=True)
+
+    image_seed = _seed(seed, exp, frame_id, 9)
+    pair = render_raw_pair(scene, surface.materials, rig, pose.left_raw_from_ct,
+                           image_seed, options.imaging, texture_seed=ctx["texture_seed"])
+    pngio.write_bgr8(frame_dir / "left.png", pair.left_bgr)
+    pngio.write_bgr8(frame_dir / "right.png", pair.right_bgr)
+    lap("images")
+
+    cam_from_ct = rect.rect_from_raw_left @ pose.left_raw_from_ct
+    reference = render_reference(scene, cam_from_ct, rect.stereo)
+    left_rect, right_rect = rect.rectify_pair(pair.left_bgr, pair.right_bgr)
+    dataset_frame = Frame(frame_id, left_rect, right_rect, rect.stereo,
+                          {"CT": ReferenceMaps.from_reference(reference)})
+    alignments, bias = simulated_alignments(cam_from_ct, pose.axis, _rng(seed, exp, frame_id, 10),
+                                            options.n_alignments)
+    with atomic_file(frame_dir / "alignments.json") as path:
+        path.write_text(json.dumps({"alignments": [{"cam_from_ct": a.tolist()} for a in alignments]},
+                                   indent=1) + "\n", encoding="utf-8")
+    lap("reference")
+
+    valid = reference.disparity[np.isfinite(reference.disparity)]
+    case_frame = {
+        "id": frame_id, "ct": f"frames/{fid}/ct.nii.gz", "left": f"frames/{fid}/left.png",
+        "right": f"frames/{fid}/right.png", "images": "raw", "marks": f"frames/{fid}/marks.mrk.json",
+        "segmentation_edits": f"frames/{fid}/edits.nii.gz",
+        "manual_alignments": f"frames/{fid}/alignments.json",
+    }
+    truth_frame = {
+        "id": frame_id,
+        "view": {"name": view.spec.name, "landmark": view.spec.landmark,
+                 "must_see": list(view.spec.must_see), "aim_point": view.aim_point,
+                 "coverage": view.coverage, "depth_p2_p98_mm": view.depth_range_mm,
+                 "attempts": view.attempts,
+                 "requested": None if view.requested is None else view.requested.name},
+        "fascia": spec.fascia,
+        "surface": job.surface_name,
+        "left_raw_from_ct": pose.left_raw_from_ct,
+        "right_raw_from_ct": rig.cam_from_ct("right", pose.left_raw_from_ct),
+        "cam_from_ct": cam_from_ct,
+        "shaft_axis": {"point": pose.tip_centre, "direction": pose.axis},
+        "tip_face": {"centre": pose.tip_centre, "normal": pose.face_normal},
+        "pupils": pose.pupils,
+        "pinholes": pose.pinholes,
+        "pinhole_offset_mm": scope.pinhole_offset_mm,
+        "marks_true": marks.points(),
+        "marks_clicked": clicked.points(),
+        "edits": edits.regions,
+        "manual_alignments": {"bias": bias, "n": len(alignments)},
+        "image_seed": image_seed,
+        "exposure": pair.exposure,
+        "reference": {
+            "coverage": float(np.mean(np.isfinite(reference.depth_left))),
+            "depth_left_mm": [float(np.nanmin(reference.depth_left)), float(np.nanmax(reference.depth_left))],
+            "disparity_px": [float(valid.min()), float(valid.max())] if len(valid) else None,
+        },
+    }
+    messages.append((logging.INFO, f"frame {fid}: {view.spec.name}, {view.attempts} pose attempts, depth "
+                     f"{view.depth_range_mm[0]:.0f}-{view.depth_range_mm[1]:.0f} mm"))
+    return _FrameDone(case_frame, truth_frame, dataset_frame, messages, seconds)
+
+
+def _calibration_task(job):
+    """Render and write chessboard pair ``k`` (``case/calibration/{left,right}/NN.png``)."""
+    k, pose, case_dir = job
+    clock = time.perf_counter()
+    ctx = context()
+    options = ctx["options"]
+    pair = render_numbered_pair(ctx["rig"], BOARD, SQUARE_MM, _seed(options.seed, options.experiment, 11),
+                                options.imaging, (k, pose))
+    pngio.write_bgr8(case_dir / "calibration" / "left" / f"{k + 1:02d}.png", pair.left_bgr)
+    pngio.write_bgr8(case_dir / "calibration" / "right" / f"{k + 1:02d}.png", pair.right_bgr)
+    return pair.left_raw_from_board, time.perf_counter() - clock

@@ -1,0 +1,175 @@
+"""The phantom generator's process pool: independent pieces of work on every core.
+
+Most stages of :func:`servct_reg.phantom.generate.generate_phantom` run single-threaded
+NumPy code, and their pieces are independent: the marching-cubes blocks of the true
+surface, the blocks of the tissue occupancy, the frames (each seeded by its own
+id), the chessboard pairs (poses drawn first, each pair with its own noise seed).
+A :class:`PhantomPool` maps them over worker processes and returns results in
+order, so the output is the same bytes as in one process (``workers=1``, which
+runs everything in the calling process through the same functions).
+
+Workers are started with ``spawn`` (a fresh interpreter: Open3D's and OpenBLAS's
+threads do not survive ``fork``) and get the shared, small inputs once
+(:func:`context`); large arrays (the true surface, the tissue occupancy) travel as
+``.npy`` files in a scratch folder, memory-mapped and kept per worker
+(:func:`resource`).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from concurrent.futures import Future, ProcessPoolExecutor
+
+from ..errors import InputError
+
+#: The inputs every task of the current run shares (set in each worker by the pool).
+_CONTEXT: dict = {}
+#: Per-process cache of large inputs, by key (a scratch file's path, or a name in one process).
+_RESOURCES: dict = {}
+
+
+def default_workers() -> int:
+    """Worker processes by default: one per core, at most 4 (each holds a full-preset
+    frame's arrays, about 1.5 GB); 1 inside a daemonic process (which cannot have children)."""
+    if multiprocessing.current_process().daemon:
+        return 1
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def _initialise(context: dict) -> None:
+    _CONTEXT.clear()
+    _CONTEXT.update(context)
+    _RESOURCES.clear()
+    try:  # one BLAS thread per worker: the workers already fill the cores
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+        pass
+
+
+def context() -> dict:
+    """The run's shared inputs (in a worker, or in the calling process with one worker)."""
+    return _CONTEXT
+
+
+def resource(key: str, load):
+    """The large input ``key`` of this process, loaded once by ``load(key)``."""
+    if key not in _RESOURCES:
+        _RESOURCES[key] = load(key)
+    return _RESOURCES[key]
+
+
+class _Failed:
+    """An :class:`InputError` raised in a worker, carried back whole (it does not pickle)."""
+
+    def __init__(self, error: InputError):
+        self.source, self.problem = error.source, error.problem
+
+    def raise_(self):
+        raise InputError(self.source, self.problem)
+
+
+def _guarded(function, item):
+    try:
+        return function(item)
+    except InputError as error:
+        return _Failed(error)
+
+
+def _unwrap(result):
+    if isinstance(result, _Failed):
+        result.raise_()
+    return result
+
+
+class PhantomPool:
+    """Map independent tasks over ``workers`` processes, results in order.
+
+    Parameters
+    ----------
+    workers : int
+        1: run every task in this process, in order, when it is submitted.
+    context : dict
+        Picklable inputs shared by every task (:func:`context`).
+
+    Use as a context manager; leaving it stops the workers (pending tasks are
+    cancelled if an exception is leaving).
+    """
+
+    def __init__(self, workers: int, context: dict):
+        self.workers = max(1, int(workers))
+        self._saved = (dict(_CONTEXT), dict(_RESOURCES))
+        self._executor = None
+        if self.workers == 1:
+            _CONTEXT.clear()
+            _CONTEXT.update(context)
+            _RESOURCES.clear()
+        else:
+            self._executor = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_initialise, initargs=(context,))
+
+    @property
+    def parallel(self) -> bool:
+        return self._executor is not None
+
+    def put(self, key: str, value) -> None:
+        """Make ``value`` this process's :func:`resource` ``key`` (one-process runs
+        hand large inputs over without files)."""
+        _RESOURCES[key] = value
+
+    def map(self, function, items, chunksize: int = 1):
+        """``function(item)`` for each item, in order (``function`` must pickle)."""
+        items = list(items)
+        if self._executor is None:
+            return [function(item) for item in items]
+        return [_unwrap(r) for r in self._executor.map(_Call(function), items, chunksize=max(1, int(chunksize)))]
+
+    def mapper(self, chunksize: int = 1):
+        """A ``mapper(function, items)`` for the functions that take one."""
+        return lambda function, items: self.map(function, items, chunksize)
+
+    def submit(self, function, item) -> Future:
+        """Start ``function(item)``; the future's result re-raises its error."""
+        if self._executor is None:
+            future = Future()
+            try:
+                future.set_result(function(item))
+            except BaseException as error:
+                future.set_exception(error)
+            return future
+        inner = self._executor.submit(_guarded, function, item)
+        outer = Future()
+
+        def done(f):
+            try:
+                outer.set_result(_unwrap(f.result()))
+            except BaseException as error:
+                outer.set_exception(error)
+
+        inner.add_done_callback(done)
+        return outer
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=exc_type is not None)
+        else:
+            _CONTEXT.clear()
+            _CONTEXT.update(self._saved[0])
+            _RESOURCES.clear()
+            _RESOURCES.update(self._saved[1])
+        return False
+
+
+class _Call:
+    """``function(item)`` with worker errors carried back (a picklable wrapper)."""
+
+    def __init__(self, function):
+        self.function = function
+
+    def __call__(self, item):
+        return _guarded(self.function, item)
