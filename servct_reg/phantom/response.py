@@ -34,7 +34,9 @@ def box_gauss_fraction(x, box, psf):
     x, box, psf = np.broadcast_arrays(np.asarray(x, dtype=np.float64), box, psf)
     with np.errstate(invalid="ignore", divide="ignore"):
         out = (psf / box) * (_g((x + 0.5 * box) / psf) - _g((x - 0.5 * box) / psf))
-    out = np.where(box > 1e-9, out, ndtr(x / psf))
+    thin = ~(box > 1e-9)
+    # The limit for a vanishing box, evaluated only where it is needed (voxels always have a box).
+    out = np.where(thin, ndtr(x / psf), out) if thin.any() else np.asarray(out)
     return np.clip(out, 0.0, 1.0)
 
 

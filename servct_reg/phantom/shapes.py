@@ -91,33 +91,54 @@ class Tube:
         path = np.array(self.path, dtype=np.float64)
         path.setflags(write=False)
         object.__setattr__(self, "path", path)
-        # Chunks of segments with their own boxes, so each point meets few segments.
+        # Chunks of segments with their own boxes, so each point meets few segments;
+        # groups of chunks with the union of their boxes, so a point tests few chunk boxes.
         chunks = []
         pad = self.radius + self.reach
         for s in range(0, len(path) - 1, 4):
             seg = path[s : min(s + 5, len(path))]
-            chunks.append((seg[:-1], seg[1:] - seg[:-1], seg.min(axis=0) - pad, seg.max(axis=0) + pad))
-        object.__setattr__(self, "_chunks", tuple(chunks))
+            ab = seg[1:] - seg[:-1]
+            chunks.append((seg[:-1], ab, np.einsum("mk,mk->m", ab, ab), seg.min(axis=0) - pad, seg.max(axis=0) + pad))
+        groups = []
+        for g in range(0, len(chunks), 8):
+            members = chunks[g : g + 8]
+            groups.append((np.min([c[3] for c in members], axis=0), np.max([c[4] for c in members], axis=0), members))
+        object.__setattr__(self, "_groups", tuple(groups))
+
+    @staticmethod
+    def _inside(p, lo, hi) -> np.ndarray:
+        inside = (p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0])
+        for k in (1, 2):
+            inside &= (p[:, k] >= lo[k]) & (p[:, k] <= hi[k])
+        return np.flatnonzero(inside)
 
     def distance(self, points) -> np.ndarray:
         p = _as_points(points)
         best = np.full(len(p), (self.radius + self.reach) ** 2)
-        for a, ab, lo, hi in self._chunks:
-            inside = (p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0])
-            for k in (1, 2):
-                inside &= (p[:, k] >= lo[k]) & (p[:, k] <= hi[k])
-            sel = np.flatnonzero(inside)
-            if len(sel) == 0:
+        # A point meets exactly the chunks whose box holds it, whatever the grouping;
+        # chunks beyond the box could not lower ``best`` (their distance exceeds its start).
+        for g_lo, g_hi, members in self._groups:
+            in_group = self._inside(p, g_lo, g_hi)
+            if len(in_group) == 0:
                 continue
-            q = p[sel]
-            ax, ay, az = (q[:, k, None] - a[None, :, k] for k in range(3))
-            t = (ax * ab[:, 0] + ay * ab[:, 1] + az * ab[:, 2]) / np.einsum("mk,mk->m", ab, ab)
-            np.clip(t, 0.0, 1.0, out=t)
-            ax -= t * ab[:, 0]
-            ay -= t * ab[:, 1]
-            az -= t * ab[:, 2]
-            d2 = ax * ax + ay * ay + az * az
-            best[sel] = np.minimum(best[sel], d2.min(axis=1))
+            pg = p[in_group]
+            for a, ab, ab2, lo, hi in members:
+                sub = self._inside(pg, lo, hi)
+                if len(sub) == 0:
+                    continue
+                sel = in_group[sub]
+                q = pg[sub]
+                ax, ay, az = (q[:, k, None] - a[None, :, k] for k in range(3))
+                t = (ax * ab[:, 0] + ay * ab[:, 1] + az * ab[:, 2]) / ab2
+                np.clip(t, 0.0, 1.0, out=t)
+                ax -= t * ab[:, 0]
+                ay -= t * ab[:, 1]
+                az -= t * ab[:, 2]
+                d2 = ax * ax + ay * ay + az * az
+                nearest = d2[:, 0].copy()
+                for j in range(1, d2.shape[1]):  # column by column: faster than min over a short axis, same values
+                    np.minimum(nearest, d2[:, j], out=nearest)
+                best[sel] = np.minimum(best[sel], nearest)
         return np.sqrt(best) - self.radius
 
     def bounds(self):
