@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import pickle
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -280,27 +281,35 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
         clock = now
 
     rig = phantom_rig(exp, seed)
-    rect = rig.rectify(alpha=RECTIFY_ALPHA, flags=RECTIFY_FLAGS)
-    anatomy = make_anatomy(exp, seed)
-    grid = ct_grid(anatomy, ct_geometry, seed, exp, oblique=options.oblique)
-    offset = pinhole_offset(exp, seed)
-    scope = Endoscope(SCOPE_ANGLE_DEG[exp], diameter_mm=12.0, pinhole_offset_mm=offset)
-    model = options.ct_model
-    texture_seed = _seed(seed, exp, 5)
     name = f"Experiment_{exp}"
     frame_ids = options.frame_ids()
     specs = [VIEWS[exp][index % len(VIEWS[exp])] for index in range(len(frame_ids))]
     workers = options.n_workers
-    lap("setup")
     log.info("phantom %s (%s preset, seed %d): %d frames, %d worker process%s", name, preset.name, seed,
              options.n_frames, workers, "" if workers == 1 else "es")
 
-    context = {"options": options, "rig": rig, "rect": rect, "anatomy": anatomy, "grid": grid, "scope": scope,
-               "texture_seed": texture_seed}
     with atomic_dir(out, force=force) as tmp, tempfile.TemporaryDirectory(prefix="servct-phantom-") as scratch, \
-            PhantomPool(workers, context) as pool:
+            PhantomPool(workers, {"options": options, "rig": rig}) as pool:
         case_dir, truth_dir = tmp / "case", tmp / "truth"
         scratch = Path(scratch)
+        # The chessboard pairs need only the rig: the workers start on a few while this process builds
+        # the anatomy, and on the rest while it finishes the true surface (the stages it runs alone).
+        poses = pair_poses(rig, BOARD, SQUARE_MM, options.n_calibration_pairs, seed=_seed(seed, exp, 11))
+        pairs = [(k, pose, case_dir) for k, pose in enumerate(poses)]
+        early = min(len(pairs), 2 * pool.workers) if pool.parallel else len(pairs)
+        pair_futures = [pool.submit(_calibration_task, job) for job in pairs[:early]]
+
+        rect = rig.rectify(alpha=RECTIFY_ALPHA, flags=RECTIFY_FLAGS)
+        anatomy = make_anatomy(exp, seed)
+        grid = ct_grid(anatomy, ct_geometry, seed, exp, oblique=options.oblique)
+        offset = pinhole_offset(exp, seed)
+        scope = Endoscope(SCOPE_ANGLE_DEG[exp], diameter_mm=12.0, pinhole_offset_mm=offset)
+        model = options.ct_model
+        texture_seed = _seed(seed, exp, 5)
+        world_key = pool.share("world", {"rect": rect, "anatomy": anatomy, "grid": grid, "scope": scope,
+                                         "texture_seed": texture_seed}, scratch)
+        lap("setup")
+
         # The anatomy states in the order the frames first show them (the bare one last for the scan):
         # one true surface and one tissue occupancy of the CT each, shared by the frames.
         states = {}
@@ -310,7 +319,10 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
             states[False] = "surface_scan.ply"
         surfaces, keys = {}, {}  # fascia state -> TrueSurface; -> (surface key, tissue key)
         for fascia, surface_name in states.items():
-            surface = true_surface(anatomy, grid, surface_spacing, fascia, mapper=pool.mapper(chunksize=8))
+            rest = pairs[early:] if not surfaces else []
+            mapper = pool.mapper(chunksize=8, then=lambda rest=rest: pair_futures.extend(
+                pool.submit(_calibration_task, job) for job in rest))
+            surface = true_surface(anatomy, grid, surface_spacing, fascia, mapper=mapper)
             surface.write_ply(truth_dir / surface_name)
             surfaces[fascia] = surface
             keys[fascia] = (_share_surface(pool, scratch, fascia, surface), None)
@@ -318,15 +330,12 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
         lap("surface")
         for fascia in states:
             if fascia in [spec.fascia for spec in specs]:
-                keys[fascia] = (keys[fascia][0], _share_tissue(pool, scratch, anatomy, fascia, grid, model))
-        lap("ct")
+                keys[fascia] = (keys[fascia][0], _share_tissue(pool, scratch, world_key, anatomy, fascia, grid, model))
+        lap("tissue")
 
-        jobs = [_FrameJob(index, frame_id, spec, *keys[spec.fascia], states[spec.fascia], case_dir)
+        jobs = [_FrameJob(index, frame_id, spec, world_key, *keys[spec.fascia], states[spec.fascia], case_dir)
                 for index, (frame_id, spec) in enumerate(zip(frame_ids, specs))]
         frame_futures = [pool.submit(_frame_task, job) for job in jobs]
-        board_seed = _seed(seed, exp, 11)
-        poses = pair_poses(rig, BOARD, SQUARE_MM, options.n_calibration_pairs, seed=board_seed)
-        pair_futures = [pool.submit(_calibration_task, (k, pose, case_dir)) for k, pose in enumerate(poses)]
 
         scan_truth = None
         if options.with_scan:
@@ -439,7 +448,7 @@ def _load_surface(key: str):
     return surface, surface.scene()
 
 
-def _share_tissue(pool: PhantomPool, scratch: Path, anatomy, fascia: bool, grid, model) -> str:
+def _share_tissue(pool: PhantomPool, scratch: Path, world_key: str, anatomy, fascia: bool, grid, model) -> str:
     """Compute the tissue occupancy of one anatomy state (:class:`~.ct.TissueOccupancy`),
     in the workers when there are several; returns its resource key."""
     key = str(scratch / f"tissue_{int(fascia)}")
@@ -453,25 +462,29 @@ def _share_tissue(pool: PhantomPool, scratch: Path, anatomy, fascia: bool, grid,
     for part, dtype in (("occupancy", np.float64), ("material", np.uint8)):
         np.lib.format.open_memmap(Path(key) / f"{part}.npy", mode="w+", dtype=dtype, shape=(n,)).flush()
     blocks = np.flatnonzero(near)
-    chunks = [(key, bool(fascia), blocks[i : i + 8]) for i in range(0, len(blocks), 8)]
+    chunks = [(world_key, key, bool(fascia), blocks[i : i + 8]) for i in range(0, len(blocks), 8)]
     pool.map(_tissue_task, chunks)
     return key
 
 
+def _load_pickle(key: str):
+    with open(key, "rb") as fh:
+        return pickle.load(fh)
+
+
 def _tissue_task(chunk) -> None:
-    key, fascia, blocks = chunk
-    ctx = context()
+    world_key, key, fascia, blocks = chunk
+    world = resource(world_key, _load_pickle)
     offsets = np.load(Path(key) / "layout.npz")["offsets"]
-    fill_tissue_blocks(ctx["anatomy"], fascia, ctx["grid"], ctx["options"].ct_model, CT_BLOCK, blocks, offsets,
-                       Path(key) / "occupancy.npy", Path(key) / "material.npy")
+    fill_tissue_blocks(world["anatomy"], fascia, world["grid"], context()["options"].ct_model, CT_BLOCK, blocks,
+                       offsets, Path(key) / "occupancy.npy", Path(key) / "material.npy")
 
 
 def _load_tissue(key: str) -> TissueOccupancy:
-    ctx = context()
     layout = np.load(Path(key) / "layout.npz")
     near, offsets, fascia = layout["near"], layout["offsets"], bool(layout["fascia"])
     occupancy, material = (np.load(Path(key) / f"{part}.npy", mmap_mode="r") for part in ("occupancy", "material"))
-    return TissueOccupancy(fascia, CT_BLOCK, float(ctx["options"].ct_model.psf_sigma_voxels), near, offsets,
+    return TissueOccupancy(fascia, CT_BLOCK, float(context()["options"].ct_model.psf_sigma_voxels), near, offsets,
                            occupancy, material)
 
 
@@ -480,6 +493,7 @@ class _FrameJob:
     index: int
     frame_id: int
     spec: object
+    world_key: str
     surface_key: str
     tissue_key: str
     surface_name: str
@@ -499,7 +513,9 @@ def _frame_task(job: _FrameJob) -> _FrameDone:
     """Everything of one frame: its view, CT, edits, marks, raw pair, reference maps and
     manual alignments (files under ``case/frames/NNN``), and its truth."""
     ctx = context()
-    options, rig, rect, anatomy, grid, scope = (ctx[k] for k in ("options", "rig", "rect", "anatomy", "grid", "scope"))
+    world = resource(job.world_key, _load_pickle)
+    options, rig = ctx["options"], ctx["rig"]
+    rect, anatomy, grid, scope = (world[k] for k in ("rect", "anatomy", "grid", "scope"))
     exp, seed, model = options.experiment, options.seed, options.ct_model
     frame_id, spec, fid = job.frame_id, job.spec, f"{job.frame_id:03d}"
     surface, scene = resource(job.surface_key, _load_surface)
@@ -535,7 +551,7 @@ def _frame_task(job: _FrameJob) -> _FrameDone:
 
     image_seed = _seed(seed, exp, frame_id, 9)
     pair = render_raw_pair(scene, surface.materials, rig, pose.left_raw_from_ct,
-                           image_seed, options.imaging, texture_seed=ctx["texture_seed"])
+                           image_seed, options.imaging, texture_seed=world["texture_seed"])
     pngio.write_bgr8(frame_dir / "left.png", pair.left_bgr)
     pngio.write_bgr8(frame_dir / "right.png", pair.right_bgr)
     lap("images")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
 from concurrent.futures import Future, ProcessPoolExecutor
 
 from ..errors import InputError
@@ -119,16 +120,37 @@ class PhantomPool:
         hand large inputs over without files)."""
         _RESOURCES[key] = value
 
-    def map(self, function, items, chunksize: int = 1):
-        """``function(item)`` for each item, in order (``function`` must pickle)."""
+    def share(self, name: str, value, scratch) -> str:
+        """Hand a picklable ``value`` to every task (pickled once into ``scratch``
+        with workers); returns the :func:`resource` key that loads it."""
+        key = os.path.join(os.fspath(scratch), f"{name}.pkl")
+        if self._executor is None:
+            _RESOURCES[key] = value
+        else:
+            with open(key, "wb") as fh:
+                pickle.dump(value, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        return key
+
+    def map(self, function, items, chunksize: int = 1, then=None):
+        """``function(item)`` for each item, in order (``function`` must pickle).
+
+        ``then()``, if given, is called once every item is queued and before the
+        results are awaited (to queue more work behind them).
+        """
         items = list(items)
         if self._executor is None:
-            return [function(item) for item in items]
-        return [_unwrap(r) for r in self._executor.map(_Call(function), items, chunksize=max(1, int(chunksize)))]
+            results = [function(item) for item in items]
+            if then is not None:
+                then()
+            return results
+        results = self._executor.map(_Call(function), items, chunksize=max(1, int(chunksize)))  # queues them all
+        if then is not None:
+            then()
+        return [_unwrap(r) for r in results]
 
-    def mapper(self, chunksize: int = 1):
-        """A ``mapper(function, items)`` for the functions that take one."""
-        return lambda function, items: self.map(function, items, chunksize)
+    def mapper(self, chunksize: int = 1, then=None):
+        """A ``mapper(function, items)`` for the functions that take one (see :meth:`map`)."""
+        return lambda function, items: self.map(function, items, chunksize, then)
 
     def submit(self, function, item) -> Future:
         """Start ``function(item)``; the future's result re-raises its error."""
