@@ -243,7 +243,8 @@ def _classify(view: ViewRender, other_columns, width, hidden) -> np.ndarray:
 _BLOCK_ROWS = 64
 
 
-def _settled(todo, index, slope_of, disparity, other_disparity, columns, stereo, options):
+def _settled(todo, index, slope_of, disparity, other_disparity, columns, other_planes, first_pixel, x_axis,
+             stereo, options):
     """The paper's depth comparison made strict, on a block of rows: masks of the
     points of ``todo`` certainly seen and certainly hidden by the other camera;
     elsewhere only a cast can tell.
@@ -252,22 +253,27 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, stereo,
     plane that the point's image row and the other image's same row look along.
     The other view's rays through the columns ``c0 = floor(col)`` and ``c0 + 1``
     that bracket the point's projection ``col`` are compared, in disparity, with the
-    point and with its own triangle's plane where they would meet it:
+    point, with its own triangle's plane where they would meet it, and with their
+    own triangles' planes where the point's segment meets them:
 
     * seen: the chord between the two samples passes within half the ray tolerance
-      of the point, and neither sample lies more than half the ray tolerance in
-      front of the plane (a facet there could overhang the point by more than the
-      tolerance) nor more than twice the tolerance behind it (a step between the
-      samples, or the point at its own outline). No obstacle can then cross the
-      segment unless it is narrower than a pixel of the other view.
+      of the point; neither sample lies more than twice the tolerance behind the
+      point's plane (a step between the samples, or the point at its own outline);
+      and each sample either lies at most half the tolerance in front of that plane
+      or has a triangle whose plane the segment does not cross more than half the
+      tolerance before the point (that triangle cannot hide it). No obstacle can
+      then cross the segment unless it is narrower than a pixel of the other view.
     * hidden: both samples are more than ``depth_tolerance_mm`` in front of the
       point and of its plane; the segment could only pass through a gap narrower
       than a pixel.
 
     ``index`` gives the block's hits (flat, within the block), ``slope_of`` their
-    plane's disparity change per column of the other image.
+    plane's disparity change per column of the other image; ``other_planes`` are the
+    other view's hits, ``first_pixel`` the block's first flat pixel, ``x_axis`` the
+    cameras' x axis in CT coordinates.
     """
     h, w = disparity.shape
+    fb = stereo.f * stereo.baseline
     slope = np.full(h * w, np.nan)
     slope[index] = slope_of
     slope = slope.reshape(h, w)
@@ -294,20 +300,35 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, stereo,
     plane1 = gap1 + frac
     plane1 -= slope
     # Depth tolerances as disparity at the point's depth: f b tol / z^2.
-    scale = disparity - stereo.doffs
-    scale *= scale
-    scale *= 1.0 / (stereo.f * stereo.baseline)
-    tol = options.ray_tolerance_mm
+    near = disparity - stereo.doffs
+    near *= near
+    near *= 0.5 * options.ray_tolerance_mm / fb
     with np.errstate(invalid="ignore"):
-        near = (0.5 * tol) * scale
-        seen = np.abs(chord) <= near
-        seen &= plane0 <= near
-        seen &= plane1 <= near
-        near *= -4.0  # behind the plane: the surface curving away, up to twice the tolerance
-        seen &= plane0 >= near
-        seen &= plane1 >= near
+        agree = np.abs(chord) <= near
+        behind = -4.0 * near
+        agree &= plane0 >= behind
+        agree &= plane1 >= behind
+        front0 = plane0 <= near
+        front1 = plane1 <= near
+        seen = agree & front0 & front1
+        # Samples in front of the point's plane (a concave surface, a crease): their
+        # own triangles' planes decide.
+        maybe = np.flatnonzero(agree & todo & ~seen)
+        ok = np.ones(len(maybe), dtype=bool)
+        col, d = columns.ravel()[maybe], disparity.ravel()[maybe]
+        for step, front in ((0, front0), (1, front1)):
+            check = ~front.ravel()[maybe]
+            c = np.floor(col[check]) + step
+            pixel = first_pixel + maybe[check] + (c - maybe[check] % w).astype(np.intp)
+            pos = np.searchsorted(other_planes.index, pixel)
+            nrm = other_planes.normals[pos]
+            n_x = nrm[:, 0] * x_axis[0] + nrm[:, 1] * x_axis[1] + nrm[:, 2] * x_axis[2]
+            # 1/z of the sample's plane along the segment's ray (column col): n.dir / (offset - n.o)
+            inv_z = (other_planes.denominator[pos] + n_x * (col[check] - c) / stereo.f) / other_planes.numerator[pos]
+            ok[check] &= d[check] >= fb * inv_z + stereo.doffs - near.ravel()[maybe[check]]
+        seen.ravel()[maybe[ok]] = True
         rest = np.flatnonzero(todo & ~seen)
-        far = options.depth_tolerance_mm * scale.ravel()[rest]
+        far = (2.0 * options.depth_tolerance_mm / options.ray_tolerance_mm) * near.ravel()[rest]
         behind = ((plane0.ravel()[rest] > far) & (plane1.ravel()[rest] > far)
                   & (gap0.ravel()[rest] > far) & (gap1.ravel()[rest] > far))
     hidden = np.zeros(todo.shape, dtype=bool)
@@ -315,8 +336,8 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, stereo,
     return seen, hidden
 
 
-def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, disparity, other_disparity,
-                     columns_of, ct_from_view, other_centre_ct, other_x, stereo: RectifiedStereo,
+def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, disparity, other_planes: HitPlanes,
+                     other_disparity, columns_of, ct_from_view, other_centre_ct, other_x, stereo: RectifiedStereo,
                      options: ReferenceOptions) -> np.ndarray:
     """The view's :class:`Occlusion` codes with the exact or the hybrid visibility test.
 
@@ -326,6 +347,7 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, d
     h, w = view.depth.shape
     codes = np.full((h, w), Occlusion.VALID, dtype=np.uint8)
     hybrid = options.visibility == "hybrid"
+    x_axis = view.cam_from_ct[0, :3]  # both cameras' x axis in CT coordinates (rectified rig)
     bounds = np.searchsorted(planes.index, np.arange(0, h + _BLOCK_ROWS, _BLOCK_ROWS).clip(max=h) * w)
     to_cast = []
     for block, r0 in enumerate(range(0, h, _BLOCK_ROWS)):
@@ -334,33 +356,40 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, d
         index = planes.index[lo:hi] - r0 * w
         columns = columns_of(rows)
         outside = _outside(columns, w)
+        no_surface = view.triangle_ids[rows] < 0
+        # n . (o - p) for the other camera's centre o, from this camera's plane numerator
+        # n . p - n . c (c this camera's centre, o = c + other_x * x_axis), and n_x, the
+        # normal's camera-frame x.
+        nrm = planes.normals[lo:hi]
+        n_x = nrm[:, 0] * x_axis[0] + nrm[:, 1] * x_axis[1] + nrm[:, 2] * x_axis[2]  # einsum is 5x slower
+        q = planes.numerator[lo:hi] - other_x * n_x
         # A triangle seen from the front by this camera (every hit left, see
         # _front_faces_only) and from the back by the other hides the point behind
-        # tissue even on an open surface. Same arithmetic as SurfaceScene.facing.
-        back = ~(np.einsum("ij,j->i", planes.normals[lo:hi], other_centre_ct) > planes.offsets[lo:hi])
+        # tissue even on an open surface: q >= 0, decided where q is near zero with
+        # the arithmetic of SurfaceScene.facing (q's rounding is ~1e-10 mm).
+        back = q >= 0
+        unsure = np.flatnonzero(np.abs(q) <= 1e-6)
+        if len(unsure):
+            back[unsure] = ~(np.einsum("ij,j->i", nrm[unsure], other_centre_ct) > planes.offsets[lo:hi][unsure])
+        todo = ~(no_surface | outside)
         hidden = np.zeros(columns.shape, dtype=bool)
-        hidden.ravel()[index[back]] = True
-        todo = np.zeros(columns.shape, dtype=bool)
-        todo.ravel()[index[~back]] = True
-        todo &= ~outside
+        if back.any():
+            hidden.ravel()[index[back]] = True
+            todo.ravel()[index[back]] = False
         if hybrid:
             # Disparity slope of each hit's plane along the other row, b n_x / n.(p - o):
-            # the plane seen through the other camera's rays (n_x: camera-frame x of n).
-            r = view.cam_from_ct[0, :3]
-            nrm = planes.normals[lo:hi]
-            n_x = nrm[:, 0] * r[0] + nrm[:, 1] * r[1] + nrm[:, 2] * r[2]  # column-wise: einsum is 5x slower
-            q = view.depth.ravel()[planes.index[lo:hi]] * planes.denominator[lo:hi] - other_x * n_x
+            # the plane seen through the other camera's rays.
             with np.errstate(divide="ignore", invalid="ignore"):
                 slope = stereo.baseline * n_x / q
-            seen, settled = _settled(todo, index, slope, disparity[rows], other_disparity[rows], columns, stereo,
-                                     options)
+            seen, settled = _settled(todo, index, slope, disparity[rows], other_disparity[rows], columns,
+                                     other_planes, r0 * w, x_axis, stereo, options)
             hidden |= settled
             todo &= ~(seen | settled)
         to_cast.append(np.flatnonzero(todo) + r0 * w)
         block_codes = codes[rows]
         block_codes[hidden] = Occlusion.OCCLUDED
         block_codes[outside] = Occlusion.OUTSIDE
-        block_codes[view.triangle_ids[rows] < 0] = Occlusion.NO_REFERENCE
+        block_codes[no_surface] = Occlusion.NO_REFERENCE
     index = np.concatenate(to_cast)
     if len(index):
         # Points on the ray and on the hit triangle's plane, in float64.
@@ -435,10 +464,10 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
         occlusion_right = _classify(right, left_columns, w, hidden_r)
     else:
         b = stereo.baseline
-        occlusion_left = _occlusion_codes(scene, left, planes_l, disparity, disparity_right,
+        occlusion_left = _occlusion_codes(scene, left, planes_l, disparity, planes_r, disparity_right,
                                           lambda rows: u - disparity[rows], ct_from_left, ct_from_right[:3, 3], b,
                                           stereo, options)
-        occlusion_right = _occlusion_codes(scene, right, planes_r, disparity_right, disparity,
+        occlusion_right = _occlusion_codes(scene, right, planes_r, disparity_right, planes_l, disparity,
                                            lambda rows: u + disparity_right[rows], ct_from_right,
                                            ct_from_left[:3, 3], -b, stereo, options)
 
