@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -31,7 +32,7 @@ from servct_reg.cli import main
 from servct_reg.dataset import read_dataset
 from servct_reg.initial_pose import cam_from_marks
 from servct_reg.phantom.anatomy import make_anatomy
-from servct_reg.phantom.ct import CTGeometry, CTModel, ct_grid, synthesize_ct
+from servct_reg.phantom.ct import CTGeometry, CTModel, ct_grid, synthesize_ct, tissue_occupancy
 from servct_reg.phantom.generate import PhantomOptions, generate_phantom
 from servct_reg.phantom.materials import Material
 from servct_reg.phantom.optics import da_vinci_rig
@@ -492,6 +493,38 @@ def test_same_seed_same_bytes(tmp_path):
     assert doc["scope_angle_deg"] == 0 and [f["id"] for f in doc["frames"]] == [2]
     truth = load_truth(a.truth_dir)
     assert np.allclose(truth.frames[0].tip_normal, truth.frames[0].shaft_direction)
+
+
+def test_worker_processes_give_the_same_bytes_as_one_process(tmp_path):
+    # Ground truth: none (equivalence: the same phantom in one process and in two workers, byte for byte).
+    # Two Experiment 2 frames: the bare kidney, then the kidney with its fascia, so two anatomy states (two true
+    # surfaces and two shared tissue occupancies), the scan and three chessboard pairs, on a coarse grid.
+    options = PhantomOptions(experiment=2, frames=2, seed=1, preset="small", calibration_pairs=3, workers=1,
+                             ct_geometry=CTGeometry((108, 108, 80), (2.0, 2.0, 1.9)), surface_spacing_mm=1.2)
+    one = generate_phantom(tmp_path / "one", options)
+    two = generate_phantom(tmp_path / "two", replace(options, workers=2))
+    digest_one, digest_two = _tree_digest(one.root), _tree_digest(two.root)
+    assert {"truth/surface_003.ply", "truth/surface_004.ply", "case/scan/scan.obj",
+            "case/calibration/right/03.png"} <= set(digest_one)
+    assert [k for k in digest_one if digest_one[k] != digest_two.get(k)] == [] and set(digest_two) == set(digest_one)
+    # The frames differ where their anatomy and endoscope differ: the shared tissue is not one frame's scan.
+    assert digest_one["case/frames/003/ct.nii.gz"] != digest_one["case/frames/004/ct.nii.gz"]
+    assert {"setup", "surface", "tissue", "ct", "images", "calibration"} <= set(two.timings)
+
+
+def test_shared_tissue_occupancy_gives_the_frames_own_scan():
+    # Ground truth: the scan computed without the shared occupancy (byte for byte), on a coarse grid.
+    anatomy = make_anatomy(1, 0)
+    grid = ct_grid(anatomy, CTGeometry((48, 48, 36), (4.5, 4.5, 4.2)), 0, 1)
+    model = CTModel()
+    tissue = tissue_occupancy(anatomy, True, grid, model, block=8)  # small blocks: some are air
+    assert 0 < tissue.near.sum() < len(tissue.near) and len(tissue.occupancy) == tissue.offsets[-1]
+    for seed in (0, 1):
+        alone = synthesize_ct(anatomy, True, None, grid, model, seed, block=8)
+        shared = synthesize_ct(anatomy, True, None, grid, model, seed, block=8, tissue=tissue)
+        assert alone.hu.tobytes() == shared.hu.tobytes()
+    with pytest.raises(ValueError, match="anatomy state"):
+        synthesize_ct(anatomy, False, None, grid, model, 0, block=8, tissue=tissue)
 
 
 def test_another_seed_differs():
