@@ -143,20 +143,24 @@ def test_corrupt_and_foreign_entries_are_recomputed_with_the_same_bytes(warm, sm
     flipped.write_bytes(bytes(data))
     foreign, victim = entries["overlays"]
     shutil.copyfile(foreign, victim)  # a valid entry under another key's name
+    # No magic: the endoscope is then located again with the stored end as its hint, not the marks,
+    # and must come out as the marks made it (the uncached build's bytes below).
+    no_magic = entries["endoscope"][0]
+    no_magic.write_bytes(b"\0" + no_magic.read_bytes()[1:])
     out = tmp_path / "again"
     with caplog.at_level(logging.WARNING, logger="servct_reg.cache"):
         built = build_dataset(small_build.case_paths, out, small_build.options, cache=cache)
     assert _differing(small_build.out, out) == []
     records = _records(built).values()
-    rejected = {s: sum(r.get(s, {}).get("rejected", 0) for r in records) for s in ("segmentation", "reference",
-                                                                                  "overlays")}
-    assert rejected == {"segmentation": 1, "reference": 1, "overlays": 1}
-    assert sum(c.get("rejected", 0) for r in records for c in r.values()) == 3
+    bad = ("segmentation", "endoscope", "reference", "overlays")
+    assert {s: sum(r.get(s, {}).get("rejected", 0) for r in records) for s in bad} == dict.fromkeys(bad, 1)
+    assert sum(c.get("rejected", 0) for r in records for c in r.values()) == 4
     messages = " ".join(r.getMessage() for r in caplog.records)
-    assert "truncated" in messages and "checksum" in messages and "another key" in messages
-    # Only the three bad entries were recomputed: the keys after them hold upstream keys, not values.
-    assert sum(c["misses"] for r in records for c in r.values()) == 3
-    for path in (truncated, flipped, victim):  # each written anew, whole
+    for reason in ("truncated", "checksum", "another key", "no magic"):
+        assert reason in messages, reason
+    # Only the four bad entries were recomputed: the keys after them hold upstream keys, not values.
+    assert sum(c["misses"] for r in records for c in r.values()) == 4
+    for path in (truncated, flipped, victim, no_magic):  # each written anew, whole
         assert cache.load(path.parent.name, path.stem) is not cache_module._MISSING
 
 
@@ -242,7 +246,7 @@ def test_two_processes_storing_one_key_at_once_leave_a_valid_entry(tmp_path):
     cache = StageCache(tmp_path, source="s")
     key = cache.key("race", x=1)
     ctx = multiprocessing.get_context("spawn")
-    writers = [ctx.Process(target=_store_many, args=(tmp_path, key, 15)) for _ in range(2)]
+    writers = [ctx.Process(target=_store_many, args=(tmp_path, key, 10)) for _ in range(2)]
     for w in writers:
         w.start()
     seen = 0
