@@ -473,7 +473,11 @@ class StageCache:
         try:
             _verify(magic, header, payload, stage, key)
             value, warnings = decode_value(payload)
-            return value, [tuple(w) for w in warnings]
+            warnings = [tuple(w) for w in warnings]
+            if not all(len(w) == 3 and isinstance(w[0], str) and type(w[1]) is int and isinstance(w[2], str)
+                       for w in warnings):
+                raise CacheFormatError("bad list of warnings")
+            return value, warnings
         except Exception as exc:  # noqa: BLE001 - whatever is wrong with an entry, it is not used
             self._count(self.rejected, stage)
             log.warning("stage cache: %s entry %s rejected (%s); deleted, recomputing", stage, path, exc)
