@@ -152,10 +152,11 @@ class ReferenceOptions:
         other view's depth does not settle the pixel (docs/rendering.md,
         "Visibility"). A point is seen where the other view's two rays that
         bracket its projection agree with it: the chord between their depths
-        passes within ``ray_tolerance_mm / 2`` of the point, and each lies at
-        most ``ray_tolerance_mm / 2`` in front of the point's triangle plane and
-        ``2 * ray_tolerance_mm`` behind it; hidden where both stop more than
-        ``depth_tolerance_mm`` in front of the point and of that plane.
+        passes within ``ray_tolerance_mm / 2`` of the point, neither lies more
+        than ``2 * ray_tolerance_mm`` behind the point's triangle plane, and each
+        lies at most ``ray_tolerance_mm / 2`` in front of it or has a triangle
+        whose plane the point's segment does not cross; hidden where both stop
+        more than ``depth_tolerance_mm`` in front of the point and of its plane.
         "depth": the paper's test, ``|Z_left - Z_right(u - d, v)| > depth_tolerance_mm``
         with the other view's depth interpolated linearly along the row.
     ray_tolerance_mm : float
@@ -243,7 +244,7 @@ def _classify(view: ViewRender, other_columns, width, hidden) -> np.ndarray:
 _BLOCK_ROWS = 64
 
 
-def _settled(todo, index, slope_of, disparity, other_disparity, columns, other_planes, first_pixel, x_axis,
+def _settled(todo, index, slope_of, disparity, other_disparity, columns, first_pixel, other_planes, other_n_x,
              stereo, options):
     """The paper's depth comparison made strict, on a block of rows: masks of the
     points of ``todo`` certainly seen and certainly hidden by the other camera;
@@ -254,26 +255,30 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, other_p
     The other view's rays through the columns ``c0 = floor(col)`` and ``c0 + 1``
     that bracket the point's projection ``col`` are compared, in disparity, with the
     point, with its own triangle's plane where they would meet it, and with their
-    own triangles' planes where the point's segment meets them:
+    own triangles' planes where the point's segment meets them (a plane's disparity
+    is affine along a row, so each is a value and a slope):
 
     * seen: the chord between the two samples passes within half the ray tolerance
       of the point; neither sample lies more than twice the tolerance behind the
       point's plane (a step between the samples, or the point at its own outline);
       and each sample either lies at most half the tolerance in front of that plane
       or has a triangle whose plane the segment does not cross more than half the
-      tolerance before the point (that triangle cannot hide it). No obstacle can
-      then cross the segment unless it is narrower than a pixel of the other view.
+      tolerance before the point (that triangle cannot hide it: a concave surface,
+      a crease). No obstacle can then cross the segment unless it is narrower than
+      a pixel of the other view.
     * hidden: both samples are more than ``depth_tolerance_mm`` in front of the
       point and of its plane; the segment could only pass through a gap narrower
       than a pixel.
 
-    ``index`` gives the block's hits (flat, within the block), ``slope_of`` their
-    plane's disparity change per column of the other image; ``other_planes`` are the
-    other view's hits, ``first_pixel`` the block's first flat pixel, ``x_axis`` the
-    cameras' x axis in CT coordinates.
+    ``index`` gives the block's hits (flat, within the block, whose first pixel is
+    ``first_pixel`` of the image), ``slope_of`` the disparity change of their planes
+    per column of the other image; ``other_planes`` and ``other_n_x`` (the normals'
+    camera-frame x) are the other view's hits.
     """
     h, w = disparity.shape
-    fb = stereo.f * stereo.baseline
+    # The other view's hits in these rows (a short sorted run: searched in cache).
+    other_lo, other_hi = np.searchsorted(other_planes.index, (first_pixel, first_pixel + h * w))
+    other_index = other_planes.index[other_lo:other_hi]
     slope = np.full(h * w, np.nan)
     slope[index] = slope_of
     slope = slope.reshape(h, w)
@@ -281,74 +286,69 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, other_p
     # gathered from a copy padded with a NaN column on either side.
     padded = np.full((h, w + 2), np.nan)
     padded[:, 1:-1] = other_disparity
-    c0 = np.floor(columns)
-    frac = columns - c0
+    shifted = columns + 1.0
     with np.errstate(invalid="ignore"):
-        at = c0.astype(np.intp)  # garbage where NaN: clipped, and no candidate there
-    np.clip(at, -1, w - 1, out=at)
-    at += np.arange(1, h * (w + 2), w + 2)[:, None]
+        at = shifted.astype(np.intp)  # floor(col) + 1 for col >= -1; garbage where NaN: clipped
+    np.clip(at, 0, w, out=at)
+    frac = shifted - at  # col - c0
+    c0 = at - 1
+    at += np.arange(0, h * (w + 2), w + 2)[:, None]
     flat = padded.ravel()
-    gap0 = flat.take(at)
-    gap0 -= disparity  # the other view's disparity minus the point's at c0 (positive: in front)
-    gap1 = flat[1:].take(at)
-    gap1 -= disparity
-    chord = gap1 - gap0
-    chord *= frac
+    gap0 = flat.take(at)  # the other view's disparity at c0
+    step = flat[1:].take(at)
+    step -= gap0  # ... its change to c0 + 1
+    gap0 -= disparity  # ... minus the point's (positive: in front of it)
+    chord = step * frac
     chord += gap0  # ... interpolated at col
-    frac *= slope
-    plane0 = gap0 + frac  # ... minus the plane's, at c0 and at c0 + 1
-    plane1 = gap1 + frac
-    plane1 -= slope
+    plane0 = slope * frac
+    plane0 += gap0  # ... minus the point's plane's (disparity affine along the row), at c0
+    plane1 = plane0 + step
+    plane1 -= slope  # ... and at c0 + 1
     # Depth tolerances as disparity at the point's depth: f b tol / z^2.
     near = disparity - stereo.doffs
     near *= near
-    near *= 0.5 * options.ray_tolerance_mm / fb
+    near *= 0.5 * options.ray_tolerance_mm / (stereo.f * stereo.baseline)
     with np.errstate(invalid="ignore"):
         agree = np.abs(chord) <= near
-        behind = -4.0 * near
-        agree &= plane0 >= behind
-        agree &= plane1 >= behind
-        front0 = plane0 <= near
-        front1 = plane1 <= near
+        agree &= np.fmin(plane0, plane1) >= -4.0 * near
+        front0, front1 = plane0 <= near, plane1 <= near
         seen = agree & front0 & front1
-        # Samples in front of the point's plane (a concave surface, a crease): their
-        # own triangles' planes decide.
+        # A sample in front of the point's plane (a concave surface, a crease): the
+        # point is not behind the sample's own plane where its segment meets it.
         maybe = np.flatnonzero(agree & todo & ~seen)
         ok = np.ones(len(maybe), dtype=bool)
-        col, d = columns.ravel()[maybe], disparity.ravel()[maybe]
-        for step, front in ((0, front0), (1, front1)):
+        for k, front in ((0, front0), (1, front1)):
             check = ~front.ravel()[maybe]
-            c = np.floor(col[check]) + step
-            pixel = first_pixel + maybe[check] + (c - maybe[check] % w).astype(np.intp)
-            pos = np.searchsorted(other_planes.index, pixel)
-            nrm = other_planes.normals[pos]
-            n_x = nrm[:, 0] * x_axis[0] + nrm[:, 1] * x_axis[1] + nrm[:, 2] * x_axis[2]
-            # 1/z of the sample's plane along the segment's ray (column col): n.dir / (offset - n.o)
-            inv_z = (other_planes.denominator[pos] + n_x * (col[check] - c) / stereo.f) / other_planes.numerator[pos]
-            ok[check] &= d[check] >= fb * inv_z + stereo.doffs - near.ravel()[maybe[check]]
+            m = maybe[check]
+            pos = np.searchsorted(other_index, first_pixel + m - m % w + c0.ravel()[m] + k) + other_lo
+            other_slope = stereo.baseline * other_n_x[pos] / other_planes.numerator[pos]  # b n_x / n.(p - c)
+            gap = gap0.ravel()[m] + k * step.ravel()[m]
+            ok[check] &= gap + other_slope * (frac.ravel()[m] - k) <= near.ravel()[m]
         seen.ravel()[maybe[ok]] = True
         rest = np.flatnonzero(todo & ~seen)
         far = (2.0 * options.depth_tolerance_mm / options.ray_tolerance_mm) * near.ravel()[rest]
+        gap = gap0.ravel()[rest]
         behind = ((plane0.ravel()[rest] > far) & (plane1.ravel()[rest] > far)
-                  & (gap0.ravel()[rest] > far) & (gap1.ravel()[rest] > far))
+                  & (gap > far) & (gap + step.ravel()[rest] > far))
     hidden = np.zeros(todo.shape, dtype=bool)
     hidden.ravel()[rest[behind]] = True
     return seen, hidden
 
 
-def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, disparity, other_planes: HitPlanes,
-                     other_disparity, columns_of, ct_from_view, other_centre_ct, other_x, stereo: RectifiedStereo,
-                     options: ReferenceOptions) -> np.ndarray:
+def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, n_x, disparity,
+                     other_planes: HitPlanes, other_n_x, other_disparity, columns_of, ct_from_view,
+                     other_centre_ct, other_x, stereo: RectifiedStereo, options: ReferenceOptions) -> np.ndarray:
     """The view's :class:`Occlusion` codes with the exact or the hybrid visibility test.
 
     ``columns_of(rows)`` gives where those rows' pixels land in the other image;
-    the other camera sits at ``(other_x, 0, 0)`` in this camera's frame.
+    the other camera sits at ``(other_x, 0, 0)`` in this camera's frame; ``n_x`` and
+    ``other_n_x`` are the camera-frame x of each hit's normal in either view.
     """
     h, w = view.depth.shape
     codes = np.full((h, w), Occlusion.VALID, dtype=np.uint8)
     hybrid = options.visibility == "hybrid"
-    x_axis = view.cam_from_ct[0, :3]  # both cameras' x axis in CT coordinates (rectified rig)
-    bounds = np.searchsorted(planes.index, np.arange(0, h + _BLOCK_ROWS, _BLOCK_ROWS).clip(max=h) * w)
+    starts = np.arange(0, h + _BLOCK_ROWS, _BLOCK_ROWS).clip(max=h) * w
+    bounds = np.searchsorted(planes.index, starts)
     to_cast = []
     for block, r0 in enumerate(range(0, h, _BLOCK_ROWS)):
         rows = slice(r0, min(h, r0 + _BLOCK_ROWS))
@@ -357,32 +357,30 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, d
         columns = columns_of(rows)
         outside = _outside(columns, w)
         no_surface = view.triangle_ids[rows] < 0
-        # n . (o - p) for the other camera's centre o, from this camera's plane numerator
-        # n . p - n . c (c this camera's centre, o = c + other_x * x_axis), and n_x, the
-        # normal's camera-frame x.
-        nrm = planes.normals[lo:hi]
-        n_x = nrm[:, 0] * x_axis[0] + nrm[:, 1] * x_axis[1] + nrm[:, 2] * x_axis[2]  # einsum is 5x slower
-        q = planes.numerator[lo:hi] - other_x * n_x
+        # n . (o - p) for the other camera's centre o, from this camera's plane
+        # numerator n . p - n . c (c this camera's centre, o = c + other_x * x axis).
+        q = planes.numerator[lo:hi] - other_x * n_x[lo:hi]
         # A triangle seen from the front by this camera (every hit left, see
         # _front_faces_only) and from the back by the other hides the point behind
         # tissue even on an open surface: q >= 0, decided where q is near zero with
-        # the arithmetic of SurfaceScene.facing (q's rounding is ~1e-10 mm).
+        # the arithmetic of SurfaceScene.facing (q's rounding is ~1e-13 mm).
         back = q >= 0
         unsure = np.flatnonzero(np.abs(q) <= 1e-6)
         if len(unsure):
-            back[unsure] = ~(np.einsum("ij,j->i", nrm[unsure], other_centre_ct) > planes.offsets[lo:hi][unsure])
+            nrm = planes.normals[lo:hi][unsure]
+            back[unsure] = ~(np.einsum("ij,j->i", nrm, other_centre_ct) > planes.offsets[lo:hi][unsure])
         todo = ~(no_surface | outside)
         hidden = np.zeros(columns.shape, dtype=bool)
         if back.any():
             hidden.ravel()[index[back]] = True
             todo.ravel()[index[back]] = False
         if hybrid:
-            # Disparity slope of each hit's plane along the other row, b n_x / n.(p - o):
+            # Disparity slope along the other row of each hit's plane, b n_x / n.(p - o):
             # the plane seen through the other camera's rays.
             with np.errstate(divide="ignore", invalid="ignore"):
-                slope = stereo.baseline * n_x / q
-            seen, settled = _settled(todo, index, slope, disparity[rows], other_disparity[rows], columns,
-                                     other_planes, r0 * w, x_axis, stereo, options)
+                slope = stereo.baseline * n_x[lo:hi] / q
+            seen, settled = _settled(todo, index, slope, disparity[rows], other_disparity[rows], columns, r0 * w,
+                                     other_planes, other_n_x, stereo, options)
             hidden |= settled
             todo &= ~(seen | settled)
         to_cast.append(np.flatnonzero(todo) + r0 * w)
@@ -398,6 +396,12 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, d
         blocked = scene.segment_blocked(other_centre_ct, points, options.ray_tolerance_mm)
         codes.ravel()[index[blocked]] = Occlusion.OCCLUDED
     return codes
+
+
+def _normal_x(view: ViewRender, planes: HitPlanes) -> np.ndarray:
+    """Camera-frame x of each hit's normal (the rectified cameras share their axes)."""
+    x, n = view.cam_from_ct[0, :3], planes.normals
+    return n[:, 0] * x[0] + n[:, 1] * x[1] + n[:, 2] * x[2]  # column-wise: einsum is 5x slower
 
 
 def _front_faces_only(view: ViewRender, planes: HitPlanes, source) -> tuple[ViewRender, HitPlanes]:
@@ -464,10 +468,11 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
         occlusion_right = _classify(right, left_columns, w, hidden_r)
     else:
         b = stereo.baseline
-        occlusion_left = _occlusion_codes(scene, left, planes_l, disparity, planes_r, disparity_right,
+        n_x_l, n_x_r = _normal_x(left, planes_l), _normal_x(right, planes_r)
+        occlusion_left = _occlusion_codes(scene, left, planes_l, n_x_l, disparity, planes_r, n_x_r, disparity_right,
                                           lambda rows: u - disparity[rows], ct_from_left, ct_from_right[:3, 3], b,
                                           stereo, options)
-        occlusion_right = _occlusion_codes(scene, right, planes_r, disparity_right, planes_l, disparity,
+        occlusion_right = _occlusion_codes(scene, right, planes_r, n_x_r, disparity_right, planes_l, n_x_l, disparity,
                                            lambda rows: u + disparity_right[rows], ct_from_right,
                                            ct_from_left[:3, 3], -b, stereo, options)
 
