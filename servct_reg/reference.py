@@ -244,7 +244,7 @@ def _classify(view: ViewRender, other_columns, width, hidden) -> np.ndarray:
 _BLOCK_ROWS = 64
 
 
-def _settled(todo, index, slope_of, disparity, other_disparity, columns, first_pixel, other_planes, other_n_x,
+def _settled(todo, index, slope_of, depth, disparity, other_disparity, columns, first_pixel, other_planes,
              stereo, options):
     """The paper's depth comparison made strict, on a block of rows: masks of the
     points of ``todo`` certainly seen and certainly hidden by the other camera;
@@ -270,10 +270,10 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, first_p
       point and of its plane; the segment could only pass through a gap narrower
       than a pixel.
 
-    ``index`` gives the block's hits (flat, within the block, whose first pixel is
-    ``first_pixel`` of the image), ``slope_of`` the disparity change of their planes
-    per column of the other image; ``other_planes`` and ``other_n_x`` (the normals'
-    camera-frame x) are the other view's hits.
+    ``depth`` and ``disparity`` are the block's own maps, ``index`` its hits (flat,
+    within the block, whose first pixel is ``first_pixel`` of the image), ``slope_of``
+    the disparity change of their planes per column of the other image;
+    ``other_planes`` are the other view's hits.
     """
     h, w = disparity.shape
     # The other view's hits in these rows (a short sorted run: searched in cache).
@@ -291,8 +291,7 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, first_p
         at = shifted.astype(np.intp)  # floor(col) + 1 for col >= -1; garbage where NaN: clipped
     np.clip(at, 0, w, out=at)
     frac = shifted - at  # col - c0
-    c0 = at - 1
-    at += np.arange(0, h * (w + 2), w + 2)[:, None]
+    at += np.arange(0, h * (w + 2), w + 2)[:, None]  # row * (w + 2) + c0 + 1
     flat = padded.ravel()
     gap0 = flat.take(at)  # the other view's disparity at c0
     step = flat[1:].take(at)
@@ -305,9 +304,8 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, first_p
     plane1 = plane0 + step
     plane1 -= slope  # ... and at c0 + 1
     # Depth tolerances as disparity at the point's depth: f b tol / z^2.
-    near = disparity - stereo.doffs
-    near *= near
-    near *= 0.5 * options.ray_tolerance_mm / (stereo.f * stereo.baseline)
+    near = depth * depth
+    np.divide(0.5 * options.ray_tolerance_mm * stereo.f * stereo.baseline, near, out=near)
     with np.errstate(invalid="ignore"):
         agree = np.abs(chord) <= near
         agree &= np.fmin(plane0, plane1) >= -4.0 * near
@@ -320,8 +318,10 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, first_p
         for k, front in ((0, front0), (1, front1)):
             check = ~front.ravel()[maybe]
             m = maybe[check]
-            pos = np.searchsorted(other_index, first_pixel + m - m % w + c0.ravel()[m] + k) + other_lo
-            other_slope = stereo.baseline * other_n_x[pos] / other_planes.numerator[pos]  # b n_x / n.(p - c)
+            pixel = first_pixel + at.ravel()[m] - 2 * (m // w) - 1 + k  # row * w + c0 + k
+            pos = np.searchsorted(other_index, pixel) + other_lo
+            # b n_x / n.(p - c): the sample's plane seen from its own camera
+            other_slope = stereo.baseline * other_planes.normal_x[pos] / other_planes.numerator[pos]
             gap = gap0.ravel()[m] + k * step.ravel()[m]
             ok[check] &= gap + other_slope * (frac.ravel()[m] - k) <= near.ravel()[m]
         seen.ravel()[maybe[ok]] = True
@@ -335,14 +335,13 @@ def _settled(todo, index, slope_of, disparity, other_disparity, columns, first_p
     return seen, hidden
 
 
-def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, n_x, disparity,
-                     other_planes: HitPlanes, other_n_x, other_disparity, columns_of, ct_from_view,
-                     other_centre_ct, other_x, stereo: RectifiedStereo, options: ReferenceOptions) -> np.ndarray:
+def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, disparity, other_planes: HitPlanes,
+                     other_disparity, columns_of, ct_from_view, other_centre_ct, other_x, stereo: RectifiedStereo,
+                     options: ReferenceOptions) -> np.ndarray:
     """The view's :class:`Occlusion` codes with the exact or the hybrid visibility test.
 
     ``columns_of(rows)`` gives where those rows' pixels land in the other image;
-    the other camera sits at ``(other_x, 0, 0)`` in this camera's frame; ``n_x`` and
-    ``other_n_x`` are the camera-frame x of each hit's normal in either view.
+    the other camera sits at ``(other_x, 0, 0)`` in this camera's frame.
     """
     h, w = view.depth.shape
     codes = np.full((h, w), Occlusion.VALID, dtype=np.uint8)
@@ -359,7 +358,8 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, n
         no_surface = view.triangle_ids[rows] < 0
         # n . (o - p) for the other camera's centre o, from this camera's plane
         # numerator n . p - n . c (c this camera's centre, o = c + other_x * x axis).
-        q = planes.numerator[lo:hi] - other_x * n_x[lo:hi]
+        n_x = planes.normal_x[lo:hi]
+        q = planes.numerator[lo:hi] - other_x * n_x
         # A triangle seen from the front by this camera (every hit left, see
         # _front_faces_only) and from the back by the other hides the point behind
         # tissue even on an open surface: q >= 0, decided where q is near zero with
@@ -367,8 +367,8 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, n
         back = q >= 0
         unsure = np.flatnonzero(np.abs(q) <= 1e-6)
         if len(unsure):
-            nrm = planes.normals[lo:hi][unsure]
-            back[unsure] = ~(np.einsum("ij,j->i", nrm, other_centre_ct) > planes.offsets[lo:hi][unsure])
+            tri = view.triangle_ids.ravel()[planes.index[lo:hi][unsure]]
+            back[unsure] = ~(np.einsum("ij,j->i", scene.face_normals[tri], other_centre_ct) > scene.plane_offsets[tri])
         todo = ~(no_surface | outside)
         hidden = np.zeros(columns.shape, dtype=bool)
         if back.any():
@@ -378,9 +378,9 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, n
             # Disparity slope along the other row of each hit's plane, b n_x / n.(p - o):
             # the plane seen through the other camera's rays.
             with np.errstate(divide="ignore", invalid="ignore"):
-                slope = stereo.baseline * n_x[lo:hi] / q
-            seen, settled = _settled(todo, index, slope, disparity[rows], other_disparity[rows], columns, r0 * w,
-                                     other_planes, other_n_x, stereo, options)
+                slope = stereo.baseline * n_x / q
+            seen, settled = _settled(todo, index, slope, view.depth[rows], disparity[rows], other_disparity[rows],
+                                     columns, r0 * w, other_planes, stereo, options)
             hidden |= settled
             todo &= ~(seen | settled)
         to_cast.append(np.flatnonzero(todo) + r0 * w)
@@ -396,12 +396,6 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, n
         blocked = scene.segment_blocked(other_centre_ct, points, options.ray_tolerance_mm)
         codes.ravel()[index[blocked]] = Occlusion.OCCLUDED
     return codes
-
-
-def _normal_x(view: ViewRender, planes: HitPlanes) -> np.ndarray:
-    """Camera-frame x of each hit's normal (the rectified cameras share their axes)."""
-    x, n = view.cam_from_ct[0, :3], planes.normals
-    return n[:, 0] * x[0] + n[:, 1] * x[1] + n[:, 2] * x[2]  # column-wise: einsum is 5x slower
 
 
 def _front_faces_only(view: ViewRender, planes: HitPlanes, source) -> tuple[ViewRender, HitPlanes]:
@@ -468,11 +462,10 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
         occlusion_right = _classify(right, left_columns, w, hidden_r)
     else:
         b = stereo.baseline
-        n_x_l, n_x_r = _normal_x(left, planes_l), _normal_x(right, planes_r)
-        occlusion_left = _occlusion_codes(scene, left, planes_l, n_x_l, disparity, planes_r, n_x_r, disparity_right,
+        occlusion_left = _occlusion_codes(scene, left, planes_l, disparity, planes_r, disparity_right,
                                           lambda rows: u - disparity[rows], ct_from_left, ct_from_right[:3, 3], b,
                                           stereo, options)
-        occlusion_right = _occlusion_codes(scene, right, planes_r, n_x_r, disparity_right, planes_l, n_x_l, disparity,
+        occlusion_right = _occlusion_codes(scene, right, planes_r, disparity_right, planes_l, disparity,
                                            lambda rows: u + disparity_right[rows], ct_from_right,
                                            ct_from_left[:3, 3], -b, stereo, options)
 

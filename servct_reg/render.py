@@ -54,34 +54,29 @@ class HitPlanes:
     """The planes of the hit triangles of a view, as the exact cast used them.
 
     One entry per hit pixel, in C order of the image (``index`` increases). The
-    reference maps decide which side of each plane a camera is on from these,
-    instead of testing all the mesh's triangles (docs/rendering.md).
+    reference maps decide which side of each plane a camera is on, and how a
+    plane's disparity changes along an image row, from these instead of testing
+    all the mesh's triangles (docs/rendering.md).
 
     Attributes
     ----------
     index : (K,) ndarray of int64
         Flat (row-major) pixel index of each hit.
-    normals : (K, 3) ndarray of float64
-        Unit normal of the hit triangle, CT frame.
-    offsets : (K,) ndarray of float64
-        ``n . x`` of the triangle's plane (CT mm).
     numerator : (K,) ndarray of float64
-        ``offset - n . c`` for the camera centre ``c``: negative exactly where
+        ``offset - n . c`` of the hit triangle's plane ``n . x = offset`` (unit
+        normal ``n``, CT mm) and the camera centre ``c``: negative exactly where
         :meth:`SurfaceScene.facing` of ``c`` is True for the triangle.
-    denominator : (K,) ndarray of float64
-        ``n . direction`` of the pixel's ray (camera and CT frames alike).
+    normal_x : (K,) ndarray of float64
+        The camera-frame x component of ``n``.
     """
 
     index: np.ndarray
-    normals: np.ndarray
-    offsets: np.ndarray
     numerator: np.ndarray
-    denominator: np.ndarray
+    normal_x: np.ndarray
 
     def select(self, keep) -> HitPlanes:
         """The entries where the boolean or integer index ``keep`` selects."""
-        return HitPlanes(self.index[keep], self.normals[keep], self.offsets[keep], self.numerator[keep],
-                         self.denominator[keep])
+        return HitPlanes(self.index[keep], self.numerator[keep], self.normal_x[keep])
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,8 +255,9 @@ class SurfaceScene:
         """
         return self._cast(origins, directions, exact)[0]
 
-    def _cast(self, origins, directions, exact: bool):
-        """:meth:`cast`, and with ``exact`` the :class:`HitPlanes` of the hits (else None)."""
+    def _cast(self, origins, directions, exact: bool, x_axis=None):
+        """:meth:`cast`, and with ``exact`` and the camera's x axis (CT frame) the
+        :class:`HitPlanes` of the hits (else None)."""
         origins = np.asarray(origins, dtype=np.float64)
         directions = np.asarray(directions, dtype=np.float64)
         result = self._scene.cast_rays(self._rays(origins, directions))
@@ -287,7 +283,11 @@ class SurfaceScene:
         den = np.einsum("ij,ij->i", normal, directions.reshape(-1, 3)[index])
         t = np.full(ids.shape, np.inf)
         t.ravel()[index] = num / den
-        return RayHits(t, ids, result["primitive_uvs"].numpy()), HitPlanes(index, normal, offsets, num, den)
+        planes = None
+        if x_axis is not None:  # column-wise: einsum is 5x slower
+            n_x = normal[:, 0] * x_axis[0] + normal[:, 1] * x_axis[1] + normal[:, 2] * x_axis[2]
+            planes = HitPlanes(index, num, n_x)
+        return RayHits(t, ids, result["primitive_uvs"].numpy()), planes
 
     def segment_blocked(self, origins, targets, tolerance_mm: float) -> np.ndarray:
         """Whether the segment from each origin to each target hits the surface
@@ -351,23 +351,25 @@ class SurfaceScene:
         -------
         ViewRender
         """
-        return self._render_view(cam_from_ct, K, image_size, directions, exact)[0]
+        return self._render_view(cam_from_ct, K, image_size, directions, exact, planes=False)[0]
 
     def render_view_planes(self, cam_from_ct, K, image_size) -> tuple[ViewRender, HitPlanes]:
         """:meth:`render_view` (exact), and the :class:`HitPlanes` of its hits.
 
         The reference maps use the planes to decide which side of each hit triangle
-        the other camera is on (paper section 2.8), without a pass over all triangles.
+        the other camera is on, and how the triangle's plane runs along an image row
+        (paper section 2.8), without a pass over all triangles.
         """
-        return self._render_view(cam_from_ct, K, image_size, None, True)
+        return self._render_view(cam_from_ct, K, image_size, None, True, planes=True)
 
-    def _render_view(self, cam_from_ct, K, image_size, directions, exact):
+    def _render_view(self, cam_from_ct, K, image_size, directions, exact, planes):
         cam_from_ct = frames.validate_rigid(cam_from_ct, "cam_from_ct")
         if directions is None:
             directions = pinhole_directions(K, image_size)
         ct_from_cam = frames.invert(cam_from_ct)
         directions = np.asarray(directions, dtype=np.float64)
-        hits, planes = self._cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions), exact)
+        x_axis = cam_from_ct[0, :3] if planes else None
+        hits, planes = self._cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions), exact, x_axis)
         depth = hits.t * directions[..., 2]
         depth[~hits.hit] = np.nan
         view = ViewRender(depth, hits.triangle_ids, hits.barycentric, directions, cam_from_ct, self.face_normals)
