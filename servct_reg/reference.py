@@ -356,8 +356,8 @@ def _occlusion_codes(scene: SurfaceScene, view: ViewRender, planes: HitPlanes, d
         columns = columns_of(rows)
         outside = _outside(columns, w)
         no_surface = view.triangle_ids[rows] < 0
-        # n . (o - p) for the other camera's centre o, from this camera's plane
-        # numerator n . p - n . c (c this camera's centre, o = c + other_x * x axis).
+        # q = n . (p - o) for the other camera's centre o, from this camera's plane
+        # numerator n . (p - c) (c this camera's centre, o = c + other_x * x axis).
         n_x = planes.normal_x[lo:hi]
         q = planes.numerator[lo:hi] - other_x * n_x
         # A triangle seen from the front by this camera (every hit left, see

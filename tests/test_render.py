@@ -100,3 +100,26 @@ def test_bad_meshes_are_refused(tmp_path):
     bad.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\nend_header\n\x00\x01")
     with pytest.raises(InputError, match="broken.ply"):
         SurfaceScene.from_file(bad)
+
+
+def test_render_view_planes_give_the_hit_planes_and_the_same_view():
+    # Ground truth: analytic. A plane through (0, 0, 80) tilted by 0.4 rad about the camera's
+    # y axis (normal (-sin, 0, -cos), towards the camera): n . (p - c) = -80 cos(0.4) at every
+    # hit, and the normal's camera-frame x is -sin(0.4).
+    theta = 0.4
+    rot = np.array([[np.cos(theta), 0, np.sin(theta)], [0, 1, 0], [-np.sin(theta), 0, np.cos(theta)]])
+    plane = analytic.plane(0.0, half=300.0)
+    v = plane.vertices @ rot.T + [0, 0, 80.0]
+    ct_from_cam = analytic.ct_from_cam_example()
+    scene = SurfaceScene(*analytic.to_ct(trimesh.Trimesh(v, plane.faces, process=False), ct_from_cam))
+    cam_from_ct = frames.invert(ct_from_cam)
+    view, planes = scene.render_view_planes(cam_from_ct, K, (720, 576))
+    plain = scene.render_view(cam_from_ct, K, (720, 576))
+    assert np.array_equal(view.depth, plain.depth, equal_nan=True)
+    assert np.array_equal(view.triangle_ids, plain.triangle_ids)
+    assert view.hit.mean() > 0.9 and np.array_equal(planes.index, np.flatnonzero(view.hit))
+    assert np.abs(planes.numerator + 80 * np.cos(theta)).max() < 1e-9
+    assert np.abs(planes.normal_x + np.sin(theta)).max() < 1e-12
+    # the numerator's sign is SurfaceScene.facing of the camera centre, triangle by triangle
+    facing = scene.facing(ct_from_cam[:3, 3])[view.triangle_ids.ravel()[planes.index]]
+    assert np.array_equal(planes.numerator < 0, facing)
