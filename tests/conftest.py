@@ -13,6 +13,21 @@ from servct_reg.phantom.generate import PhantomOptions, generate_phantom
 from servct_reg.phantom.truth import load_truth
 
 
+@pytest.fixture(scope="session", autouse=True)
+def stage_cache_of_the_session(tmp_path_factory):
+    """The command line caches stages by default (servct_reg.cache.default_cache_dir): the
+    suite's go to a folder of its own, never to the user's cache nor from an earlier run's."""
+    import os
+
+    before = os.environ.get("SERVCT_REG_CACHE")
+    os.environ["SERVCT_REG_CACHE"] = str(tmp_path_factory.mktemp("stage_cache"))
+    yield
+    if before is None:
+        os.environ.pop("SERVCT_REG_CACHE", None)
+    else:
+        os.environ["SERVCT_REG_CACHE"] = before
+
+
 class PhantomCase:
     def __init__(self, result):
         self.result = result
