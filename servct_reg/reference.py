@@ -276,9 +276,6 @@ def _settled(todo, index, slope_of, depth, disparity, other_disparity, columns, 
     ``other_planes`` are the other view's hits.
     """
     h, w = disparity.shape
-    # The other view's hits in these rows (a short sorted run: searched in cache).
-    other_lo, other_hi = np.searchsorted(other_planes.index, (first_pixel, first_pixel + h * w))
-    other_index = other_planes.index[other_lo:other_hi]
     slope = np.full(h * w, np.nan)
     slope[index] = slope_of
     slope = slope.reshape(h, w)
@@ -315,11 +312,15 @@ def _settled(todo, index, slope_of, depth, disparity, other_disparity, columns, 
         # point is not behind the sample's own plane where its segment meets it.
         maybe = np.flatnonzero(agree & todo & ~seen)
         ok = np.ones(len(maybe), dtype=bool)
+        if len(maybe):
+            # Where the other view's hits of these rows sit in other_planes: the first one,
+            # then the count of hits (finite disparity) before each pixel.
+            rank = np.cumsum(np.isfinite(other_disparity).ravel()) - 1
+            rank += np.searchsorted(other_planes.index, first_pixel)
         for k, front in ((0, front0), (1, front1)):
             check = ~front.ravel()[maybe]
             m = maybe[check]
-            pixel = first_pixel + at.ravel()[m] - 2 * (m // w) - 1 + k  # row * w + c0 + k
-            pos = np.searchsorted(other_index, pixel) + other_lo
+            pos = rank[at.ravel()[m] - 2 * (m // w) - 1 + k]  # row * w + c0 + k: a hit, its disparity finite
             # b n_x / n.(p - c): the sample's plane seen from its own camera
             other_slope = stereo.baseline * other_planes.normal_x[pos] / other_planes.numerator[pos]
             gap = gap0.ravel()[m] + k * step.ravel()[m]
