@@ -317,14 +317,14 @@ def _settled(todo, index, slope_of, depth, disparity, other_disparity, columns, 
             # then the count of hits (finite disparity) before each pixel.
             rank = np.cumsum(np.isfinite(other_disparity).ravel()) - 1
             rank += np.searchsorted(other_planes.index, first_pixel)
-        for k, front in ((0, front0), (1, front1)):
-            check = ~front.ravel()[maybe]
-            m = maybe[check]
-            pos = rank[at.ravel()[m] - 2 * (m // w) - 1 + k]  # row * w + c0 + k: a hit, its disparity finite
-            # b n_x / n.(p - c): the sample's plane seen from its own camera
-            other_slope = stereo.baseline * other_planes.normal_x[pos] / other_planes.numerator[pos]
-            gap = gap0.ravel()[m] + k * step.ravel()[m]
-            ok[check] &= gap + other_slope * (frac.ravel()[m] - k) <= near.ravel()[m]
+            for k, front in ((0, front0), (1, front1)):
+                check = ~front.ravel()[maybe]
+                m = maybe[check]
+                pos = rank[at.ravel()[m] - 2 * (m // w) - 1 + k]  # row * w + c0 + k: a hit, its disparity finite
+                # b n_x / n.(p - c): the sample's plane seen from its own camera
+                other_slope = stereo.baseline * other_planes.normal_x[pos] / other_planes.numerator[pos]
+                gap = gap0.ravel()[m] + k * step.ravel()[m]
+                ok[check] &= gap + other_slope * (frac.ravel()[m] - k) <= near.ravel()[m]
         seen.ravel()[maybe[ok]] = True
         rest = np.flatnonzero(todo & ~seen)
         far = (2.0 * options.depth_tolerance_mm / options.ray_tolerance_mm) * near.ravel()[rest]
