@@ -48,6 +48,7 @@ class BuildProgress:
         self.n_frames, self.n_starts = int(n_frames), int(n_starts)
         self._lock = threading.Lock()  # events from Dask arrive on the client's event-loop thread
         self._bars = {}
+        self._starts = {}  # starts seen per frame
         self._done = 0
         if self.mode == "bars":
             self._bar("frames", self.n_frames)
@@ -71,6 +72,7 @@ class BuildProgress:
             elif self.mode == "bars":
                 if stage == START_EVENT:
                     if START_EVENT + "s" in self._bars:
+                        self._starts[label] = self._starts.get(label, 0) + 1
                         self._bars[START_EVENT + "s"].update(1)
                     return
                 bar = self._bars.get(stage) or self._bar(stage, self.n_frames)
@@ -84,6 +86,8 @@ class BuildProgress:
                 log.info("%s: done (%d/%d frames)", label, self._done, self.n_frames)
             elif self.mode == "bars":
                 self._bars["frames"].update(1)
+                if START_EVENT + "s" in self._bars:  # starts read back from the stage cache send no events
+                    self._bars[START_EVENT + "s"].update(max(0, self.n_starts - self._starts.get(label, 0)))
 
     def close(self) -> None:
         with self._lock:

@@ -236,9 +236,20 @@ def test_progress_bars_count_frames_stages_and_starts():
         progress.frame_done(label)
     bars = {name.strip(): (bar.n, bar.total) for name, bar in
             ((b.desc, b) for b in progress._bars.values())}
-    progress.close()
     assert bars == {"frames": (2, 2), f"{START_EVENT}s": (6, 6), "segmentation": (2, 2)}
+    progress.close()
     assert "frames" in stream.getvalue()
+
+
+def test_progress_counts_the_starts_of_a_frame_read_back_from_the_cache():
+    progress = BuildProgress(2, 3, mode="bars", stream=StringIO())
+    for k in range(3):
+        progress.event("A frame 001", START_EVENT, start=k + 1, cost=0.5)
+    progress.frame_done("A frame 001")
+    progress.frame_done("A frame 002")  # its alignment came from the cache: no start events
+    starts = next(b for b in progress._bars.values() if b.desc.strip() == f"{START_EVENT}s")
+    assert (starts.n, starts.total) == (6, 6)
+    progress.close()
 
 
 def test_progress_without_a_terminal_is_log_lines(caplog):
