@@ -23,7 +23,7 @@ lint: setup
 	$(VENV)/bin/ruff check .
 
 demo: setup
-	$(VENV)/bin/servct-reg demo --out demo-output --force
+	$(VENV)/bin/servct-reg demo --out demo-output --force --jobs 2
 	$(VENV)/bin/calibration-check demo --out demo-output/calibration_check --preset full --force
 
 # Reports into bench-output/ only; bench-docs also writes the tables the pages show
