@@ -153,13 +153,11 @@ class PhantomPool:
         return lambda function, items: self.map(function, items, chunksize, then)
 
     def submit(self, function, item) -> Future:
-        """Start ``function(item)``; the future's result re-raises its error."""
+        """Start ``function(item)``; the future's result re-raises its error (in one
+        process the task runs now, and its error is raised now)."""
         if self._executor is None:
             future = Future()
-            try:
-                future.set_result(function(item))
-            except BaseException as error:
-                future.set_exception(error)
+            future.set_result(function(item))
             return future
         inner = self._executor.submit(_guarded, function, item)
         outer = Future()
