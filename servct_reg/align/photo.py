@@ -154,16 +154,21 @@ def visible_in_right(disparity, tolerance_px: float = 0.5) -> np.ndarray:
     """
     h, w = disparity.shape
     x_right = np.arange(w, dtype=np.float64)[None, :] - disparity
-    inside = np.isfinite(x_right) & (x_right >= -0.5) & (x_right < w - 0.5)
-    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    with np.errstate(invalid="ignore"):  # NaN (no reference) is not inside
+        inside = (x_right >= -0.5) & (x_right < w - 0.5)
+    # Only the pixels that land in the right image are splatted (the same z-buffer, fewer temporaries).
+    idx = np.flatnonzero(inside)
+    x = x_right.ravel()[idx]
+    d = np.asarray(disparity, dtype=np.float64).ravel()[idx]
+    row_start = idx - idx % w
+    lo = np.clip(np.floor(x), 0, w - 1).astype(np.int64)
     zbuf = np.full(h * w, -np.inf)
-    d = np.where(inside, disparity, -np.inf)
-    lo = np.clip(np.floor(np.nan_to_num(x_right, nan=-1.0)), 0, w - 1).astype(np.int64)
-    for cols in (lo, np.minimum(lo + 1, w - 1)):
-        np.maximum.at(zbuf, (rows * w + cols)[inside], d[inside])
-    nearest = np.clip(np.rint(np.nan_to_num(x_right, nan=0.0)), 0, w - 1).astype(np.int64)
-    front = zbuf[rows * w + nearest]
-    return inside & (d >= front - tolerance_px)
+    np.maximum.at(zbuf, row_start + lo, d)
+    np.maximum.at(zbuf, row_start + np.minimum(lo + 1, w - 1), d)
+    nearest = np.clip(np.rint(x), 0, w - 1).astype(np.int64)
+    out = np.zeros(h * w, bool)
+    out[idx] = d >= zbuf[row_start + nearest] - tolerance_px
+    return out.reshape(h, w)
 
 
 @dataclass(frozen=True)
@@ -190,7 +195,7 @@ class PhotoScore:
     seconds: float = 0.0
 
 
-def window_moments(image, window: int, weight=None):
+def window_moments(image, window: int, weight=None, weight_sum=None):
     """Mean and variance of an image over square box windows.
 
     Parameters
@@ -202,6 +207,9 @@ def window_moments(image, window: int, weight=None):
         Per-pixel weights: the moments are then weighted, and pixels beyond the
         image's border weigh 0 (NaN where a window holds no weight). Without
         weights every pixel counts and the border is reflected.
+    weight_sum : (H, W) ndarray of float32, optional
+        The weights' window sums, when already computed (:func:`zncc_map` needs
+        them for both images).
 
     Returns
     -------
@@ -212,7 +220,7 @@ def window_moments(image, window: int, weight=None):
     if weight is None:
         mean = cv2.boxFilter(image, cv2.CV_32F, k)
         return mean, np.maximum(cv2.boxFilter(image * image, cv2.CV_32F, k) - mean * mean, 0.0)
-    wsum = _box_sum(weight, window)
+    wsum = _box_sum(weight, window) if weight_sum is None else weight_sum
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = _box_sum(weight * image, window) / wsum
         return mean, np.maximum(_box_sum(weight * image * image, window) / wsum - mean * mean, 0.0)
@@ -233,8 +241,8 @@ def zncc_map(a, b, weight, window: int):
     b = b.astype(np.float32)
     weight = weight.astype(np.float32)
     wsum = _box_sum(weight, window)
-    ma, va = window_moments(a, window, weight)
-    mb, vb = window_moments(b, window, weight)
+    ma, va = window_moments(a, window, weight, wsum)
+    mb, vb = window_moments(b, window, weight, wsum)
     with np.errstate(invalid="ignore", divide="ignore"):
         cov = _box_sum(weight * a * b, window) / wsum - ma * mb
         rho = cov / np.sqrt(va * vb)
@@ -262,7 +270,33 @@ def photo_score(scene: SurfaceScene, cam_from_ct, level: PyramidLevel, options: 
     rig = level.stereo
     view = scene.render_view(cam_from_ct, rig.K1, rig.image_size, directions=level.directions, exact=False)
     t_render = time.perf_counter() - t0
-    disparity = rig.depth_to_disparity(view.depth)
+    return score_depth(view.depth, level, options, t_render, t0)
+
+
+def score_depth(depth, level: PyramidLevel, options: PhotoOptions, render_seconds: float = 0.0,
+                t0: float | None = None) -> PhotoScore:
+    """:func:`photo_score` of a left depth map already rendered at ``level``
+    (the optimiser reuses the render its last step made).
+
+    Parameters
+    ----------
+    depth : (H, W) ndarray
+        z-depth of the CT surface in the level's left camera, NaN where none.
+    level : PyramidLevel
+    options : PhotoOptions
+    render_seconds : float
+        What rendering ``depth`` took (reported in the score).
+    t0 : float, optional
+        ``time.perf_counter()`` when the work began (default: now).
+
+    Returns
+    -------
+    PhotoScore
+    """
+    t0 = time.perf_counter() if t0 is None else t0
+    t_render = render_seconds
+    rig = level.stereo
+    disparity = rig.depth_to_disparity(depth)
     h, w = disparity.shape
     map_x = (np.arange(w, dtype=np.float32)[None, :] - disparity.astype(np.float32))
     map_y = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
