@@ -137,6 +137,28 @@ def test_render_texture_matches_the_closed_form_plane(plane_scene):
     assert np.isnan(render_texture(scan, scan_scene(scan), far, rig.K1, rig.image_size)).all()
 
 
+def test_texture_target_renders_the_grey_of_the_scan_colours(plane_scene):
+    """The target's grey lookup (one grey channel, turned grey once) against the grey of
+    the scan's own colour lookup at the same hits, for an atlas and for vertex colours."""
+    from servct_reg.align.texture import _grey
+
+    s = plane_scene
+    rig, truth = s["rig"], s["truth"]
+    cam = frames.rigid(Rotation.from_rotvec([0.01, -0.02, 0.03]), [0.5, -0.3, 1.0]) @ truth
+    level = build_pyramid(s["left"], s["right"], rig, (0,), OPTIONS.photo)[0]
+    rng = np.random.default_rng(2)
+    coloured = ScanMesh(s["scan"].vertices, s["scan"].triangles,
+                        vertex_colors=rng.integers(0, 256, (len(s["scan"].vertices), 3)).astype(np.uint8))
+    for scan in (s["scan"], coloured):
+        target = TextureTarget(scan)
+        left, right = target.render(cam, level)
+        for grey, eye, K, dirs in ((left, cam, rig.K1, None), (right, rig.right_from_left @ cam, rig.K2, None)):
+            expected = _grey(render_texture(scan, target.scene, eye, K, rig.image_size, dirs))
+            assert np.array_equal(np.isfinite(grey), np.isfinite(expected)) and np.isfinite(grey).mean() > 0.9
+            # float32 rounding of 0-255 values (measured 1.5e-5); a texel or a channel off is > 1
+            assert np.nanmax(np.abs(grey - expected)) < 1e-3
+
+
 def test_render_texture_refuses_a_foreign_scene(plane_scene):
     scan = plane_scene["scan"]
     with pytest.raises(InputError, match="build it from the scan"):

@@ -31,7 +31,8 @@ import numpy as np
 from .. import optioncheck as check
 from ..render import SurfaceScene, pinhole_directions
 from ..scan.mesh import ScanMesh
-from ..scan.texture import render_texture, scan_scene
+from ..errors import InputError
+from ..scan.texture import scan_scene
 from .photo import PyramidLevel, window_moments, zncc_map
 
 _GREY = np.array([0.299, 0.587, 0.114])  # RGB weights of cv2's BGR2GRAY, 0-1 -> 0-255 below
@@ -61,8 +62,6 @@ class TextureOptions:
         check.choice("measure", self.measure, ("gradient", "grey"))
         check.integer("window", self.window, 3)
         if self.window % 2 == 0:
-            from ..errors import InputError
-
             raise InputError("window", f"must be an odd number >= 3, got {self.window}")
         check.number("min_contrast", self.min_contrast, 0)
 
@@ -106,6 +105,54 @@ def _feature(grey, measure):
     return np.sqrt(gx * gx + gy * gy)
 
 
+def _weighted(rgb) -> np.ndarray:
+    """The grey of RGB values (0-255), channel by channel (no BLAS on a busy machine)."""
+    return rgb[..., 0] * _GREY[0] + rgb[..., 1] * _GREY[1] + rgb[..., 2] * _GREY[2]
+
+
+class _GreyLookup:
+    """The scan's colour at ray hits as one grey channel (0-255), what every texture
+    measure compares: the grey of a bilinear blend is the blend of the greys, so the
+    atlas (or the vertex colours) is turned grey once and each lookup gathers one
+    float32 channel instead of three bytes per corner
+    (:meth:`~servct_reg.scan.mesh.ScanMesh.colour_at` then ``_grey``, to float32 rounding)."""
+
+    def __init__(self, scan: ScanMesh):
+        if scan.triangle_uvs is not None:
+            self.atlas = _weighted(np.asarray(scan.texture, np.float64)).astype(np.float32)
+            uv = scan.triangle_uvs
+            self.uv0, self.du1, self.du2 = uv[:, 0], uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+            self.vertex_grey = None
+        else:
+            self.atlas = None
+            self.vertex_grey = _weighted(np.asarray(scan.vertex_colors, np.float64))[scan.triangles]  # (M, 3)
+
+    def __call__(self, triangle_ids, barycentric) -> np.ndarray:
+        ids = np.asarray(triangle_ids)
+        out = np.full(ids.shape, np.nan, np.float32)
+        hit = ids >= 0
+        t = ids[hit]
+        b = np.asarray(barycentric)[hit].astype(np.float64)
+        b1, b2 = b[:, 0], b[:, 1]
+        if self.atlas is None:
+            g = self.vertex_grey[t]
+            out[hit] = (1.0 - b1 - b2) * g[:, 0] + b1 * g[:, 1] + b2 * g[:, 2]
+            return out
+        u = self.uv0[t] + b1[:, None] * self.du1[t] + b2[:, None] * self.du2[t]
+        h, w = self.atlas.shape
+        col = np.clip(u[:, 0] * w - 0.5, 0.0, w - 1.0)
+        row = np.clip((1.0 - u[:, 1]) * h - 0.5, 0.0, h - 1.0)
+        r0 = np.minimum(np.floor(row).astype(np.int64), h - 2 if h > 1 else 0)
+        c0 = np.minimum(np.floor(col).astype(np.int64), w - 2 if w > 1 else 0)
+        r1, c1 = np.minimum(r0 + 1, h - 1), np.minimum(c0 + 1, w - 1)
+        fr, fc = row - r0, col - c0
+        a = self.atlas
+        top = a[r0, c0] * (1 - fc) + a[r0, c1] * fc
+        bottom = a[r1, c0] * (1 - fc) + a[r1, c1] * fc
+        out[hit] = top * (1 - fr) + bottom * fr
+        return out
+
+
 @dataclass(frozen=True, eq=False)
 class _Prepared:
     left: np.ndarray  # features of the endoscope images
@@ -139,14 +186,27 @@ class TextureTarget:
         self.scene = scene if scene is not None else scan_scene(scan_in_ct)
         self.options = options
         self._levels = weakref.WeakKeyDictionary()
+        self._grey = None
 
-    # The per-level features are a cache: a target sent to another process starts without them.
+    # The per-level features and the grey atlas are caches: a target sent to another process starts without them.
     def __getstate__(self):
-        return {k: v for k, v in self.__dict__.items() if k != "_levels"}
+        return {k: v for k, v in self.__dict__.items() if k not in ("_levels", "_grey")}
 
     def __setstate__(self, state):
         self.__dict__.update(state)
         self._levels = weakref.WeakKeyDictionary()
+        self._grey = None
+
+    def _grey_view(self, cam_from_ct, K, image_size, directions):
+        """The scan's grey (0-255, NaN where no hit) seen from one camera, and the view."""
+        if self._grey is None:
+            if self.scene.n_triangles != self.scan.n_triangles:
+                raise InputError(self.scan.source, f"the scene has {self.scene.n_triangles} triangles, the scan "
+                                                   f"{self.scan.n_triangles}: build it from the scan")
+            self._grey = _GreyLookup(self.scan)
+        # Embree's float32 hit is ample for a colour lookup (as render_texture does).
+        view = self.scene.render_view(cam_from_ct, K, image_size, directions=directions, exact=False)
+        return self._grey(view.triangle_ids, view.barycentric), view
 
     def _prepare(self, level: PyramidLevel) -> _Prepared:
         prep = self._levels.get(level)
@@ -163,10 +223,10 @@ class TextureTarget:
         and right rectified cameras of ``level`` at a left pose."""
         rig = level.stereo
         prep = self._prepare(level)
-        left = render_texture(self.scan, self.scene, cam_from_ct, rig.K1, rig.image_size, level.directions)
-        right = render_texture(self.scan, self.scene, rig.right_from_left @ np.asarray(cam_from_ct, float),
-                               rig.K2, rig.image_size, prep.right_directions)
-        return _grey(left), _grey(right)
+        left, _ = self._grey_view(cam_from_ct, rig.K1, rig.image_size, level.directions)
+        right, _ = self._grey_view(rig.right_from_left @ np.asarray(cam_from_ct, float), rig.K2, rig.image_size,
+                                   prep.right_directions)
+        return left, right
 
     def score(self, cam_from_ct, level: PyramidLevel) -> TextureScore:
         """Texture consistency of a rectified-left pose at one pyramid level.
@@ -207,6 +267,79 @@ class TextureTarget:
         zncc = total / n_good
         return TextureScore(1.0 - zncc, zncc, coverage, n_good / n_pix, seconds)
 
+    def residuals(self, cam_from_ct, level: PyramidLevel, twists=None) -> list:
+        """The texture term as least squares, for a Gauss-Newton finish (one entry per eye).
+
+        The residual of a pixel is the difference of the endoscope's and the
+        rendered scan's compared features (``options.measure``), each normalised
+        by its mean and standard deviation over the score's window, on the pixels
+        :meth:`score` uses: for normalised signals the mean squared difference is
+        ``2 (1 - ZNCC)``, so this is the score's cost to second order about the
+        match. Its derivative: the rendered texture moves with the surface, so the
+        render at a moved pose is the current one displaced by the image motion
+        ``m`` of the seen surface points (:func:`~servct_reg.align.motion.image_motion`),
+        and ``dr/dp = grad(rendered) . m``. Pixels next to the scan's edge or a depth
+        jump of it are left out of the derivative (there the render does not move
+        as one piece).
+
+        Parameters
+        ----------
+        cam_from_ct : (4, 4) array_like
+            The rectified-left pose.
+        level : PyramidLevel
+        twists : (4, 3, 4) ndarray, optional
+            The pose's camera-frame motion per parameter
+            (:func:`~servct_reg.align.motion.pose_twists`); without, no derivatives.
+
+        Returns
+        -------
+        list of (residual, usable, jacobian)
+            ``(H, W)`` float, ``(H, W)`` bool, and ``(H, W, 4)`` float or None.
+        """
+        from .motion import image_motion, jump_mask
+
+        prep = self._prepare(level)
+        o = self.options
+        rig = level.stereo
+        cam = np.asarray(cam_from_ct, float)
+        out = []
+        for cam_eye, K, dirs, image, ok in ((cam, rig.K1, level.directions, prep.left, prep.left_ok),
+                                             (rig.right_from_left @ cam, rig.K2, prep.right_directions, prep.right,
+                                              prep.right_ok)):
+            grey, view = self._grey_view(cam_eye, K, rig.image_size, dirs)
+            hit = np.isfinite(grey)
+            if o.measure == "gradient":  # the Sobel kernel must lie on the scan
+                hit = cv2.erode(hit.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
+            feat = _feature(np.where(np.isfinite(grey), grey, 0.0).astype(np.float32), o.measure)
+            weight = (hit & ok).astype(np.float32)
+            wsum = cv2.boxFilter(weight, cv2.CV_32F, (o.window, o.window), normalize=False,
+                                 borderType=cv2.BORDER_CONSTANT)
+            m_a, v_a = window_moments(image, o.window, weight)
+            m_b, v_b = window_moments(feat, o.window, weight)
+            s_a, s_b = np.sqrt(v_a), np.sqrt(v_b)
+            good = (weight > 0) & (wsum >= 0.5 * o.window**2) & (s_a >= o.min_contrast) & (s_b >= o.min_contrast)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                a_n = (image - m_a) / np.maximum(s_a, o.min_contrast)
+                b_n = (feat - m_b) / np.maximum(s_b, o.min_contrast)
+            r = a_n - b_n
+            good &= np.isfinite(r)
+            jac = None
+            if twists is not None:
+                b0 = np.where(good, b_n, 0.0).astype(np.float32)
+                gx = cv2.Sobel(b0, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+                gy = cv2.Sobel(b0, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+                eye_twists = _conjugate(twists, cam_eye @ np.linalg.inv(cam))
+                flow = image_motion(view.depth, view.directions, K, eye_twists)  # (H, W, 4, 2)
+                jac = gx[..., None] * flow[..., 0] + gy[..., None] * flow[..., 1]
+                # The Sobel kernel must lie on usable pixels, away from the scan's own depth jumps.
+                inner = cv2.erode(good.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    inverse_depth = rig.f * rig.baseline / view.depth
+                inner &= ~cv2.dilate(jump_mask(inverse_depth, 1.0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+                jac = np.where(inner[..., None], jac, np.nan)
+            out.append((r, good, jac))
+        return out
+
     def support(self, cam_from_ct, level: PyramidLevel):
         """How much the scan's texture can hold the left view at a pose.
 
@@ -229,7 +362,7 @@ class TextureTarget:
         """
         rig = level.stereo  # the left view only, and none of the score's image features
         o = self.options
-        grey = _grey(render_texture(self.scan, self.scene, cam_from_ct, rig.K1, rig.image_size, level.directions))
+        grey, _ = self._grey_view(cam_from_ct, rig.K1, rig.image_size, level.directions)
         hit = np.isfinite(grey)
         if not hit.any():
             return 0.0, 0.0
@@ -240,6 +373,17 @@ class TextureTarget:
         mean, var = window_moments(feat, o.window, inner.astype(np.float32))
         textured = inner & (np.sqrt(np.nan_to_num(var)) >= o.min_contrast)
         return float(hit.mean()), float(textured.sum() / hit.sum())
+
+
+def _conjugate(twists, eye_from_left) -> np.ndarray:
+    """The left camera's motions per parameter, seen in another camera of the rig."""
+    m = np.asarray(eye_from_left, float)
+    back = np.linalg.inv(m)
+    out = np.empty_like(twists)
+    for k, a in enumerate(twists):
+        full = np.vstack([a, [0.0, 0.0, 0.0, 0.0]])
+        out[k] = (m @ full @ back)[:3]
+    return out
 
 
 def use_texture(mode: str, has_scan: bool, texture_fraction: float | None = None,
