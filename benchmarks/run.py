@@ -29,6 +29,9 @@ import _common  # noqa: E402
 PAGES = {"bench_render": "rendering.md", "bench_ct": "ct.md", "bench_align": "alignment.md",
          "bench_check": "calibration_check.md", "bench_scan": "scan.md"}
 REGENERATE = "python benchmarks/run.py --docs docs"
+# benchmarks that also write their rows of the speed targets (``--summary FILE``: a JSON list of
+# {"target", "measured_s", "bound_s", "beside"}); run.py prints them as one table at the end
+SUMMARY = ("bench_scale",)
 
 
 def main(argv=None) -> int:
@@ -55,6 +58,10 @@ def main(argv=None) -> int:
         table = args.out / f"{script.stem}.table.md"
         table.unlink(missing_ok=True)
         extra = ["--table", str(table)] if args.docs and script.stem in PAGES else []
+        summary = args.out / f"{script.stem}.summary.json"
+        summary.unlink(missing_ok=True)
+        if script.stem in SUMMARY:
+            extra += ["--summary", str(summary)]
         proc = subprocess.run([sys.executable, str(script), *extra], capture_output=True, text=True)
         sys.stdout.write(proc.stdout)
         (args.out / f"{script.stem}.md").write_text(proc.stdout)
@@ -64,10 +71,32 @@ def main(argv=None) -> int:
         elif extra:  # a failed run publishes nothing
             _common.publish_table(args, PAGES[script.stem], script.stem, table.read_text(encoding="utf-8"),
                                   REGENERATE)
+    print_targets(args.out, [s.stem for s in scripts if s.stem in SUMMARY])
     if failed:
         print(f"\nfailed: {', '.join(failed)}", file=sys.stderr)
         return 1
     return 0
+
+
+def print_targets(out: Path, names) -> None:
+    """One table of the speed targets the benchmarks measured (their ``--summary`` rows)."""
+    import json
+
+    rows = []
+    for name in names:
+        path = out / f"{name}.summary.json"
+        if path.is_file():
+            rows += [{**r, "benchmark": name} for r in json.loads(path.read_text(encoding="utf-8"))]
+    if not rows:
+        return
+    print("\n## Speed targets\n")
+    print("| target | measured s | bound s | met | beside it | benchmark |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        bound = r.get("bound_s")
+        met = "" if bound is None else ("yes" if r["measured_s"] <= bound else "no")
+        print(f"| {r['target']} | {r['measured_s']:.1f} | {'' if bound is None else f'{bound:g}'} | {met} | "
+              f"{r.get('beside', '')} | {r['benchmark']} |")
 
 
 if __name__ == "__main__":
