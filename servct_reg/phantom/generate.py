@@ -296,7 +296,7 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
         # the anatomy, and on the rest while it finishes the true surface (the stages it runs alone).
         poses = pair_poses(rig, BOARD, SQUARE_MM, options.n_calibration_pairs, seed=_seed(seed, exp, 11))
         pairs = [(k, pose, case_dir) for k, pose in enumerate(poses)]
-        early = min(len(pairs), 2 * pool.workers) if pool.parallel else len(pairs)
+        early = min(len(pairs), 2 * pool.workers) if pool.parallel else 0  # one process: after the frames
         pair_futures = [pool.submit(_calibration_task, job) for job in pairs[:early]]
 
         rect = rig.rectify(alpha=RECTIFY_ALPHA, flags=RECTIFY_FLAGS)
@@ -319,7 +319,7 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
             states[False] = "surface_scan.ply"
         surfaces, keys = {}, {}  # fascia state -> TrueSurface; -> (surface key, tissue key)
         for fascia, surface_name in states.items():
-            rest = pairs[early:] if not surfaces else []
+            rest = pairs[early:] if pool.parallel and not surfaces else []
             mapper = pool.mapper(chunksize=8, then=lambda rest=rest: pair_futures.extend(
                 pool.submit(_calibration_task, job) for job in rest))
             surface = true_surface(anatomy, grid, surface_spacing, fascia, mapper=mapper)
@@ -369,6 +369,8 @@ def generate_phantom(out, options: PhantomOptions = PhantomOptions(), force: boo
             dataset_frames.append(done.dataset_frame)
             if scan_truth is not None:
                 done.truth_frame["ct_from_scan"] = scan_truth["ct_from_scan"]
+        if not pool.parallel:
+            pair_futures = [pool.submit(_calibration_task, job) for job in pairs]
         board_poses = []
         for future in pair_futures:
             board_pose, seconds = future.result()
