@@ -36,7 +36,7 @@ import numpy as np
 
 from . import frames
 from .errors import InputError
-from .render import HitPlanes, SurfaceScene, ViewRender
+from .render import HitPlanes, SurfaceScene, ViewRender, pinhole_directions, pinhole_directions_like
 from .stereo import RectifiedStereo
 
 
@@ -444,8 +444,13 @@ def render_reference(scene: SurfaceScene, cam_from_ct, stereo: RectifiedStereo,
     size = stereo.image_size
     ct_from_left = frames.invert(cam_from_ct)
     ct_from_right = frames.invert(right_from_ct)
-    left, planes_l = _front_faces_only(*scene.render_view_planes(cam_from_ct, stereo.K1, size), scene.source)
-    right, planes_r = _front_faces_only(*scene.render_view_planes(right_from_ct, stereo.K2, size), scene.source)
+    directions = pinhole_directions(stereo.K1, size)
+    left, planes_l = _front_faces_only(*scene.render_view_planes(cam_from_ct, stereo.K1, size, directions),
+                                       scene.source)
+    # The rectified cameras share fy and cy: the right rays differ in x only.
+    directions = pinhole_directions_like(directions, stereo.K2)
+    right, planes_r = _front_faces_only(*scene.render_view_planes(right_from_ct, stereo.K2, size, directions),
+                                        scene.source)
 
     disparity = stereo.depth_to_disparity(left.depth)
     disparity_right = stereo.depth_to_disparity(right.depth)

@@ -123,6 +123,27 @@ class ViewRender:
         return self.depth[..., None] * self.directions
 
 
+def pinhole_directions_like(directions, K) -> np.ndarray:
+    """:func:`pinhole_directions` of ``K`` from those of another camera with the same
+    second row (fy, cy): the same bytes, only the x components recomputed (the
+    rectified pair's right camera from its left one).
+
+    Raises
+    ------
+    ValueError
+        When the second rows of the two intrinsic matrices differ.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    y = directions[..., 1]
+    h, w = y.shape
+    if not (np.all(y[:, 0] == (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1])):
+        raise ValueError("directions of a camera with another fy or cy")
+    out = directions.copy()
+    u = np.broadcast_to(np.arange(w, dtype=np.float64), (h, w))
+    out[..., 0] = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return out
+
+
 def pinhole_directions(K, image_size) -> np.ndarray:
     """Camera-frame ray directions (z = 1) through every pixel centre.
 
@@ -353,14 +374,14 @@ class SurfaceScene:
         """
         return self._render_view(cam_from_ct, K, image_size, directions, exact, planes=False)[0]
 
-    def render_view_planes(self, cam_from_ct, K, image_size) -> tuple[ViewRender, HitPlanes]:
+    def render_view_planes(self, cam_from_ct, K, image_size, directions=None) -> tuple[ViewRender, HitPlanes]:
         """:meth:`render_view` (exact), and the :class:`HitPlanes` of its hits.
 
         The reference maps use the planes to decide which side of each hit triangle
         the other camera is on, and how the triangle's plane runs along an image row
         (paper section 2.8), without a pass over all triangles.
         """
-        return self._render_view(cam_from_ct, K, image_size, None, True, planes=True)
+        return self._render_view(cam_from_ct, K, image_size, directions, True, planes=True)
 
     def _render_view(self, cam_from_ct, K, image_size, directions, exact, planes):
         cam_from_ct = frames.validate_rigid(cam_from_ct, "cam_from_ct")

@@ -9,7 +9,7 @@ import trimesh
 import analytic
 from servct_reg import frames
 from servct_reg.errors import InputError
-from servct_reg.render import SurfaceScene, pinhole_directions
+from servct_reg.render import SurfaceScene, pinhole_directions, pinhole_directions_like
 
 K = np.array([[1000.0, 0, 360.25], [0, 1010.0, 288.75], [0, 0, 1]])
 
@@ -123,3 +123,16 @@ def test_render_view_planes_give_the_hit_planes_and_the_same_view():
     # the numerator's sign is SurfaceScene.facing of the camera centre, triangle by triangle
     facing = scene.facing(ct_from_cam[:3, 3])[view.triangle_ids.ravel()[planes.index]]
     assert np.array_equal(planes.numerator < 0, facing)
+
+
+def test_pinhole_directions_like_another_camera_of_the_rectified_pair():
+    # Ground truth: pinhole_directions itself (and cv2.projectPoints above). The right camera of a
+    # rectified pair shares fy and cy: its rays are the left ones with x recomputed, to the bit.
+    K2 = K.copy()
+    K2[0, 2] -= 7.75
+    left = pinhole_directions(K, (720, 576))
+    assert np.array_equal(pinhole_directions_like(left, K2), pinhole_directions(K2, (720, 576)))
+    K3 = K2.copy()
+    K3[1, 2] += 0.5
+    with pytest.raises(ValueError, match="another fy or cy"):
+        pinhole_directions_like(left, K3)
