@@ -1,15 +1,22 @@
 """Benchmark: reference rendering of one 720x576 frame on a ~1 M-triangle mesh.
 
-Ours: servct_reg.reference.render_reference (Open3D RaycastingScene; left and right
-depth, disparity, both occlusion maps with the exact visibility test).
-Alternative, measured in the same run: the same computation with trimesh's Embree
-ray interface (embreex): first hits for both views, then, for every reference
-point, a first-hit cast from the other camera compared with the point's distance.
-The two must agree (checked and printed) for the ratio to mean anything.
+Measured in the same run, round-robin (each repeat runs every implementation once, so
+load on the shared machine falls on all of them alike), as medians and as ratios to one
+view cast (``SurfaceScene.render_view``, the floor: a reference needs two):
 
-Prints medians over repeated runs and the ratio; machines are noisy, so read the
-ratio rather than the absolute figure. The printout is the report docs/rendering.md
-shows (``--table FILE`` also writes it there for ``benchmarks/run.py --docs``).
+* servct_reg.reference.render_reference with the default visibility ("hybrid": exact
+  segments cast only where the other view's depth cannot settle the pixel);
+* the same with visibility="exact" (a segment cast for every reference point, the
+  hybrid test's oracle);
+* the exact computation with trimesh's Embree ray interface (embreex): first hits for
+  both views, then, for every reference point, a first-hit cast from the other camera
+  compared with the point's distance.
+
+The report also gives the hybrid test's agreement with the exact one on the frame
+(occlusion codes, per image; depth and disparity must be byte-identical), the share of
+pixels whose segment it cast, and the exact test's agreement with trimesh. Machines are
+noisy: read the ratios. The printout is the report docs/rendering.md shows
+(``--table FILE`` also writes it there for ``benchmarks/run.py --docs``).
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from servct_reg import frames
-from servct_reg.reference import Occlusion, render_reference
+from servct_reg.reference import Occlusion, ReferenceOptions, render_reference
 from servct_reg.render import SurfaceScene, pinhole_directions
 from servct_reg.stereo import RectifiedStereo
 
@@ -37,7 +44,8 @@ def terrain_mesh(n: int = 708):
     Z = 105 + 8 * np.sin(X / 7) * np.cos(Y / 9) + 4 * np.sin(X / 2.3 + Y / 3.1)
     # a steep-sided fold 14 mm proud of the surface that hides a band from each eye
     step = lambda x: 1 / (1 + np.exp(-x / 0.05))  # noqa: E731
-    Z -= 14 * (step(X - 2) - step(X - 10)) * step(40 - np.abs(Y))
+    with np.errstate(over="ignore"):  # exp overflows to inf far from the fold: the step is 0 or 1 there
+        Z -= 14 * (step(X - 2) - step(X - 10)) * step(40 - np.abs(Y))
     V = np.stack([X, Y, Z], -1).reshape(-1, 3)
     i = np.arange(n - 1)
     rows, cols = np.meshgrid(i, i)
@@ -97,13 +105,24 @@ def reference_trimesh(intersector, cam_from_ct, stereo):
     return out["left"][0], out["right"][0], disparity, codes["left"], codes["right"]
 
 
-def median_ms(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times), times
+def round_robin(fns, repeats, fewer=(), fewer_repeats=3):
+    """Run each function once per round, ``repeats`` rounds (those in ``fewer`` only in the
+    first ``fewer_repeats``). Returns the median wall-clock and CPU milliseconds of each
+    (CPU: this process, all its threads; on a shared machine it counts the work done
+    rather than the waiting) and the number of runs."""
+    wall = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
+    for i in range(repeats):
+        for name, fn in fns.items():
+            if name in fewer and i >= fewer_repeats:
+                continue
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn()
+            wall[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.process_time() - c0) * 1e3)
+    median = statistics.median
+    return ({n: median(t) for n, t in wall.items()}, {n: median(t) for n, t in cpu.items()},
+            {n: len(t) for n, t in wall.items()})
 
 
 def main(argv=None):
@@ -131,32 +150,65 @@ def main(argv=None):
     intersector.intersects_first(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))  # builds the BVH
     build_alt = time.perf_counter() - t0
 
-    ref = render_reference(scene, cam_from_ct, stereo)  # warm-up, and the outputs to compare
+    exact_options = ReferenceOptions(visibility="exact")
+    fns = {
+        "cast": lambda: scene.render_view(cam_from_ct, stereo.K1, stereo.image_size),
+        "hybrid": lambda: render_reference(scene, cam_from_ct, stereo),
+        "exact": lambda: render_reference(scene, cam_from_ct, stereo, exact_options),
+        "trimesh": lambda: reference_trimesh(intersector, cam_from_ct, stereo),
+    }
+    # Warm-up, and the outputs to compare; the hybrid run counts the segments it casts.
+    cast_sizes = []
+    segment_blocked = scene.segment_blocked
+    scene.segment_blocked = lambda o, t, tol: (cast_sizes.append(len(t)), segment_blocked(o, t, tol))[1]
+    hybrid = render_reference(scene, cam_from_ct, stereo)
+    del scene.segment_blocked
+    exact = render_reference(scene, cam_from_ct, stereo, exact_options)
     alt = reference_trimesh(intersector, cam_from_ct, stereo)
-    both = np.isfinite(ref.depth_left) & np.isfinite(alt[0])
-    depth_diff = np.abs(ref.depth_left[both] - alt[0][both]).max()
-    agree_l = np.mean(ref.occlusion_left == alt[3]) * 100
-    agree_r = np.mean(ref.occlusion_right == alt[4]) * 100
+    fns["cast"]()
+    identical = all(np.array_equal(getattr(hybrid, k), getattr(exact, k), equal_nan=True)
+                    for k in ("depth_left", "depth_right", "disparity"))
+    if not identical:
+        raise SystemExit("bench_render: hybrid and exact depth or disparity differ")
+    agree_hybrid = [np.mean(getattr(hybrid, f"occlusion_{s}") == getattr(exact, f"occlusion_{s}")) * 100
+                    for s in ("left", "right")]
+    differ_hybrid = [int(np.sum(getattr(hybrid, f"occlusion_{s}") != getattr(exact, f"occlusion_{s}")))
+                     for s in ("left", "right")]
+    n_px = stereo.width * stereo.height
+    cast_share = sum(cast_sizes) / (2 * n_px) * 100
+    both = np.isfinite(exact.depth_left) & np.isfinite(alt[0])
+    depth_diff = np.abs(exact.depth_left[both] - alt[0][both]).max()
+    agree_l = np.mean(exact.occlusion_left == alt[3]) * 100
+    agree_r = np.mean(exact.occlusion_right == alt[4]) * 100
 
-    ours, _ = median_ms(lambda: render_reference(scene, cam_from_ct, stereo), args.repeats)
-    theirs, _ = median_ms(lambda: reference_trimesh(intersector, cam_from_ct, stereo), max(3, args.repeats // 2))
-    cast_only, _ = median_ms(lambda: scene.render_view(cam_from_ct, stereo.K1, stereo.image_size), args.repeats)
+    med, cpu, runs = round_robin(fns, args.repeats, fewer=("trimesh",), fewer_repeats=max(3, args.repeats // 2))
+    ratio = {name: m / med["cast"] for name, m in med.items()}
+    cpu_ratio = {name: m / cpu["cast"] for name, m in cpu.items()}
 
-    occluded = np.mean(ref.occlusion_left == Occlusion.OCCLUDED) * 100
+    occluded = np.mean(exact.occlusion_left == Occlusion.OCCLUDED) * 100
     report = "\n".join([
-        f"720x576, {len(F):,} triangles ({occluded:.1f} % of left pixels occluded); medians of {args.repeats} "
-        f"(servct_reg, one view) and {max(3, args.repeats // 2)} (trimesh) runs. Scene build, once per mesh: "
-        f"ours {build_ours * 1e3:.0f} ms, trimesh+embreex {build_alt * 1e3:.0f} ms. Agreement: depth max "
-        f"|diff| {depth_diff:.1e} mm, occlusion codes equal on {agree_l:.3f} % (L), {agree_r:.3f} % (R) of the pixels.",
+        f"720x576, {len(F):,} triangles ({occluded:.1f} % of left pixels occluded); medians of {runs['cast']} "
+        f"round-robin runs ({runs['trimesh']} for trimesh). Scene build, once per mesh: ours "
+        f"{build_ours * 1e3:.0f} ms, trimesh+embreex {build_alt * 1e3:.0f} ms.",
         "",
-        "| implementation | median ms per frame |",
-        "|---|---|",
-        f"| servct_reg (Open3D `RaycastingScene`) | {ours:.0f} |",
-        f"| trimesh + embreex | {theirs:.0f} |",
-        f"| one Open3D view cast alone (`render_view`) | {cast_only:.0f} |",
+        "| implementation | median ms per frame | x one view cast | median CPU ms | x one view cast (CPU) |",
+        "|---|---|---|---|---|",
+        *(f"| {label} | {med[name]:.0f} | {ratio[name]:.2f} | {cpu[name]:.0f} | {cpu_ratio[name]:.2f} |"
+          for name, label in (("cast", "one Open3D view cast (`render_view`)"),
+                              ("hybrid", "`render_reference`, hybrid visibility (default)"),
+                              ("exact", "`render_reference`, exact visibility (every segment cast)"),
+                              ("trimesh", "trimesh + embreex, exact"))),
         "",
-        f"ratio: {theirs / ours:.1f}x faster than trimesh + embreex, in the same run "
-        f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at its end).",
+        f"Hybrid against exact on this frame: occlusion codes equal on {agree_hybrid[0]:.4f} % (L), "
+        f"{agree_hybrid[1]:.4f} % (R) of the pixels ({differ_hybrid[0]} and {differ_hybrid[1]} differ); depth and "
+        f"disparity byte-identical; segments cast for {cast_share:.1f} % of the pixels (exact: every pixel with a "
+        f"reference inside the other image). Exact against trimesh: depth max |diff| {depth_diff:.1e} mm, occlusion "
+        f"codes equal on {agree_l:.3f} % (L), {agree_r:.3f} % (R).",
+        "",
+        f"Hybrid {med['exact'] / med['hybrid']:.1f}x faster than exact and "
+        f"{med['trimesh'] / med['hybrid']:.1f}x faster than trimesh + embreex, in the same run "
+        f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at its end). CPU time counts every "
+        f"thread of this process (Embree casts on all cores, the NumPy bookkeeping on one).",
     ])
     print(report)
     if args.table:
