@@ -24,8 +24,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--alignment", choices=("auto", "manual", "both"), default=None,
                         help="automatic multi-start alignment (default), the case's manual alignments, or both pooled")
     parser.add_argument("--no-overlays", action="store_true", help="do not write overlay images")
-    parser.add_argument("--visibility", choices=("exact", "depth"), default=None,
-                        help="occlusion test: exact ray casting (default) or the paper's depth comparison")
+    parser.add_argument("--visibility", choices=("hybrid", "exact", "depth"), default=None,
+                        help="occlusion test: hybrid (default: the exact ray test, cast only where the depth "
+                             "comparison is ambiguous), exact (a ray for every pixel) or depth (the paper's "
+                             "comparison)")
     parser.add_argument("--texture", choices=("auto", "on", "off"), default=None,
                         help="use the case's textured scan in the alignment: auto (default: where the view "
                              "itself lacks texture and the scan's texture covers it), on, or off")
