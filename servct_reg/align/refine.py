@@ -36,7 +36,7 @@ a pixel does not pass: a line search along each step's direction (``line_search`
 takes it up to 16 times as far while the cost keeps falling.
 
 ``RefineOptions(derivatives="renders", line_search=0, normalise="images",
-tolerance_px=0.005)`` is the earlier method (images normalised once each,
+tolerance_px=0.005, cost_tolerance=0)`` is the earlier method (images normalised once each,
 finite differences, no line search), kept to measure against.
 """
 
@@ -73,6 +73,10 @@ class RefineOptions:
     tolerance_px : float
         Stop when a step moves the view by less than this (full-resolution px;
         with a line search, no render is spent on a step below it).
+    cost_tolerance : float
+        Stop when an iteration lowers the cost by less than this share of it (the
+        objective's flat floor, where steps of a tenth of a pixel wander about the
+        minimum; 0: never, the earlier method).
     derivatives : str
         "analytic" (from the hit triangles' planes, no extra render) or
         "renders" (finite differences over ``derivative_px``, four renders per
@@ -102,6 +106,7 @@ class RefineOptions:
     derivatives: str = "analytic"
     line_search: int = 4
     normalise: str = "windows"
+    cost_tolerance: float = 1e-4
 
     def __post_init__(self):
         check.integer("iterations", self.iterations, 0)
@@ -111,6 +116,7 @@ class RefineOptions:
         check.choice("derivatives", self.derivatives, ("analytic", "renders"))
         check.integer("line_search", self.line_search, 0)
         check.choice("normalise", self.normalise, ("windows", "images"))
+        check.number("cost_tolerance", self.cost_tolerance, 0)
 
 
 def _normalise(image, window, min_std):
@@ -298,6 +304,7 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
         if not c_t < c_0:
             return None
         state["cost"] = full_cost(state)
+        state["gain"] = (c_0 - c_t) / max(c_0, 1e-12)
         return state
 
     tex_scale = None
@@ -364,7 +371,7 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
                 if state is not None:
                     break
             if state is not None:
-                start, current = params, state
+                start, current, gain = params, state, state["gain"]
                 # The stereo residual is large (the CT surface is not the anatomy), so
                 # Gauss-Newton under-steps along the objective's valleys: go on along
                 # the same direction while the cost keeps falling.
@@ -372,7 +379,7 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
                     further = attempt(start + 2 * factor * delta, current, pixels)
                     if further is None:
                         break
-                    current, factor = further, 2 * factor
+                    current, factor, gain = further, 2 * factor, gain + further["gain"]
                 boost = factor
                 moved = current["params"] - start
                 params = current["params"]
@@ -385,7 +392,7 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
             converged = True
             break
         view0, d0, r, ok, x_r, tex0 = (current[k] for k in ("view", "d", "r", "ok", "x_r", "tex"))
-        if np.max(np.abs(moved * scales)) < options.tolerance_px:
+        if np.max(np.abs(moved * scales)) < options.tolerance_px or gain < options.cost_tolerance:
             converged = True
             break
     cost = current["cost"]
