@@ -108,7 +108,17 @@ class FrameResult:
         return self.frame.id
 
 
-def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: BuildOptions, texture=None):
+def _start_events(progress):
+    """``align_multistart``'s per-start callback as the build's progress events (one per start)."""
+    if progress is None:
+        return None
+    from ..progress import START_EVENT
+
+    return lambda number, n_starts, alignment: progress(START_EVENT, start=number, cost=float(alignment.cost))
+
+
+def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: BuildOptions, texture=None,
+                progress=None):
     """The frame's alignments (manual, automatic or both pooled): poses, costs, the
     automatic ones, and each pose's scan-texture ZNCC (None without texture).
 
@@ -129,7 +139,7 @@ def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: B
             costs.append(cost)
     if options.alignment in ("auto", "both"):
         automatic = align_multistart(geometry.scene, left, right, stereo, geometry.pose, options.align,
-                                     texture=texture)
+                                     texture=texture, progress=_start_events(progress))
         poses += [a.cam_from_ct for a in automatic]
         costs += [a.cost if a.objective is None else a.objective for a in automatic]
         zncc += [a.texture_zncc for a in automatic]
@@ -341,7 +351,7 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
         lap("scan registration")
     target = stage.target if decision is not None and decision.used else None
     aligned = stages("alignment", lambda: dict(zip(("poses", "costs", "automatic", "zncc"), _alignments(
-        inputs, geometry, left, right, stereo, options, texture=target))))
+        inputs, geometry, left, right, stereo, options, texture=target, progress=progress))))
     poses, costs, automatic, texture_zncc = (aligned[k] for k in ("poses", "costs", "automatic", "zncc"))
     lap("alignment")
 
