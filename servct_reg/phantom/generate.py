@@ -38,7 +38,7 @@ from ..dataset import Experiment, Frame, ReferenceMaps, write_dataset
 from ..errors import InputError
 from ..markups import write_marks
 from ..outputs import atomic_dir, atomic_file, refuse_existing
-from ..reference import render_reference
+from ..reference import ReferenceOptions, render_reference
 from .anatomy import make_anatomy
 from .case import case_toml, write_case_toml
 from .chessboard import pair_poses, render_chessboard_pairs, render_numbered_pair
@@ -559,7 +559,8 @@ def _frame_task(job: _FrameJob) -> _FrameDone:
     lap("images")
 
     cam_from_ct = rect.rect_from_raw_left @ pose.left_raw_from_ct
-    reference = render_reference(scene, cam_from_ct, rect.stereo)
+    # the exact visibility test, not the build's default hybrid shortcut: the truth is its oracle
+    reference = render_reference(scene, cam_from_ct, rect.stereo, ReferenceOptions(visibility="exact"))
     left_rect, right_rect = rect.rectify_pair(pair.left_bgr, pair.right_bgr)
     dataset_frame = Frame(frame_id, left_rect, right_rect, rect.stereo,
                           {"CT": ReferenceMaps.from_reference(reference)})
