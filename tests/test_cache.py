@@ -96,6 +96,20 @@ def test_a_rerun_reads_every_stage_back_and_writes_the_same_bytes(cold, warm, sm
             assert np.array_equal(fa.uncertainty.disparity_std, fb.uncertainty.disparity_std, equal_nan=True)
 
 
+def test_a_case_folder_moved_elsewhere_reads_every_stage_back(warm, small_build, tmp_path):
+    """Keys hold the inputs' bytes, not their paths: the Experiment 2 case (CT, edits, marks,
+    images, chessboards and its textured scan) copied to another folder hits every stage."""
+    moved = tmp_path / "moved"
+    shutil.copytree(small_build.case_paths[1].parent, moved)
+    cache = warm.cache.fork()
+    built = build_dataset([moved / small_build.case_paths[1].name], tmp_path / "out", small_build.options,
+                          cache=cache)
+    record = _records(built)[2]
+    assert "scan_registration" in record and "texture_decision" in record
+    assert all(c == {"hits": 1, "misses": 0} for c in record.values()), record
+    assert cache.record()["scan"] == {"hits": 1, "misses": 0}
+
+
 def _move_left_camera_mark(marks_path, dx_mm):
     doc = json.loads(marks_path.read_text())
     points = doc["markups"][0]["controlPoints"]

@@ -10,7 +10,7 @@ registration do not depend on the marks).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -235,7 +235,8 @@ def frame_keys(cache: StageCache, inputs: FrameInputs, calibration: StereoCalibr
     decision = None
     if scan is not None:
         k["scan_registration"] = cache.key(
-            "scan_registration", surface=k["surface"], scan=value_digest(scan),
+            # the scan's content, not the path it was read from (a moved case folder still hits)
+            "scan_registration", surface=k["surface"], scan=value_digest(replace(scan, source="")),
             landmarks=None if scan_landmarks is None else value_digest(tuple(scan_landmarks)),
             registration=options.registration, texture_options=options.texture_options)
         decision = k["texture_decision"] = cache.key(
