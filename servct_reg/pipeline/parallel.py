@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from .. import optioncheck
 from ..errors import InputError
@@ -195,8 +195,10 @@ def _plain(info: dict) -> dict:
     return {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in info.items()}
 
 
-def _run_on_worker(task: FrameTask, threads: int | None, cache, with_progress: bool):
-    """What a Dask worker runs for one frame."""
+def _run_on_worker(task: FrameTask, scan, threads: int | None, cache, with_progress: bool):
+    """What a Dask worker runs for one frame (``scan``: the case's scan, sent once per case)."""
+    if scan is not None:
+        task = replace(task, scan=scan)
     if threads is None:  # a remote worker: its own cores among its thread slots
         from distributed import get_worker
 
@@ -331,11 +333,16 @@ def _run_on_dask(tasks, execution, cache, progress):
     with _client(execution) as client:
         if progress is not None:
             client.subscribe_topic(PROGRESS_TOPIC, lambda event: progress.event(**_event(event[1])))
-        futures = {}
+        futures, scans = {}, {}
         for task in tasks:
             log.info("%s: %s (submitted)", task.label, task.inputs.ct.name)
-            future = client.submit(_run_on_worker, task, threads, cache, progress is not None,
-                                   key=f"servct-reg-{task.label}", pure=False, retries=0)
+            scan = None
+            if task.scan is not None:  # a scan is ~100 MB: to the cluster once per case, not in every task
+                if id(task.scan) not in scans:
+                    scans[id(task.scan)] = client.scatter(task.scan, hash=False)
+                scan = scans[id(task.scan)]
+            future = client.submit(_run_on_worker, replace(task, scan=None), scan, threads, cache,
+                                   progress is not None, key=f"servct-reg-{task.label}", pure=False, retries=0)
             futures[future] = task
         try:
             for future in as_completed(list(futures)):
