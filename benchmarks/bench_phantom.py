@@ -83,6 +83,7 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--child", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--table", type=Path, help="also write the table (Markdown) to this file")
+    parser.add_argument("--summary", type=Path, help="also write the speed target's row as JSON to this file")
     args = parser.parse_args(argv)
     if args.child:
         return _child(args)
@@ -125,6 +126,12 @@ def main(argv=None) -> int:
     print(table)
     if args.table:
         args.table.write_text(table + "\n", encoding="utf-8")
+    if args.summary:
+        rows = [{"target": f"phantom, Experiment {args.experiment}, {args.frames} frames ({args.preset} preset)",
+                 "measured_s": round(med(DEFAULT, "wall"), 1), "bound_s": 180 if args.frames == 8 else None,
+                 "beside": f"one process {med(alt, 'wall'):.0f} s: {med(alt, 'wall') / med(DEFAULT, 'wall'):.2f}x; "
+                           f"same bytes: {len(hashes) == 1}"}]
+        args.summary.write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
     return 0 if len(hashes) == 1 else 1
 
 

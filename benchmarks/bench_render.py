@@ -22,6 +22,7 @@ noisy: read the ratios. The printout is the report docs/rendering.md shows
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -130,6 +131,7 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--grid", type=int, default=708, help="height-field side; 708 gives ~1.0 M triangles")
     parser.add_argument("--table", type=Path, help="also write the report (Markdown) to this file")
+    parser.add_argument("--summary", type=Path, help="also write the speed target's row as JSON to this file")
     args = parser.parse_args(argv)
 
     import trimesh
@@ -213,6 +215,12 @@ def main(argv=None):
     print(report)
     if args.table:
         args.table.write_text(report + "\n", encoding="utf-8")
+    if args.summary:
+        rows = [{"target": "reference render, hybrid visibility (bound: 2.5 view casts)",
+                 "measured_s": round(med["hybrid"] / 1e3, 4), "bound_s": round(2.5 * med["cast"] / 1e3, 4),
+                 "beside": f"{ratio['hybrid']:.2f} view casts ({med['cast']:.0f} ms each); exact visibility "
+                           f"{ratio['exact']:.2f}; codes equal on {min(agree_hybrid):.4f} % against exact"}]
+        args.summary.write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
     return 0
 
 

@@ -27,11 +27,12 @@ import _common  # noqa: E402
 
 # benchmark -> the page (in --docs) whose table it measures; the table's marker name is the benchmark's
 PAGES = {"bench_render": "rendering.md", "bench_ct": "ct.md", "bench_align": "alignment.md",
-         "bench_check": "calibration_check.md", "bench_scan": "scan.md"}
+         "bench_check": "calibration_check.md", "bench_scan": "scan.md", "bench_phantom": "phantom.md",
+         "bench_scale": "scale.md"}
 REGENERATE = "python benchmarks/run.py --docs docs"
 # benchmarks that also write their rows of the speed targets (``--summary FILE``: a JSON list of
 # {"target", "measured_s", "bound_s", "beside"}); run.py prints them as one table at the end
-SUMMARY = ("bench_scale",)
+SUMMARY = ("bench_render", "bench_align", "bench_phantom", "bench_scale")
 
 
 def main(argv=None) -> int:
@@ -95,8 +96,13 @@ def print_targets(out: Path, names) -> None:
     for r in rows:
         bound = r.get("bound_s")
         met = "" if bound is None else ("yes" if r["measured_s"] <= bound else "no")
-        print(f"| {r['target']} | {r['measured_s']:.1f} | {'' if bound is None else f'{bound:g}'} | {met} | "
+        print(f"| {r['target']} | {_seconds(r['measured_s'])} | {'' if bound is None else _seconds(bound)} | {met} | "
               f"{r.get('beside', '')} | {r['benchmark']} |")
+
+
+def _seconds(x: float) -> str:
+    """Seconds with a useful precision: 1005.3 -> "1005.3", 0.2374 -> "0.237"."""
+    return f"{x:.1f}" if x >= 10 else f"{x:.3g}"
 
 
 if __name__ == "__main__":
