@@ -120,23 +120,26 @@ def main(argv=None):
             phantom = generate_phantom(Path(tmp) / "phantom", PhantomOptions(experiment=2, frames=1, seed=0,
                                                                            preset="full")).root
         frame = Frame(phantom, args.frame)
-    searches = {"default": AlignOptions(n_starts=args.starts), "classic": AlignOptions.classic(n_starts=args.starts)}
+    # the default; the set ending once 3 starts agree (AlignOptions.stop_agreeing, off by default); the classic search
+    searches = {"default": AlignOptions(n_starts=args.starts),
+                "default, stop at 3 agreeing": AlignOptions(n_starts=args.starts, stop_agreeing=3),
+                "classic": AlignOptions.classic(n_starts=args.starts)}
     cases = [False] + ([True] if frame.target is not None and not args.no_texture else [])
     results = {}
     for texture in cases:
-        for name, options in searches.items():  # the two searches back to back: the same load
+        for name, options in searches.items():  # the searches back to back: the same load
             results[texture, name] = measure(frame, options, texture)
             r = results[texture, name]
             print(f"# texture {'on' if texture else 'off'}, {name}: {r['seconds']:.1f} s, {r['n']} starts, "
                   f"{r['rays'] / 1e6:.1f} M rays per start, load {r['load'][0]:.1f}-{r['load'][1]:.1f}", flush=True)
-    lines = [f"| texture | search | {args.starts} starts s | per start s (median) | rays per start (M): by level "
-             "| share rendering "
+    lines = [f"| texture | search | the {args.starts}-start set s (starts run) | per start s (median) "
+             "| rays per start (M): by level | share rendering "
              "| rotation error deg | shift error mm | pose-only RMS px | whole image: median px | RMS px | Bad3 % "
              "| spread px |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (texture, name), r in results.items():
         by_level = ", ".join(f"{_scale(lv)} {n / 1e6:.1f}" for lv, n in r["level_rays"].items())
-        lines.append(f"| {'on' if texture else 'off'} | {name} | {r['seconds']:.1f} | {r['per_start']:.2f} "
+        lines.append(f"| {'on' if texture else 'off'} | {name} | {r['seconds']:.1f} ({r['n']}) | {r['per_start']:.2f} "
                      f"| {r['rays'] / 1e6:.1f}: {by_level} | {100 * r['render_share']:.0f} % | {r['rotation_deg']:.3f} "
                      f"| {r['shift_mm']:.3f} | {r['pose_only_rms']:.3f} | {r['median']:.3f} | {r['rms']:.2f} "
                      f"| {r['bad3']:.2f} | {r['spread']:.3f} |")
@@ -156,12 +159,15 @@ def main(argv=None):
     if args.table:
         args.table.write_text(table + "\n", encoding="utf-8")
     if args.summary:
+        early = "default, stop at 3 agreeing"
         rows = [{"target": f"{args.starts}-start alignment, texture {'on' if t else 'off'}",
                  "measured_s": round(results[t, "default"]["seconds"], 1), "bound_s": 20 if t == cases[-1] else None,
                  "beside": f"classic search {results[t, 'classic']['seconds']:.1f} s ({ratio(t, 'seconds'):.1f}x); "
                            f"whole-image median {results[t, 'default']['median']:.3f} px "
                            f"(classic {results[t, 'classic']['median']:.3f}), RMS {results[t, 'default']['rms']:.2f} "
-                           f"({results[t, 'classic']['rms']:.2f})"}
+                           f"({results[t, 'classic']['rms']:.2f}); stopping once 3 agree "
+                           f"{results[t, early]['seconds']:.1f} s ({results[t, early]['n']} starts), median "
+                           f"{results[t, early]['median']:.3f} px, RMS {results[t, early]['rms']:.2f}"}
                 for t in cases]
         args.summary.write_text(json.dumps(rows, indent=2) + "\n", encoding="utf-8")
     return 0
