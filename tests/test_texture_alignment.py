@@ -8,6 +8,7 @@ lit by the scanner's own light from elsewhere. The plane has no shape to align
 on: stereo photo-consistency fixes its depth and slant, not a slide within it.
 """
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -157,6 +158,48 @@ def test_texture_target_renders_the_grey_of_the_scan_colours(plane_scene):
             assert np.array_equal(np.isfinite(grey), np.isfinite(expected)) and np.isfinite(grey).mean() > 0.9
             # float32 rounding of 0-255 values (measured 1.5e-5); a texel or a channel off is > 1
             assert np.nanmax(np.abs(grey - expected)) < 1e-3
+
+
+def test_texture_derivative_leaves_out_the_scans_depth_jumps(plane_scene, plane_pyramid):
+    """A raised square patch 8 mm in front of the plane gives the scan a depth jump along
+    its outline; next to it the rendered texture does not move as one piece, so the
+    Gauss-Newton finish's derivative must be left out there (NaN) and kept elsewhere.
+    The jump is found here from the scan's own render (neighbouring depths more than
+    2 mm apart), not with the target's code."""
+    from servct_reg.align.motion import pose_twists
+
+    s = plane_scene
+    V, F, uvs = plane_mesh()
+    n_plane = len(V)
+    a = np.linspace(-12.0, 12.0, 5)
+    A, B = np.meshgrid(a, a)
+    patch = ORIGIN + A.reshape(-1, 1) * E1 + B.reshape(-1, 1) * E2 + 8.0 * NORMAL
+    i = np.arange(4)
+    rows, cols = np.meshgrid(i, i)
+    q = (rows * 5 + cols).ravel()
+    Fp = np.concatenate([np.stack([q, q + 5, q + 1], 1), np.stack([q + 1, q + 5, q + 6], 1)])
+    uv_p = (np.stack([A.ravel(), B.ravel()], 1) + HALF) / (2 * HALF)
+    scan = ScanMesh(frames.apply(s["ct_from_cam"], np.vstack([V, patch])), np.vstack([F, Fp + n_plane]),
+                    np.concatenate([uvs, uv_p[Fp]]), atlas())
+    target = TextureTarget(scan)
+    pose = ConstrainedPose(s["truth"], s["axis"])
+    level = plane_pyramid[0]
+    (residual, usable, jac), _ = target.residuals(s["truth"], level, pose_twists(pose, np.zeros(4)))
+    depth = target.scene.render_view(s["truth"], level.stereo.K1, level.stereo.image_size).depth
+    jump = np.zeros(depth.shape, bool)
+    for axis in (0, 1):
+        step = np.abs(np.diff(depth, axis=axis)) > 2.0
+        lo = [slice(None)] * 2
+        hi = [slice(None)] * 2
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        jump[tuple(lo)] |= step
+        jump[tuple(hi)] |= step
+    assert jump.sum() > 100  # the patch's outline is in view
+    near = cv2.dilate(jump.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert not np.isfinite(jac[near]).any()
+    inside = cv2.erode(usable.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
+    far = inside & ~(cv2.dilate(jump.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+    assert far.sum() > 1000 and np.isfinite(jac[far]).all()
 
 
 def test_render_texture_refuses_a_foreign_scene(plane_scene):

@@ -335,7 +335,8 @@ class TextureTarget:
                 inner = cv2.erode(good.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
                 with np.errstate(invalid="ignore", divide="ignore"):
                     inverse_depth = rig.f * rig.baseline / view.depth
-                inner &= ~cv2.dilate(jump_mask(inverse_depth, 1.0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+                near_jump = cv2.dilate(jump_mask(inverse_depth, 1.0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+                inner &= ~near_jump
                 jac = np.where(inner[..., None], jac, np.nan)
             out.append((r, good, jac))
         return out
