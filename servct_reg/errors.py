@@ -30,6 +30,11 @@ class InputError(ValueError):
         message = self.problem if self.source is None else f"{self.source}: {self.problem}"
         super().__init__(message)
 
+    def __reduce__(self):
+        # Rebuilt from its two parts (not the joined message), so that it crosses a
+        # process boundary (a Dask worker's failure) as itself.
+        return type(self), (self.source, self.problem)
+
 
 def listed(names, limit: int = LISTED) -> str:
     """The first ``limit`` names joined by commas, and how many more: ``"a, b, c and 4 more"``.

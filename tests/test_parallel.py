@@ -1,6 +1,6 @@
 """Frames as tasks on Dask: the same bytes as the in-process build, failures named, progress.
 
-Ground truth here is the in-process build itself (``--jobs 1``, the session's
+Ground truth here is the in-process build itself (``--jobs 1``, the test run's
 ``small_build``): a build on a LocalCluster of two worker processes, and one on
 a real ``dask scheduler`` with two ``dask worker`` processes started on
 loopback by the test, must write the same bytes in every file but
@@ -145,17 +145,21 @@ def _label(case_toml) -> str:
     return f"{case.name} frame {case.frames[0].id:03d}"
 
 
-@pytest.mark.parametrize("jobs", [1, 2])
-def test_a_failing_frame_names_itself_and_nothing_is_written(small_build, broken_case, tmp_path, jobs):
-    out = tmp_path / "out"
-    with pytest.raises(FrameFailed) as info:
-        build_dataset([broken_case, small_build.case_paths[0]], out, small_build.options,
-                      execution=ExecutionOptions(jobs=jobs))
-    message = str(info.value)
-    assert message.startswith(f"{_label(broken_case)}: "), message
-    assert "\n" not in message
-    assert not out.exists()
-    assert not list(tmp_path.iterdir())  # no temporary left beside it either
+def test_a_failing_frame_names_itself_and_nothing_is_written(small_build, broken_case, tmp_path):
+    messages = []
+    for jobs in (1, 2):  # in-process, and raised in a worker process and sent back
+        out = tmp_path / f"jobs{jobs}" / "out"
+        out.parent.mkdir()
+        with pytest.raises(FrameFailed) as info:
+            build_dataset([broken_case, small_build.case_paths[0]], out, small_build.options,
+                          execution=ExecutionOptions(jobs=jobs))
+        messages.append(str(info.value))
+        assert messages[-1].startswith(f"{_label(broken_case)}: "), messages[-1]
+        assert "\n" not in messages[-1]
+        assert not out.exists()
+        assert not list(out.parent.iterdir())  # no temporary left beside it either
+    # the worker's failure arrives as itself: the same line, not a wrapped repr of it
+    assert messages[0] == messages[1], messages
 
 
 def test_keep_going_writes_the_other_frames_and_reports_the_failure(small_build, broken_case, tmp_path):
@@ -165,7 +169,7 @@ def test_keep_going_writes_the_other_frames_and_reports_the_failure(small_build,
     assert [f.label for f in built.failures] == [_label(broken_case)]
     report = json.loads((out / "build_report.json").read_text())
     assert [f["frame"] for f in report["failed_frames"]] == [_label(broken_case)]
-    # The good frame's files are those of the session's build (same case, same options).
+    # The good frame's files are those of the test run's build (same case, same options).
     good = small_build.result.cases[0]
     ours = dataset_digests(out)
     theirs = dataset_digests(small_build.out)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import uuid
 from dataclasses import dataclass, replace
 
 from .. import optioncheck
@@ -195,37 +196,61 @@ def _plain(info: dict) -> dict:
     return {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in info.items()}
 
 
-def _run_on_worker(task: FrameTask, scan, threads: int | None, cache, with_progress: bool):
-    """What a Dask worker runs for one frame (``scan``: the case's scan, sent once per case)."""
+def _run_on_worker(task: FrameTask, scan, threads, cache, with_progress: bool):
+    """What a Dask worker runs for one frame (``scan``: the case's scan, sent once per case;
+    ``threads``: a count, or for a remote scheduler the thread slots of every host)."""
     if scan is not None:
         task = replace(task, scan=scan)
-    if threads is None:  # a remote worker: its own cores among its thread slots
+    if isinstance(threads, dict):  # a remote worker: its machine's cores among all its workers' slots
         from distributed import get_worker
 
-        slots = max(1, get_worker().state.nthreads)
-        threads = max(1, (os.cpu_count() or 1) // slots)
+        worker = get_worker()
+        slots = threads.get(_host(worker.address), worker.state.nthreads)
+        threads = max(1, (os.cpu_count() or 1) // max(1, slots))
     progress = _worker_progress(task.label) if with_progress else None
     return run_frame(task, threads, cache, progress)
 
 
-def _worker_source_digest() -> str:
-    from ..cache import source_digest
+def _host(address: str) -> str:
+    from urllib.parse import urlparse
 
-    return source_digest()
+    return urlparse(address).hostname or address
+
+
+def _slots_by_host(client) -> dict:
+    """Thread slots of all the scheduler's workers, per machine (workers of one machine share its cores)."""
+    slots = {}
+    for address, info in client.scheduler_info()["workers"].items():
+        slots[_host(address)] = slots.get(_host(address), 0) + int(info.get("nthreads", 1))
+    return slots
+
+
+def _worker_software() -> tuple:
+    from ..cache import environment, source_digest
+
+    return source_digest(), environment()
 
 
 def _check_workers(client, address: str) -> None:
-    """Refuse a scheduler without workers, or whose workers run other servct-reg source."""
-    from ..cache import source_digest
+    """Refuse a scheduler without workers, or whose workers run other servct-reg source
+    or other versions of Python or of the libraries the results depend on (the same
+    bytes wherever a frame ran need the same software)."""
+    from ..errors import listed
 
-    digests = client.run(_worker_source_digest)
-    if not digests:
+    found = client.run(_worker_software)
+    if not found:
         raise InputError(address, "the Dask scheduler has no workers")
-    mine = source_digest()
-    other = sorted(w for w, d in digests.items() if d != mine)
+    digest, env = _worker_software()
+    other = sorted(w for w, (d, _) in found.items() if d != digest)
     if other:
-        raise InputError(address, f"worker(s) {', '.join(other)} run other servct-reg source than this client "
+        raise InputError(address, f"worker(s) {listed(other)} run other servct-reg source than this client "
                                   "(install the same version everywhere)")
+    for worker, (_, theirs) in sorted(found.items()):
+        differ = sorted(k for k in env if theirs.get(k) != env[k])
+        if differ:
+            raise InputError(address, f"worker {worker} has other {listed(differ)} than this client "
+                                      f"({', '.join(f'{k} {theirs.get(k)} against {env[k]}' for k in differ[:3])}): "
+                                      "install the same versions everywhere")
 
 
 @contextlib.contextmanager
@@ -328,12 +353,13 @@ def _run_here(tasks, execution, cache, progress):
 def _run_on_dask(tasks, execution, cache, progress):
     from distributed import as_completed
 
-    threads = None if execution.scheduler is not None else execution.local_threads()
     results, failed = {}, {}
     with _client(execution) as client:
+        threads = execution.local_threads() if execution.scheduler is None else _slots_by_host(client)
         if progress is not None:
             client.subscribe_topic(PROGRESS_TOPIC, lambda event: progress.event(**_event(event[1])))
         futures, scans = {}, {}
+        build = uuid.uuid4().hex[:12]  # keys of their own: another build on a shared scheduler has other tasks
         for task in tasks:
             log.info("%s: %s (submitted)", task.label, task.inputs.ct.name)
             scan = None
@@ -342,7 +368,8 @@ def _run_on_dask(tasks, execution, cache, progress):
                     scans[id(task.scan)] = client.scatter(task.scan, hash=False)
                 scan = scans[id(task.scan)]
             future = client.submit(_run_on_worker, replace(task, scan=None), scan, threads, cache,
-                                   progress is not None, key=f"servct-reg-{task.label}", pure=False, retries=0)
+                                   progress is not None, key=f"servct-reg-{build}-{task.label}", pure=False,
+                                   retries=0)
             futures[future] = task
         try:
             for future in as_completed(list(futures)):
