@@ -72,6 +72,15 @@ class _Failed:
         raise InputError(self.source, self.problem)
 
 
+def _here(function, item):
+    """A task run in the calling process, with one BLAS thread as in a worker (OpenBLAS
+    rounds differently with other counts, and any number of workers gives the same bytes)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        return function(item)
+
+
 def _guarded(function, item):
     try:
         return function(item)
@@ -139,7 +148,7 @@ class PhantomPool:
         """
         items = list(items)
         if self._executor is None:
-            results = [function(item) for item in items]
+            results = [_here(function, item) for item in items]
             if then is not None:
                 then()
             return results
@@ -157,7 +166,7 @@ class PhantomPool:
         process the task runs now, and its error is raised now)."""
         if self._executor is None:
             future = Future()
-            future.set_result(function(item))
+            future.set_result(_here(function, item))
             return future
         inner = self._executor.submit(_guarded, function, item)
         outer = Future()
