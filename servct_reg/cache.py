@@ -390,7 +390,9 @@ class StageCache:
     ----------
     root : path
         The cache folder (:func:`default_cache_dir` for the user's); made when
-        the first entry is stored.
+        the first entry is stored. Made absolute here, in the process that
+        makes the cache, so that workers elsewhere (another folder, another
+        home) use the same folder.
     source : str, optional
         The source digest part of every key; default :func:`source_digest`
         (computed in the process that makes the key, so a Dask worker uses its own).
@@ -403,7 +405,7 @@ class StageCache:
     """
 
     def __init__(self, root, source: str | None = None):
-        self.root = Path(root)
+        self.root = Path(root).expanduser().absolute()
         self.source = source
         self.hits, self.misses, self.rejected = {}, {}, {}
 
@@ -493,7 +495,7 @@ class StageCache:
         path = self.path(stage, key)
         try:
             payload = encode_value([value, [list(w) for w in warnings]])  # the warnings to repeat on a hit
-        except CacheFormatError as exc:
+        except (CacheFormatError, TypeError, ValueError) as exc:  # a value the format cannot hold
             log.warning("stage cache: %s not stored (%s)", stage, exc)
             return False
         header = {"format": FORMAT_VERSION, "stage": stage, "key": key, "payload_bytes": len(payload),
@@ -507,7 +509,7 @@ class StageCache:
             with os.fdopen(fd, "wb") as fh:
                 fh.write(MAGIC + json.dumps(header, separators=(",", ":")).encode() + b"\n")
                 fh.write(payload)
-            os.chmod(tmp, 0o666 & ~_umask())
+            os.chmod(tmp, 0o666 & ~_UMASK)
             os.replace(tmp, path)  # atomic: readers see the old entry or the new one, never a part
             tmp = None
             return True
@@ -581,10 +583,15 @@ def _verify(magic: bytes, header: bytes, payload: bytes, stage: str, key: str) -
         raise ValueError("payload checksum mismatch")
 
 
-def _umask() -> int:
+def _read_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+# Read once, at import: setting the umask to read it is process-wide, and a file another
+# thread made in between would get the wrong mode.
+_UMASK = _read_umask()
 
 
 def _remove_stale_temporaries(folder: Path) -> None:
