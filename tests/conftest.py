@@ -1,4 +1,4 @@
-"""Session fixtures shared by the test modules.
+"""Fixtures shared by the test modules (several for the whole test run).
 
 The phantom cases are expensive (about 30 s each on the small preset), so the
 tests that need a realistic case share these two: Experiment 1's first view
@@ -70,7 +70,7 @@ def small_build_options():
 
 @pytest.fixture(scope="session")
 def small_build(phantom_expt1, phantom_expt2, tmp_path_factory):
-    """One build per session shared by the tests of the build at scale and of the report."""
+    """One build per test run shared by the tests of the build at scale and of the report."""
     from servct_reg.pipeline import build_dataset
 
     case_paths = [phantom_expt1.result.case_path, phantom_expt2.result.case_path]
@@ -93,7 +93,7 @@ class CheckSfM:
 
 @pytest.fixture(scope="session")
 def check_sfm(check_phantom, tmp_path_factory):
-    """One pycolmap run per session on the check phantom's photos (10 at 800x600; SIFT from full size)."""
+    """One pycolmap run per test run on the check phantom's photos (10 at 800x600; SIFT from full size)."""
     from calibration_check.photo_points import PhotoOptions, measure_object
     from calibration_check.photogrammetry import SfMOptions, reconstruct
 
@@ -126,7 +126,7 @@ class CheckPhantom:
 
 @pytest.fixture(scope="session")
 def check_phantom(tmp_path_factory):
-    """One calibration-check phantom per session (small preset: 10 photos at 800x600, ~1 mm CT)."""
+    """One calibration-check phantom per test run (small preset: 10 photos at 800x600, ~1 mm CT)."""
     from calibration_check.phantom import CheckPhantomOptions, generate_check_phantom
 
     out = tmp_path_factory.mktemp("check_phantom") / "phantom"

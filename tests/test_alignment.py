@@ -323,7 +323,7 @@ def test_alignment_is_within_bounds_of_the_truth(expt1_built):
     # lies in a flat valley; a better surface can only shrink both).
     true_pose = scores["true_pose"]
     rotation_error = Rotation.from_matrix(cons.cam_from_ct[:3, :3] @ true_pose[:3, :3].T).magnitude()
-    assert np.rad2deg(rotation_error) < 0.75
+    assert np.rad2deg(rotation_error) < 0.7
     assert np.linalg.norm(frames.camera_centre(cons.cam_from_ct) - frames.camera_centre(true_pose)) < 1.0
     assert final.n_pixels > 0.6 * int(np.count_nonzero(result.reference.occlusion_left == 0))
     # Repeated (multi-start) alignments agree: spread at most 0.2 px RMS disparity, and

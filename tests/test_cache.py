@@ -1,5 +1,5 @@
 """The stage cache (servct_reg.cache, docs/scale.md) against real builds of the small phantom
-(both cases of the session's ``small_build``): a cold build with the cache gives the bytes of
+(both cases of the test run's ``small_build``): a cold build with the cache gives the bytes of
 the build without it, a rerun reads every stage back, a marks edit recomputes only its frame
 from the alignment on, corrupt and foreign entries are recomputed, and another source digest
 finds nothing. The ground truth throughout is the uncached build's own bytes."""

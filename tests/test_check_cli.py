@@ -3,7 +3,7 @@
 Bad input at the tool's boundary (a missing photo folder, an unknown key with its line,
 a refused output place, a CT without beads, a pair without the board): one line naming
 the file and the problem, exit status 2, nothing written. Then the whole check on the
-small-preset phantom (the session fixture ``check_phantom``), run twice: the same
+small-preset phantom (the shared fixture ``check_phantom``), run twice: the same
 ``report.json`` and figures byte for byte, and its figures against the phantom's truth.
 """
 

@@ -2,7 +2,7 @@
 beads and chessboard corners found in them, triangulated and put in board millimetres.
 
 The unit tests use exact synthetic cameras and drawn images; the rest use one real
-pycolmap run on the small-preset photos (session fixture ``check_sfm``), no mocks.
+pycolmap run on the small-preset photos (shared fixture ``check_sfm``), no mocks.
 """
 
 import functools

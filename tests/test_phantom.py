@@ -1,6 +1,6 @@
 """The phantom's case folder and truth (servct-reg phantom, small preset).
 
-The session's small one-frame Experiment 1 phantom (tests/conftest.py) is read
+The test run's small one-frame Experiment 1 phantom (tests/conftest.py) is read
 back only through public formats (NIfTI via SimpleITK, PNG via OpenCV, Slicer markups, JSON,
 TOML). Ground truth is the phantom's own truth folder, except where a test says
 "analytic" or uses an independent route (OpenCV projection, SimpleITK
@@ -46,7 +46,7 @@ SEED = 0
 
 @pytest.fixture(scope="module")
 def phantom(phantom_expt1):
-    # The session's Experiment 1 phantom (tests/conftest.py): small preset, one frame, seed 0.
+    # The test run's Experiment 1 phantom (tests/conftest.py): small preset, one frame, seed 0.
     result, truth, case = phantom_expt1.result, phantom_expt1.truth, phantom_expt1.case
     inputs = case.frames[0]
     image = sitk.ReadImage(str(inputs.ct))

@@ -190,7 +190,7 @@ def _agreement(scene, cam_from_ct, stereo):
         assert np.array_equal(getattr(hybrid, key), getattr(exact, key), equal_nan=True), key
     differ = [np.count_nonzero(getattr(hybrid, f"occlusion_{s}") != getattr(exact, f"occlusion_{s}"))
               for s in ("left", "right")]
-    # The brief's bound (99.99 % of the pixels), and the handful of pixels an occluder narrower
+    # The bound (99.99 % of the pixels), and the handful of pixels an occluder narrower
     # than a pixel costs (none at these poses; 26 with the paper's 0.5 mm in place of half the
     # ray tolerance).
     assert max(differ) <= 0.0001 * exact.depth_left.size and max(differ) <= 10, differ
