@@ -235,3 +235,35 @@ def test_a_verified_file_is_not_decompressed_again_until_it_changes(tmp_path, mo
     check_volume_file(good)
     check_volume_file(good, cache=False)
     assert len(opened) == 5
+
+
+def test_the_quick_check_reads_the_header_and_trailer_and_falls_back_on_doubt(tmp_path, monkeypatch):
+    """A build's check before any work (``quick``): an intact .nii.gz passes without its
+    stream being decompressed; a cut one fails the trailer test and the full check then
+    names the problem; a damaged CRC passes the quick check (its length is right) and is
+    refused when the file is read (read_ct's full check)."""
+    import servct_reg.ct.completeness as C
+    from servct_reg.ct.io import volume_size
+
+    arr, img = _volume()
+    path = _write(tmp_path / "ct.nii.gz", img)
+    full = []
+    real = C._check_complete
+    monkeypatch.setattr(C, "_check_complete", lambda *a: full.append(a[0]) or real(*a))
+    monkeypatch.setattr(C, "_VERIFIED", set())
+    assert volume_size(path) == arr.shape[::-1] and full == []
+    size = path.stat().st_size
+    for keep in (size // 2, size - 8, size - 1):
+        cut = _cut(path, keep)
+        with pytest.raises(InputError) as err:
+            volume_size(cut)
+        assert str(err.value).startswith(str(cut) + ":") and full[-1] == cut
+    data = bytearray(path.read_bytes())
+    data[-8] ^= 0xFF  # the CRC-32, not the length
+    bad = tmp_path / "crc.nii.gz"
+    bad.write_bytes(bytes(data))
+    n = len(full)
+    check_volume_file(bad, quick=True)
+    assert len(full) == n  # the quick check cannot see it
+    with pytest.raises(InputError, match="corrupt gzip stream"):
+        read_ct(bad)  # the full check, when the voxels are read

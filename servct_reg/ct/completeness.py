@@ -7,7 +7,11 @@ of 0 HU or a missing slice. These checks read the file's own promises instead:
 
 * gzip: the whole stream is decompressed, in chunks (no second copy of the volume in
   memory), so that Python's gzip verifies the end-of-stream marker, the CRC-32 and the
-  length trailer;
+  length trailer. The quick check a build makes of every CT before any work
+  (``quick=True``) reads only the NIfTI header and the gzip length trailer: a file cut
+  short ends in compressed data, whose last four bytes match the length the header
+  implies by chance once in 2**32; anything else falls back to the whole stream. The
+  file is checked in full when it is read;
 * NIfTI-1 and NIfTI-2 (``.nii``, ``.nii.gz``, ``.hdr``/``.img`` pairs): the data must hold
   at least ``vox_offset + prod(dim) * bitpix / 8`` bytes, from the header's own fields in
   either byte order;
@@ -45,6 +49,20 @@ _GZIP_MAGIC = b"\x1f\x8b"
 def _is_gzip(path: Path) -> bool:
     with open(path, "rb") as fh:
         return fh.read(2) == _GZIP_MAGIC
+
+
+def _gzip_head_and_trailer_length(path: Path, source, n_head: int = 540) -> tuple[bytes, int]:
+    """The first ``n_head`` decompressed bytes of a gzip file and its trailer's ISIZE
+    (the stream's length modulo 2**32, as the writer stored it)."""
+    try:
+        with gzip.open(path, "rb") as fh:
+            head = fh.read(n_head)
+        with open(path, "rb") as fh:
+            fh.seek(-4, os.SEEK_END)
+            (isize,) = struct.unpack("<I", fh.read(4))
+    except (EOFError, OSError, gzip.BadGzipFile, zlib.error, struct.error):
+        return b"", -1  # too short or damaged: the full check says what is wrong
+    return head, isize
 
 
 def _head_and_length(path: Path, source, n_head: int = 540) -> tuple[bytes, int]:
@@ -132,7 +150,7 @@ def _identity(path: Path) -> tuple:
     return os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
 
 
-def check_volume_file(path, source=None, cache: bool = True) -> None:
+def check_volume_file(path, source=None, cache: bool = True, quick: bool = False) -> None:
     """Raise :class:`InputError` when a volume file is visibly incomplete.
 
     Any gzip-compressed file is decompressed to its end (stream marker, CRC and
@@ -150,6 +168,11 @@ def check_volume_file(path, source=None, cache: bool = True) -> None:
         Skip a file (and its ``.img`` pair) already found complete in this
         process, unchanged since: same resolved path, inode, size, mtime and ctime.
         A failed check is never remembered.
+    quick : bool
+        For a single-file ``.nii.gz``: accept the file when its gzip trailer's
+        stored length equals the length its NIfTI header implies, without
+        decompressing it (see the module's notes); otherwise, or for any other
+        file, the full check. A quick pass is not remembered as a full one.
     """
     path = Path(path)
     source = os.fspath(path) if source is None else source
@@ -158,11 +181,25 @@ def check_volume_file(path, source=None, cache: bool = True) -> None:
     key = _identity(path) if cache else None
     if key is not None and key in _VERIFIED:
         return
+    if quick and _quick_complete(path, source):
+        return
     data = _check_complete(path, source)
     if key is not None:
         if len(_VERIFIED) >= _VERIFIED_MAX:
             _VERIFIED.clear()
         _VERIFIED.add(key if data is None else key + _identity(data))
+
+
+def _quick_complete(path: Path, source) -> bool:
+    """Whether a single-file ``.nii.gz`` ends in the gzip length its header implies."""
+    if not path.name.lower().endswith(".nii.gz") or not _is_gzip(path):
+        return False
+    head, isize = _gzip_head_and_trailer_length(path, source)
+    extent = nifti_data_extent(head)
+    if extent is None or not extent[2]:
+        return False
+    offset, nbytes, _ = extent
+    return isize == (offset + nbytes) % 2**32
 
 
 def _check_complete(path: Path, source) -> Path | None:

@@ -241,8 +241,9 @@ def _read_dicom_series(folder: Path) -> sitk.Image:
 def volume_size(path) -> tuple:
     """A CT's (x, y, z) size from its headers, after checking it is complete, without reading voxels.
 
-    For a file, the completeness check of :func:`read_ct` then the header; for a
-    DICOM folder, the series check of :func:`dicom_series_files`, then the first
+    For a file, the quick completeness check (a ``.nii.gz``'s header against its
+    gzip length trailer; :func:`read_ct` checks the whole stream), then the header;
+    for a DICOM folder, the series check of :func:`dicom_series_files`, then the first
     slice's size and the number of slices. Lets a build refuse a bad CT before any work.
 
     Raises
@@ -257,7 +258,7 @@ def volume_size(path) -> tuple:
         files = dicom_series_files(path)
         first, n = files[0], len(files)
     else:
-        check_volume_file(path)
+        check_volume_file(path, quick=True)
         first, n = os.fspath(path), None
     size = tuple(int(v) for v in read_header(first).GetSize())
     if n is not None:
