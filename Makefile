@@ -26,10 +26,12 @@ demo: setup
 	$(VENV)/bin/servct-reg demo --out demo-output --force --jobs 2
 	$(VENV)/bin/calibration-check demo --out demo-output/calibration_check --preset full --force
 
-# Reports into bench-output/ only; bench-docs also writes the tables the pages show
-# (docs/rendering.md, ct.md, alignment.md, scan.md, calibration_check.md; the alignment
-# benchmark generates a full-preset phantom frame, the calibration check's runs COLMAP three
-# ways on 24 photos: allow about 30 minutes on two cores, on an otherwise idle machine).
+# Reports into bench-output/ only, and one table of the speed targets at the end; bench-docs
+# also writes the tables the pages show (docs/rendering.md, ct.md, alignment.md, scan.md,
+# calibration_check.md, phantom.md, scale.md; the alignment benchmark generates a full-preset
+# phantom frame, the calibration check's runs COLMAP three ways on 24 photos, the phantom's
+# generates 4 full-preset experiments, the scale one runs the full demo: allow about 90
+# minutes on two cores, on an otherwise idle machine).
 bench: setup
 	$(PY) benchmarks/run.py
 

@@ -52,7 +52,7 @@ FORMAT_VERSION = 1
 MAGIC = b"servct-reg stage cache\n"
 _HEADER_MAX = 4096
 _TREE = "__tree__"
-_PACKAGES = ("servct_reg", "calibration_check")  # the only modules whose classes an entry may name
+_PACKAGES = ("servct_reg",)  # the only package whose classes an entry may name
 _STALE_TEMP_SECONDS = 3600.0
 
 _source_digest = None
