@@ -22,7 +22,6 @@ import os
 import pickle
 from concurrent.futures import Future, ProcessPoolExecutor
 
-from ..errors import InputError
 
 #: The inputs every task of the current run shares (set in each worker by the pool).
 _CONTEXT: dict = {}
@@ -62,16 +61,6 @@ def resource(key: str, load):
     return _RESOURCES[key]
 
 
-class _Failed:
-    """An :class:`InputError` raised in a worker, carried back whole (it does not pickle)."""
-
-    def __init__(self, error: InputError):
-        self.source, self.problem = error.source, error.problem
-
-    def raise_(self):
-        raise InputError(self.source, self.problem)
-
-
 def _here(function, item):
     """A task run in the calling process, with one BLAS thread as in a worker (OpenBLAS
     rounds differently with other counts, and any number of workers gives the same bytes)."""
@@ -79,19 +68,6 @@ def _here(function, item):
 
     with threadpool_limits(1):
         return function(item)
-
-
-def _guarded(function, item):
-    try:
-        return function(item)
-    except InputError as error:
-        return _Failed(error)
-
-
-def _unwrap(result):
-    if isinstance(result, _Failed):
-        result.raise_()
-    return result
 
 
 class PhantomPool:
@@ -152,10 +128,10 @@ class PhantomPool:
             if then is not None:
                 then()
             return results
-        results = self._executor.map(_Call(function), items, chunksize=max(1, int(chunksize)))  # queues them all
+        results = self._executor.map(function, items, chunksize=max(1, int(chunksize)))  # queues them all
         if then is not None:
             then()
-        return [_unwrap(r) for r in results]
+        return list(results)  # a worker's InputError is raised here as itself (it pickles)
 
     def mapper(self, chunksize: int = 1, then=None):
         """A ``mapper(function, items)`` for the functions that take one (see :meth:`map`)."""
@@ -168,17 +144,7 @@ class PhantomPool:
             future = Future()
             future.set_result(_here(function, item))
             return future
-        inner = self._executor.submit(_guarded, function, item)
-        outer = Future()
-
-        def done(f):
-            try:
-                outer.set_result(_unwrap(f.result()))
-            except BaseException as error:
-                outer.set_exception(error)
-
-        inner.add_done_callback(done)
-        return outer
+        return self._executor.submit(function, item)
 
     def __enter__(self):
         return self
@@ -193,12 +159,3 @@ class PhantomPool:
             _RESOURCES.update(self._saved[1])
         return False
 
-
-class _Call:
-    """``function(item)`` with worker errors carried back (a picklable wrapper)."""
-
-    def __init__(self, function):
-        self.function = function
-
-    def __call__(self, item):
-        return _guarded(self.function, item)
