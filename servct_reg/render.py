@@ -17,6 +17,7 @@ import functools
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
@@ -168,6 +169,18 @@ def pinhole_directions(K, image_size) -> np.ndarray:
     return np.stack([x, y, np.ones_like(x)], axis=-1)
 
 
+def _transform(matrix, vectors) -> np.ndarray:
+    """``matrix`` (rows x 3, or rows x 4 with a constant column) applied to float64
+    vectors (..., 3): OpenCV's transform, a tenth of einsum's time on an image of rays
+    and equal to it within 1e-13 relative."""
+    v = np.ascontiguousarray(vectors, dtype=np.float64)
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if v.size == 0:
+        return np.zeros(v.shape[:-1] + (len(matrix),))
+    out = cv2.transform(v.reshape(-1, 1, 3), matrix)
+    return out.reshape(v.shape[:-1] + (out.shape[-1],))
+
+
 class SurfaceScene:
     """A triangle mesh in CT millimetres, built once for repeated ray casting.
 
@@ -251,8 +264,14 @@ class SurfaceScene:
         return np.einsum("ij,j->i", self.face_normals, np.asarray(point, dtype=np.float64)) > self.plane_offsets
 
     def _rays(self, origins, directions) -> o3c.Tensor:
+        origins = np.asarray(origins, dtype=np.float64)
+        if origins.ndim == 1:  # one origin: one pass (OpenCV) writes the float32 (origin, direction) rows
+            affine = np.zeros((6, 4))
+            affine[:3, 3] = origins - self.origin
+            affine[3:, :3] = np.eye(3)
+            return o3c.Tensor(_transform(affine, directions).astype(np.float32))
         rays = np.empty(np.shape(directions)[:-1] + (6,), dtype=np.float32)
-        rays[..., :3] = np.asarray(origins, dtype=np.float64) - self.origin
+        rays[..., :3] = origins - self.origin
         rays[..., 3:] = directions
         return o3c.Tensor(rays)
 
@@ -390,7 +409,7 @@ class SurfaceScene:
         ct_from_cam = frames.invert(cam_from_ct)
         directions = np.asarray(directions, dtype=np.float64)
         x_axis = cam_from_ct[0, :3] if planes else None
-        hits, planes = self._cast(ct_from_cam[:3, 3], frames.rotate(ct_from_cam, directions), exact, x_axis)
+        hits, planes = self._cast(ct_from_cam[:3, 3], _transform(ct_from_cam[:3, :3], directions), exact, x_axis)
         depth = hits.t * directions[..., 2]
         depth[~hits.hit] = np.nan
         view = ViewRender(depth, hits.triangle_ids, hits.barycentric, directions, cam_from_ct, self.face_normals)

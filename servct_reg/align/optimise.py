@@ -99,6 +99,16 @@ class AlignOptions:
         decorrelate within a few pixels) that trap the simplex, while the
         photo-consistency brings every start into the texture's basin
         (docs/alignment.md).
+    texture_capture_cost : float or None
+        At each Nelder-Mead level with the texture term, photo-consistency alone
+        searches first (it stops early; the texture cost keeps the combined
+        simplex from closing, so that search runs to its budget). When the texture
+        cost at its result is at most this, the pose is in the texture's basin and
+        the level ends there (the Gauss-Newton finish then uses both terms);
+        otherwise the combined search runs from the level's start, as it would
+        without this test. Measured on the full preset's bare kidney: 0.14 in the
+        basin at 1/4 resolution, 0.75-1.0 on the plateau around it
+        (docs/alignment.md). None: always the combined search.
 
     Notes
     -----
@@ -131,6 +141,7 @@ class AlignOptions:
     texture_finish_step: float = 1.0
     texture_finish_evals: int = 60
     texture_max_level: int = 2
+    texture_capture_cost: float | None = 0.75
 
     def __post_init__(self):
         if not (len(self.levels) == len(self.steps) == len(self.max_evals)) or not (self.levels or self.refine_levels):
@@ -162,18 +173,20 @@ class AlignOptions:
         check.number("texture_finish_step", self.texture_finish_step, 0, strict=True)
         check.integer("texture_finish_evals", self.texture_finish_evals, 1)
         check.integer("texture_max_level", self.texture_max_level, 0)
+        if self.texture_capture_cost is not None:
+            check.number("texture_capture_cost", self.texture_capture_cost, 0, strict=True)
 
     @classmethod
     def classic(cls, **changes) -> AlignOptions:
         """The search before the speed-up (kept to measure against, docs/alignment.md):
         Nelder-Mead at 1/8, 1/4 and 1/2 resolution with 160, 120 and 90 evaluations,
         each level run to its budget, and the Gauss-Newton finish's derivatives from
-        four renders per iteration; with texture, Nelder-Mead also at 1/2 and the finish
-        Nelder-Mead on the combined cost. ``changes`` replace fields as ``replace`` does."""
+        four renders per iteration; with texture, Nelder-Mead also at 1/2, every texture
+        level on the combined cost and the finish Nelder-Mead on it. ``changes`` replace fields as ``replace`` does."""
         base = dict(levels=(3, 2, 1), steps=(24.0, 8.0, 3.0), max_evals=(160, 120, 90), simplex_tolerance=None,
                     refine=RefineOptions(derivatives="renders", line_search=0, tolerance_px=0.005,
                                          normalise="images", cost_tolerance=0.0),
-                    texture_finish="nelder-mead")
+                    texture_finish="nelder-mead", texture_capture_cost=None)
         return cls(**{**base, **changes})
 
 
@@ -393,21 +406,31 @@ def _align_with_texture(scene, pyramid, pose, start_params, options, texture, sc
         search += [(lv, options.texture_finish_step * 0.5**i, options.texture_finish_evals)
                    for i, lv in enumerate(options.refine_levels)]
     for level, step, max_evals in search:
-        if level > options.texture_max_level:
+        photo_only = level > options.texture_max_level or options.texture_capture_cost is not None
+        if photo_only:
             fn = _Counted(scene, pose, pyramid[level], options.photo, scales)
             res = _nelder_mead(lambda z, fn=fn: fn(z).cost, x, step, max_evals, bounds, level, options)
-        else:
+            n_evals, rays[level], render_s = n_evals + fn.n, rays[level] + fn.rays, render_s + fn.render_seconds
+            fun = float(res.fun)
+            if level <= options.texture_max_level:  # has photo-consistency brought it into the texture's basin?
+                tex = texture.score(pose.cam_from_ct(_to_params(res.x, scales)), pyramid[level])
+                rays[level] += 2 * pyramid[level].left.size
+                render_s += tex.seconds
+                fun += options.texture_weight * tex.cost
+                photo_only = tex.cost <= options.texture_capture_cost
+                log.debug("level %d: photo-consistency alone %.4f after %d evaluations, texture cost there %.3f%s",
+                          level, res.fun, fn.n, tex.cost, "" if photo_only else ": the combined search")
+        if not photo_only:
             fn = _Combined(scene, pose, pyramid[level], options.photo, scales, texture, options.texture_weight)
             res = _nelder_mead(fn.cost, x, step, max_evals, bounds, level, options)
+            n_evals, rays[level], render_s = n_evals + fn.n, rays[level] + fn.rays, render_s + fn.render_seconds
+            fun = float(res.fun)
         x = res.x
-        level_costs[level] = float(res.fun)
-        n_evals += fn.n
-        rays[level] += fn.rays
-        render_s += fn.render_seconds
-        log.debug("level %d (texture): cost %.4f after %d evaluations", level, res.fun, fn.n)
+        level_costs[level] = fun
+        log.debug("level %d (texture): cost %.4f", level, fun)
     params = _to_params(x, scales)
     final = min(pyramid)
-    depth = None
+    depth = rendered = None
     if options.texture_finish == "gauss-newton":
         for level in options.refine_levels:
             refined = refine_pose(scene, pyramid[level], pose, params, scales, options.photo, options.refine,
@@ -417,6 +440,7 @@ def _align_with_texture(scene, pyramid, pose, start_params, options, texture, sc
             rays[level] += refined.rays
             render_s += refined.render_seconds
             depth = refined.depth if level == final else None
+            rendered = [t.grey for t in refined.texture_terms] if level == final else None
             log.debug("refinement at level %d (texture): %d iterations, %d renders", level, refined.iterations,
                       refined.renders)
     cam = pose.cam_from_ct(params)
@@ -425,8 +449,9 @@ def _align_with_texture(scene, pyramid, pose, start_params, options, texture, sc
         rays[final] += pyramid[final].left.size
     else:
         score = score_depth(depth, pyramid[final], options.photo)
-    tex = texture.score(cam, pyramid[final])
-    rays[final] += 2 * pyramid[final].left.size
+    if rendered is None:
+        rays[final] += 2 * pyramid[final].left.size
+    tex = texture.score(cam, pyramid[final], rendered)  # the finish's last texture renders are at cam
     objective = score.cost + options.texture_weight * tex.cost
     level_costs[final] = objective
     return Alignment(cam, params, np.asarray(start_params, float), score.cost, score.zncc, score.usable_fraction,

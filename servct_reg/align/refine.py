@@ -172,8 +172,9 @@ def _sample(image, x_right):
 @dataclass(frozen=True, eq=False)
 class Refinement:
     """Result of :func:`refine_pose`: parameters, final robust cost, iterations, renders
-    (the rays they cast and the seconds spent rendering), whether it converged, and
-    the left depth rendered at the final parameters (NaN where no hit)."""
+    (the rays they cast and the seconds spent rendering), whether it converged, the
+    left depth rendered at the final parameters (NaN where no hit) and, with texture,
+    the texture residuals there (:meth:`~servct_reg.align.texture.TextureTarget.residuals`)."""
 
     params: np.ndarray
     cost: float
@@ -183,6 +184,7 @@ class Refinement:
     converged: bool
     rays: int = 0
     depth: np.ndarray | None = None
+    texture_terms: list | None = None
 
 
 _PREPARED = weakref.WeakKeyDictionary()
@@ -274,7 +276,7 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
 
     def texture_terms(p):
         t0 = time.perf_counter()
-        terms = texture.residuals(pose.cam_from_ct(p), level, pose_twists(pose, p))
+        terms = texture.residuals(pose.cam_from_ct(p), level)
         render.n += 2
         render.rays += 2 * h * w
         render.seconds += time.perf_counter() - t0
@@ -290,7 +292,7 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
     def full_cost(state):
         c = cost_of(state["r"], state["ok"])
         if state["tex"] is not None:
-            c += tex_scale * sum(cost_of(t[0], t[1]) for t in state["tex"])
+            c += tex_scale * sum(cost_of(t.residual, t.usable) for t in state["tex"])
         return c
 
     def attempt(p, base, pixels):
@@ -299,8 +301,8 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
         both = state["ok"] & base["ok"] & pixels
         c_t, c_0 = cost_of(state["r"], both), cost_of(base["r"], both)  # same pixel set, so costs compare
         if state["tex"] is not None:
-            c_t += tex_scale * sum(cost_of(a[0], a[1] & b[1]) for a, b in zip(state["tex"], base["tex"]))
-            c_0 += tex_scale * sum(cost_of(b[0], a[1] & b[1]) for a, b in zip(state["tex"], base["tex"]))
+            c_t += tex_scale * sum(cost_of(a.residual, a.usable & b.usable) for a, b in zip(state["tex"], base["tex"]))
+            c_0 += tex_scale * sum(cost_of(b.residual, a.usable & b.usable) for a, b in zip(state["tex"], base["tex"]))
         if not c_t < c_0:
             return None
         state["cost"] = full_cost(state)
@@ -312,7 +314,7 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
     if texture is not None:
         # Per usable pixel, as the scores are means: the stereo term's count is kept as it is.
         tex_scale = texture_weight * max(int(current["ok"].sum()), 1) / max(
-            sum(int(t[1].sum()) for t in current["tex"]), 1)
+            sum(int(t.usable.sum()) for t in current["tex"]), 1)
     current["cost"] = full_cost(current)
     view0, d0, r, ok, x_r, tex0 = (current[k] for k in ("view", "d", "r", "ok", "x_r", "tex"))
     converged = False
@@ -320,7 +322,8 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
     it = 0
     for it in range(1, options.iterations + 1):  # noqa: B007 - the count is reported after the loop
         if options.derivatives == "analytic":
-            D = disparity_derivatives(view0, rig, pose_twists(pose, params))
+            twists = pose_twists(pose, params)
+            D = disparity_derivatives(view0, rig, twists)
             # A pixel next to a depth jump may see the other surface after a step: its
             # derivative is that of a moving silhouette, not the plane's.
             edge = jump_mask(d0, 4 * options.derivative_px)
@@ -347,10 +350,11 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
                 gx = _sample(prep.raw_right_dx, x_r) / current["scale"]
         J = (gx[use][:, None] * D[use]).astype(np.float64)
         H, g = huber_normal(J, r[use].astype(np.float64))
-        if tex0 is not None:
-            for r_t, ok_t, jac in tex0:
-                use_t = ok_t & np.isfinite(jac).all(axis=-1)
-                H_t, g_t = huber_normal(jac[use_t].astype(np.float64), r_t[use_t].astype(np.float64))
+        if tex0 is not None:  # derivatives at the iterates only, not at the line search's trials
+            for term in tex0:
+                jac = term.jacobian(twists)
+                use_t = term.usable & np.isfinite(jac).all(axis=-1)
+                H_t, g_t = huber_normal(jac[use_t].astype(np.float64), term.residual[use_t].astype(np.float64))
                 H, g = H + tex_scale * H_t, g + tex_scale * g_t
         improved = small = False
         for _ in range(6):
@@ -396,4 +400,4 @@ def refine_pose(scene: SurfaceScene, level: PyramidLevel, pose: ConstrainedPose,
             converged = True
             break
     cost = current["cost"]
-    return Refinement(params, cost, it, render.n, render.seconds, converged, render.rays, view0.depth)
+    return Refinement(params, cost, it, render.n, render.seconds, converged, render.rays, view0.depth, tex0)

@@ -120,8 +120,14 @@ class _GreyLookup:
     def __init__(self, scan: ScanMesh):
         if scan.triangle_uvs is not None:
             self.atlas = _weighted(np.asarray(scan.texture, np.float64)).astype(np.float32)
+            h, w = self.atlas.shape
             uv = scan.triangle_uvs
-            self.uv0, self.du1, self.du2 = uv[:, 0], uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+            # Per triangle, the atlas column and row (pixel centres at integers) of its first
+            # corner and their changes along the two barycentric coordinates: one gather a hit.
+            col = uv[:, :, 0] * w - 0.5
+            row = (1.0 - uv[:, :, 1]) * h - 0.5
+            self.corners = np.stack([col[:, 0], col[:, 1] - col[:, 0], col[:, 2] - col[:, 0],
+                                     row[:, 0], row[:, 1] - row[:, 0], row[:, 2] - row[:, 0]], axis=1)
             self.vertex_grey = None
         else:
             self.atlas = None
@@ -129,27 +135,30 @@ class _GreyLookup:
 
     def __call__(self, triangle_ids, barycentric) -> np.ndarray:
         ids = np.asarray(triangle_ids)
-        out = np.full(ids.shape, np.nan, np.float32)
         hit = ids >= 0
-        t = ids[hit]
-        b = np.asarray(barycentric)[hit].astype(np.float64)
-        b1, b2 = b[:, 0], b[:, 1]
+        b = np.asarray(barycentric, np.float64)
+        b1, b2 = b[..., 0], b[..., 1]
+        # Every pixel is looked up (the misses at triangle 0) and the misses set to NaN
+        # after: cheaper than selecting the hits first.
+        t = np.where(hit, ids, 0)
         if self.atlas is None:
-            g = self.vertex_grey[t]
-            out[hit] = (1.0 - b1 - b2) * g[:, 0] + b1 * g[:, 1] + b2 * g[:, 2]
-            return out
-        u = self.uv0[t] + b1[:, None] * self.du1[t] + b2[:, None] * self.du2[t]
-        h, w = self.atlas.shape
-        col = np.clip(u[:, 0] * w - 0.5, 0.0, w - 1.0)
-        row = np.clip((1.0 - u[:, 1]) * h - 0.5, 0.0, h - 1.0)
-        r0 = np.minimum(np.floor(row).astype(np.int64), h - 2 if h > 1 else 0)
-        c0 = np.minimum(np.floor(col).astype(np.int64), w - 2 if w > 1 else 0)
-        r1, c1 = np.minimum(r0 + 1, h - 1), np.minimum(c0 + 1, w - 1)
-        fr, fc = row - r0, col - c0
-        a = self.atlas
-        top = a[r0, c0] * (1 - fc) + a[r0, c1] * fc
-        bottom = a[r1, c0] * (1 - fc) + a[r1, c1] * fc
-        out[hit] = top * (1 - fr) + bottom * fr
+            g = np.take(self.vertex_grey, t, axis=0)
+            out = ((1.0 - b1 - b2) * g[..., 0] + b1 * g[..., 1] + b2 * g[..., 2]).astype(np.float32)
+        else:
+            c = np.take(self.corners, t, axis=0)
+            h, w = self.atlas.shape
+            col = np.clip(c[..., 0] + b1 * c[..., 1] + b2 * c[..., 2], 0.0, w - 1.0)
+            row = np.clip(c[..., 3] + b1 * c[..., 4] + b2 * c[..., 5], 0.0, h - 1.0)
+            r0 = np.minimum(row.astype(np.int64), max(h - 2, 0))  # floor: both are >= 0
+            c0 = np.minimum(col.astype(np.int64), max(w - 2, 0))
+            r1, c1 = np.minimum(r0 + 1, h - 1) - r0, np.minimum(c0 + 1, w - 1) - c0  # 1, or 0 on a 1-pixel side
+            fr, fc = (row - r0).astype(np.float32), (col - c0).astype(np.float32)
+            flat = self.atlas.ravel()
+            i = r0 * w + c0
+            top = flat[i] * (1 - fc) + flat[i + c1] * fc
+            bottom = flat[i + r1 * w] * (1 - fc) + flat[i + r1 * w + c1] * fc
+            out = top * (1 - fr) + bottom * fr
+        out[~hit] = np.nan
         return out
 
 
@@ -160,6 +169,59 @@ class _Prepared:
     left_ok: np.ndarray
     right_ok: np.ndarray
     right_directions: np.ndarray
+
+
+class EyeResidual:
+    """The texture residual of one eye at one pose (:meth:`TextureTarget.residuals`).
+
+    Attributes
+    ----------
+    residual : (H, W) ndarray
+        Endoscope feature minus rendered feature, each normalised over its window.
+    usable : (H, W) ndarray of bool
+        The pixels the score uses.
+    grey : (H, W) ndarray
+        The rendered scan's grey (0-255, NaN where no hit), as :meth:`TextureTarget.render`.
+    """
+
+    def __init__(self, residual, usable, grey, rendered, view, eye_from_left, K, rig):
+        self.residual, self.usable, self.grey = residual, usable, grey
+        self._rendered, self._view, self._eye_from_left, self._K, self._rig = rendered, view, eye_from_left, K, rig
+
+    def jacobian(self, twists) -> np.ndarray:
+        """The residual's derivative per pose parameter.
+
+        The rendered texture moves with the surface, so the render at a moved pose
+        is the current one displaced by the image motion ``m`` of the seen surface
+        points (:func:`~servct_reg.align.motion.image_motion`), and
+        ``dr/dp = grad(rendered) . m``. Pixels next to the scan's edge or a depth
+        jump of it are left out (NaN: there the render does not move as one piece).
+
+        Parameters
+        ----------
+        twists : (4, 3, 4) ndarray
+            The left camera's motion per parameter
+            (:func:`~servct_reg.align.motion.pose_twists`).
+
+        Returns
+        -------
+        (H, W, 4) ndarray
+        """
+        from .motion import image_motion, jump_mask
+
+        good, rig, view = self.usable, self._rig, self._view
+        b0 = np.where(good, self._rendered, 0.0).astype(np.float32)
+        gx = cv2.Sobel(b0, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+        gy = cv2.Sobel(b0, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+        flow = image_motion(view.depth, view.directions, self._K, _conjugate(twists, self._eye_from_left))
+        jac = gx[..., None] * flow[..., 0] + gy[..., None] * flow[..., 1]
+        # The Sobel kernel must lie on usable pixels, away from the scan's own depth jumps.
+        inner = cv2.erode(good.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inverse_depth = rig.f * rig.baseline / view.depth
+        near_jump = cv2.dilate(jump_mask(inverse_depth, 1.0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        inner &= ~near_jump
+        return np.where(inner[..., None], jac, np.nan)
 
 
 class TextureTarget:
@@ -228,7 +290,7 @@ class TextureTarget:
                                    prep.right_directions)
         return left, right
 
-    def score(self, cam_from_ct, level: PyramidLevel) -> TextureScore:
+    def score(self, cam_from_ct, level: PyramidLevel, rendered=None) -> TextureScore:
         """Texture consistency of a rectified-left pose at one pyramid level.
 
         Parameters
@@ -236,6 +298,9 @@ class TextureTarget:
         cam_from_ct : (4, 4) array_like
         level : PyramidLevel
             From :func:`~servct_reg.align.photo.build_pyramid`.
+        rendered : (left, right) of (H, W) ndarray, optional
+            :meth:`render` at this pose and level, if already made (the ``grey`` of
+            :meth:`residuals` at the pose): not rendered again.
 
         Returns
         -------
@@ -244,7 +309,8 @@ class TextureTarget:
         t0 = time.perf_counter()
         prep = self._prepare(level)
         o = self.options
-        rendered = self.render(cam_from_ct, level)
+        if rendered is None:
+            rendered = self.render(cam_from_ct, level)
         total, n_good, n_pix = 0.0, 0, 0
         coverage = 0.0
         for k, (grey, image, ok) in enumerate(zip(rendered, (prep.left, prep.right), (prep.left_ok, prep.right_ok))):
@@ -267,7 +333,7 @@ class TextureTarget:
         zncc = total / n_good
         return TextureScore(1.0 - zncc, zncc, coverage, n_good / n_pix, seconds)
 
-    def residuals(self, cam_from_ct, level: PyramidLevel, twists=None) -> list:
+    def residuals(self, cam_from_ct, level: PyramidLevel) -> list:
         """The texture term as least squares, for a Gauss-Newton finish (one entry per eye).
 
         The residual of a pixel is the difference of the endoscope's and the
@@ -275,29 +341,20 @@ class TextureTarget:
         by its mean and standard deviation over the score's window, on the pixels
         :meth:`score` uses: for normalised signals the mean squared difference is
         ``2 (1 - ZNCC)``, so this is the score's cost to second order about the
-        match. Its derivative: the rendered texture moves with the surface, so the
-        render at a moved pose is the current one displaced by the image motion
-        ``m`` of the seen surface points (:func:`~servct_reg.align.motion.image_motion`),
-        and ``dr/dp = grad(rendered) . m``. Pixels next to the scan's edge or a depth
-        jump of it are left out of the derivative (there the render does not move
-        as one piece).
+        match. Its derivative (:meth:`EyeResidual.jacobian`, computed only when
+        asked: a line search needs the residual alone) follows from the render.
 
         Parameters
         ----------
         cam_from_ct : (4, 4) array_like
             The rectified-left pose.
         level : PyramidLevel
-        twists : (4, 3, 4) ndarray, optional
-            The pose's camera-frame motion per parameter
-            (:func:`~servct_reg.align.motion.pose_twists`); without, no derivatives.
 
         Returns
         -------
-        list of (residual, usable, jacobian)
-            ``(H, W)`` float, ``(H, W)`` bool, and ``(H, W, 4)`` float or None.
+        list of EyeResidual
+            The left eye's, then the right eye's.
         """
-        from .motion import image_motion, jump_mask
-
         prep = self._prepare(level)
         o = self.options
         rig = level.stereo
@@ -323,22 +380,7 @@ class TextureTarget:
                 b_n = (feat - m_b) / np.maximum(s_b, o.min_contrast)
             r = a_n - b_n
             good &= np.isfinite(r)
-            jac = None
-            if twists is not None:
-                b0 = np.where(good, b_n, 0.0).astype(np.float32)
-                gx = cv2.Sobel(b0, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
-                gy = cv2.Sobel(b0, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-                eye_twists = _conjugate(twists, cam_eye @ np.linalg.inv(cam))
-                flow = image_motion(view.depth, view.directions, K, eye_twists)  # (H, W, 4, 2)
-                jac = gx[..., None] * flow[..., 0] + gy[..., None] * flow[..., 1]
-                # The Sobel kernel must lie on usable pixels, away from the scan's own depth jumps.
-                inner = cv2.erode(good.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    inverse_depth = rig.f * rig.baseline / view.depth
-                near_jump = cv2.dilate(jump_mask(inverse_depth, 1.0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-                inner &= ~near_jump
-                jac = np.where(inner[..., None], jac, np.nan)
-            out.append((r, good, jac))
+            out.append(EyeResidual(r, good, grey, b_n, view, cam_eye @ np.linalg.inv(cam), K, rig))
         return out
 
     def support(self, cam_from_ct, level: PyramidLevel):
