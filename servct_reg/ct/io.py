@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import re
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -308,10 +309,8 @@ def read_ct(path) -> CTVolume:
     source = os.fspath(path)
     if not path.exists():
         raise InputError(source, "no such file or folder")
-    if not path.is_dir():
-        check_volume_file(path, source)
     try:
-        image = _read_dicom_series(path) if path.is_dir() else sitk.ReadImage(source)
+        image = _read_dicom_series(path) if path.is_dir() else _checked_read(path, source)
     except RuntimeError as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
         detail = next((ln for ln in lines if "ERROR" in ln), lines[-1] if lines else "")
@@ -323,6 +322,26 @@ def read_ct(path) -> CTVolume:
     if ct.array.min() >= 0:
         log.warning("%s: no negative values; is this CT in Hounsfield units (air is -1000)?", source)
     return ct
+
+
+def _checked_read(path: Path, source: str) -> sitk.Image:
+    """``sitk.ReadImage`` of a volume file checked complete (:func:`check_volume_file`).
+
+    The check decompresses the file to its end, as the read does: SimpleITK and
+    zlib release the GIL, so the two run at once. The check's verdict comes first
+    (a cut file may read without error, or fail with a message that names no
+    cause); SimpleITK's own error (RuntimeError) follows.
+    """
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="volume-check")
+    checked = pool.submit(check_volume_file, path, source)
+    pool.shutdown(wait=False)
+    try:
+        image = sitk.ReadImage(source)
+    except RuntimeError:
+        checked.result()
+        raise
+    checked.result()
+    return image
 
 
 def check_same_geometry(image: sitk.Image, ct: CTVolume, source) -> None:
@@ -354,9 +373,8 @@ def read_like(path, ct: CTVolume) -> np.ndarray:
     source = os.fspath(path)
     if not path.is_file():
         raise InputError(source, "no such file")
-    check_volume_file(path, source)
     try:
-        image = sitk.ReadImage(source)
+        image = _checked_read(path, source)
     except RuntimeError:
         raise InputError(source, "cannot read the image") from None
     if image.GetNumberOfComponentsPerPixel() != 1:

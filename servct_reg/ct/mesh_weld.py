@@ -33,6 +33,17 @@ def _fan(cycle, existing):
     return None
 
 
+def _edge_set(edges, loop_vertices, n_vertices):
+    """The undirected edges among ``loop_vertices`` (bool mask) as a set of sorted pairs.
+
+    A fan's diagonals join two vertices of one loop, so only these edges can clash
+    with one: the set stays small however large the mesh."""
+    mask = np.zeros(n_vertices, bool)
+    mask[loop_vertices] = True
+    edges = edges[mask[edges[:, 0]] & mask[edges[:, 1]]]
+    return set(map(tuple, np.sort(edges, axis=1).tolist()))
+
+
 def _on_border(v, top):
     return np.any((v <= 1e-9) | (v >= top - 1e-9), axis=-1)
 
@@ -54,7 +65,7 @@ def fill_loops(v, t, patch, top):
     for a, b in e.tolist():
         outgoing.setdefault(a, []).append(b)
     edges = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
-    existing = set(map(tuple, np.sort(edges, axis=1).tolist()))
+    existing = _edge_set(edges, e.ravel(), len(v))  # every loop runs along the open edges e
     new = []
     for a in sorted(outgoing, key=lambda k: len(outgoing[k])):  # start where loops do not touch
         while outgoing.get(a):
@@ -113,7 +124,8 @@ def fill_cracks(v, t, n_coarse, top):
     shared = np.zeros(len(v), bool)
     shared[coarse_open.ravel()] = True
     border = _on_border(v, top)
-    existing = set(map(tuple, np.sort(e, axis=1).tolist()))
+    # every loop runs along open edges (coarse A -> B, then the patch's back to A)
+    existing = _edge_set(e, np.concatenate([coarse_open.ravel(), fine_open.ravel()]), len(v))
     replaced, new, moved = set(), [], set()
     for (A, B), tri, C in zip(coarse_open.tolist(), coarse_owner.tolist(), coarse_third.tolist()):
         path = [B]

@@ -224,8 +224,10 @@ def read_edits(path, ct: CTVolume) -> np.ndarray:
     if np.issubdtype(labels.dtype, np.floating):
         if not np.all(np.isfinite(labels)) or np.any(labels != np.round(labels)):
             raise InputError(path, "label map values must be whole numbers")
-    values = np.unique(labels)
-    unknown = sorted(set(values.tolist()) - {0, EDIT_ADD, EDIT_REMOVE})
+    # Whole numbers from 0 to 2 are the three labels: the range settles it without a
+    # sort of the volume, which only a refused map needs (for its message).
+    unknown = [] if labels.size == 0 or (labels.min() >= 0 and labels.max() <= max(EDIT_ADD, EDIT_REMOVE)) else \
+        sorted(set(np.unique(labels).tolist()) - {0, EDIT_ADD, EDIT_REMOVE})
     if unknown:
         raise InputError(path, f"labels must be 0, 1 (add) or 2 (remove); found {unknown[:6]}")
     return labels.astype(np.uint8)

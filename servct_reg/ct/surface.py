@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -433,7 +434,16 @@ def extract_surface(
 
     vertices = to_mm(v_zyx.astype(np.float64))
     triangles = orient(tri.astype(np.int64))
+    pending = None
+    if options.measure_accuracy and fine is None:
+        # pymeshlab releases the GIL while it decimates: the accuracy figure's
+        # full-resolution marching cubes runs beside it.
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="marching-cubes")
+        pending = pool.submit(full_resolution)
+        pool.shutdown(wait=False)
     vertices, triangles, removed = clean_and_decimate(vertices, triangles, options, times)
+    if pending is not None:
+        fine = pending.result()
     if len(triangles) == 0:
         raise InputError(ct.source, "the surface is empty after removing pieces smaller than min_piece_diameter_mm")
 
@@ -441,8 +451,6 @@ def extract_surface(
     v_back = ct.physical_to_zyx(vertices) - offset
     stats = {}
     if options.measure_accuracy:
-        if fine is None:
-            fine = full_resolution()
         fine_v = fine[0]
         stats["fullres_vertices"] = int(len(fine_v))
         # Every vertex of a ~1 M-vertex reference is more than the figure needs.

@@ -10,6 +10,7 @@ registration do not depend on the marks).
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
@@ -199,6 +200,47 @@ KEYED_OPTIONS = ("segmentation", "surface", "endoscope", "surface_level_hu", "bo
 UNKEYED_OPTIONS = ("naming", "confident_max_std_px", "overlays")
 
 
+def _view_keys(cache: StageCache, inputs: FrameInputs, options: BuildOptions, calibration_digest: str) -> dict:
+    """The keys of the view and of the independent estimates (they need no CT step)."""
+    view = cache.key("view", left=file_digest(inputs.left), right=file_digest(inputs.right),
+                     images=inputs.images, calibration=calibration_digest)
+    return {"view": view, "estimates": cache.key("estimates", view=view, methods=options.estimates)}
+
+
+def _estimates_in_background(inputs, calibration, options: BuildOptions, cache: StageCache | None):
+    """The rectified pair, and the independent estimates started on a thread.
+
+    They need no CT step, and the CT steps mostly hold one core: OpenCV's
+    matchers release the GIL and run beside them. With a cache the thread looks
+    its stage up first, on a fork of the frame's cache (the counters are merged
+    by :func:`build_frame` once the CT steps are done, so the record keeps the
+    stages' order).
+
+    Returns
+    -------
+    left, right : (H, W, 3) ndarray
+    future : concurrent.futures.Future
+        Of the estimates (dict of method -> disparity).
+    fork : StageCache or None
+    """
+    left, right = read_rectified_pair(inputs, calibration)
+    stereo = calibration.rectified
+
+    def compute():
+        return {name: compute_disparity(name, left, right, stereo) for name in options.estimates}
+
+    fork = None
+    run = compute
+    if cache is not None:
+        fork = cache.fork()
+        key = _view_keys(fork, inputs, options, value_digest(calibration))["estimates"]
+        run = lambda: fork.get_or_compute("estimates", key, compute)  # noqa: E731
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="estimates")
+    future = pool.submit(run)
+    pool.shutdown(wait=False)  # the thread ends with its one task
+    return left, right, future, fork
+
+
 def frame_keys(cache: StageCache, inputs: FrameInputs, calibration: StereoCalibration, options: BuildOptions,
                geometry: FrameGeometry, scan=None, scan_landmarks=None) -> dict:
     """The stage-cache keys of a frame's stages after its CT steps (docs/scale.md).
@@ -225,13 +267,11 @@ def frame_keys(cache: StageCache, inputs: FrameInputs, calibration: StereoCalibr
     """
     k = dict(geometry.cache_keys)
     calibration_digest = value_digest(calibration)
-    k["view"] = cache.key("view", left=file_digest(inputs.left), right=file_digest(inputs.right),
-                          images=inputs.images, calibration=calibration_digest)
+    k.update(_view_keys(cache, inputs, options, calibration_digest))
     k["pose"] = cache.key("pose", endoscope=k["endoscope"], calibration=calibration_digest,
                           marks=None if inputs.marks is None else file_digest(inputs.marks),
                           camera_centre=options.camera_centre, pinhole_offset_mm=options.pinhole_offset_mm,
                           pinhole_offset_mode=options.pinhole_offset_mode, bounds=options.bounds)
-    k["estimates"] = cache.key("estimates", view=k["view"], methods=options.estimates)
     decision = None
     if scan is not None:
         k["scan_registration"] = cache.key(
@@ -329,15 +369,20 @@ def build_frame(inputs: FrameInputs, calibration: StereoCalibration, options: Bu
     stereo = calibration.rectified
     lap = Stopwatch(on_lap=progress)
     frame_cache = None if cache is None else cache.fork()
-    geometry = frame_geometry(inputs, calibration, options, lap, cache=frame_cache)
+    left, right, estimates, estimates_cache = _estimates_in_background(inputs, calibration, options, frame_cache)
+    try:
+        geometry = frame_geometry(inputs, calibration, options, lap, cache=frame_cache)
+    except BaseException:
+        estimates.cancel()
+        raise
     keys = None
     if frame_cache is not None and geometry.cache_keys is not None:
         keys = frame_keys(frame_cache, inputs, calibration, options, geometry, scan, scan_landmarks)
     stages = _Stages(frame_cache if keys is not None else None, keys)
-    left, right = read_rectified_pair(inputs, calibration)
     half = _Once(lambda: build_pyramid(left, right, stereo, (1,), options.align.photo)[1])  # texture's scale
-    estimates = stages("estimates", lambda: {name: compute_disparity(name, left, right, stereo)
-                                             for name in options.estimates})
+    estimates = estimates.result()
+    if estimates_cache is not None:
+        frame_cache.merge(estimates_cache.record())
     lap("independent estimates")
     stage = decision = None
     if scan is not None:
