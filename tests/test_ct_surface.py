@@ -141,11 +141,14 @@ def test_thin_plates_take_the_full_resolution_route(sphere_ct):
     assert extract_surface(ct0, None, -700.0, SurfaceOptions(target_triangles=None)).route in ("coarse", "hybrid")
 
 
-def test_thin_fin_gets_a_watertight_full_resolution_patch(sphere_ct):
+@pytest.mark.parametrize("quantised", [False, True])
+def test_thin_fin_gets_a_watertight_full_resolution_patch(sphere_ct, quantised):
     # A one-voxel oblique fin on the sphere: the step-2 grid would perforate it. The hybrid
     # route meshes it at full resolution and welds the patch into the coarse mesh: closed,
     # consistently oriented, with the topology and (within a voxel) the shape of the
-    # full-resolution mesh.
+    # full-resolution mesh. With the HU quantised (CT files store whole numbers; here steps
+    # of 50, so that many samples land on the level) marching cubes puts several vertices
+    # at each sample equal to the level: they are welded and the mesh still closes.
     _, c = sphere_ct
     n = S.DIRECTION @ np.array([0.35, 0.2, 1.0])
     n /= np.linalg.norm(n)
@@ -158,7 +161,11 @@ def test_thin_fin_gets_a_watertight_full_resolution_patch(sphere_ct):
         return np.maximum.reduce([np.abs(rel @ n) - 0.3, np.abs(rel @ e1) - 6.0, np.abs(rel @ e2 - R) - 6.0])
 
     objects = [(lambda p: np.minimum(S.sphere_sdf(p, c, R), fin(p)), S.TISSUE)]
-    ct = S.ct_volume(S.volume(SHAPE, objects, sigma=0.35, noise_hu=10, seed=2))
+    arr = S.volume(SHAPE, objects, sigma=0.35, noise_hu=10, seed=2)
+    if quantised:
+        arr = np.round(arr / 50.0) * 50.0
+        assert np.count_nonzero(arr == -700.0) > 100
+    ct = S.ct_volume(arr)
     opts = dict(target_triangles=None, min_piece_diameter_mm=0)
     hybrid = extract_surface(ct, None, -700.0, SurfaceOptions(**opts))
     full = extract_surface(ct, None, -700.0, SurfaceOptions(step_size=1, **opts))

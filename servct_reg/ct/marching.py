@@ -138,6 +138,25 @@ def marching_cubes_mesh(f, level, step, mask=None):
     return v.astype(np.float64), t.astype(np.int64)
 
 
+def _merge_sample_duplicates(v, *triangle_sets):
+    """Make vertices at the same voxel sample one vertex, and drop the triangles that collapse.
+
+    Where the field equals the level at a sample (integer HU at an integer level
+    does), marching cubes puts a vertex on every edge from it, all at the sample:
+    apart, they leave open edges that no loop closes. The first of each group is
+    kept (the patches' vertices come first)."""
+    on = np.flatnonzero(np.all(v == np.rint(v), axis=1))
+    rep = np.arange(len(v))
+    if len(on) > 1:
+        _, first, inverse = np.unique(v[on], axis=0, return_index=True, return_inverse=True)
+        rep[on] = on[first[inverse.ravel()]]
+    out = []
+    for t in triangle_sets:
+        t = rep[t]
+        out.append(t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])])
+    return out
+
+
 def hybrid_mesh(f, level, flags):
     """Step-2 mesh with full-resolution patches around ``flags``, its cracks closed.
 
@@ -181,8 +200,7 @@ def hybrid_mesh(f, level, flags):
     index[matched] = nearest[matched]
     index[~matched] = len(fv) + np.arange(np.count_nonzero(~matched))
     v = np.concatenate([fv, cv[~matched]])
-    cf = index[cf]
-    cf = cf[(cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 0] != cf[:, 2])]
+    cf, ff = _merge_sample_duplicates(v, index[cf], ff)
     # Only triangles with two or more patch vertices can border a crack.
     near = np.flatnonzero(np.count_nonzero(cf < len(fv), axis=1) >= 2)
     top = np.asarray(f.shape, dtype=np.float64) - 1
