@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 
 from servct_reg import frames
 from servct_reg.align.consensus import consensus
@@ -81,8 +82,9 @@ def measure(frame: Frame, options: AlignOptions, texture: bool) -> dict:
     """One multi-start set: its time, rays, and its pooled pose scored against the truth."""
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
+    # as the build runs them: as many starts at once as the machine has ray-casting threads
     starts = align_multistart(frame.scene, frame.left, frame.right, frame.stereo, frame.pose, options,
-                              texture=frame.target if texture else None)
+                              texture=frame.target if texture else None, workers=o3d.utility.get_max_threads())
     seconds = time.perf_counter() - t0
     costs = [a.cost if a.objective is None else a.objective for a in starts]
     cons = consensus(frame.scene, frame.stereo, [a.cam_from_ct for a in starts], costs)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,9 +107,12 @@ class AlignOptions:
         cost at its result is at most this, the pose is in the texture's basin and
         the level ends there (the Gauss-Newton finish then uses both terms);
         otherwise the combined search runs from the level's start, as it would
-        without this test. Measured on the full preset's bare kidney: 0.14 in the
-        basin at 1/4 resolution, 0.75-1.0 on the plateau around it
-        (docs/alignment.md). None: always the combined search.
+        without this test. Measured at 1/4 resolution (docs/alignment.md): 0.48-0.71
+        where photo-consistency alone ended on the full preset's bare kidney (the
+        finish then reached the texture's minimum from every start; the combined
+        search from there trapped half of them), 0.88-0.95 on a featureless plane,
+        where photo-consistency leaves the roll free. None: always the combined
+        search.
 
     Notes
     -----
@@ -141,7 +145,7 @@ class AlignOptions:
     texture_finish_step: float = 1.0
     texture_finish_evals: int = 60
     texture_max_level: int = 2
-    texture_capture_cost: float | None = 0.75
+    texture_capture_cost: float | None = 0.8
 
     def __post_init__(self):
         if not (len(self.levels) == len(self.steps) == len(self.max_evals)) or not (self.levels or self.refine_levels):
@@ -501,7 +505,7 @@ def agreeing(alignments, disparities, options: AlignOptions, scale: float = 1.0)
 
 
 def align_multistart(scene: SurfaceScene, left_bgr, right_bgr, stereo, pose: ConstrainedPose,
-                     options: AlignOptions = AlignOptions(), texture=None, progress=None) -> list:
+                     options: AlignOptions = AlignOptions(), texture=None, progress=None, workers: int = 1) -> list:
     """The multi-start set of alignments (the automatic repeated alignments, paper 2.7).
 
     Parameters
@@ -518,25 +522,51 @@ def align_multistart(scene: SurfaceScene, left_bgr, right_bgr, stereo, pose: Con
         Adds the registered scan's texture term to every alignment (:func:`align_once`).
     progress : callable, optional
         ``progress(number, n_starts, alignment)`` after each start (``number``
-        counts from 1), e.g. for the build to report starts as they end.
+        counts the starts ended, from 1), e.g. for the build to report starts as they end.
+    workers : int
+        Starts run at once on threads: their renders release the GIL and use
+        every core, the scoring between them one core, so two starts side by side
+        fill the gaps. Each start is computed as it would be alone, so the result
+        does not depend on this. With ``stop_agreeing`` the starts run one by one.
 
     Returns
     -------
     list of Alignment
         One per start run, in start order.
     """
+    check.integer("workers", workers, 1)
     pyramid = build_pyramid(left_bgr, right_bgr, stereo, tuple(options.levels) + tuple(options.refine_levels),
                             options.photo)
     # once: every start searches in the same units (at the finest level's rig, as align_once does)
     scales = pixel_scales(scene, pose, pyramid[min(pyramid)].stereo)
-    # Agreement is judged on a coarse render (a quarter of the rays of half resolution, or coarser).
-    judge = pyramid[max(lv for lv in pyramid if lv <= min(pyramid) + 2)]
-    out, disparities = [], []
-    for i, start in enumerate(start_points(options)):
+    starts = start_points(options)
+
+    def run(i, start):
         a = align_once(scene, pyramid, pose, start, options, texture=texture, scales=scales)
         log.info("alignment %d/%d: cost %.4f, ZNCC %.3f, rotation %s deg, shift %.2f mm (%.1f s, %.1f M rays)",
                  i + 1, options.n_starts, a.cost if a.objective is None else a.objective, a.zncc,
                  np.round(np.rad2deg(a.params[:3]), 2), a.params[3], a.seconds, a.rays / 1e6)
+        return a
+
+    if workers > 1 and not options.stop_agreeing and len(starts) > 1:
+        if texture is not None:  # the scan's scene is committed and its grey atlas made before threads share them
+            texture.render(pose.cam_from_ct(np.zeros(4)), pyramid[max(pyramid)])
+        with ThreadPoolExecutor(max_workers=min(workers, len(starts)), thread_name_prefix="alignment") as pool:
+            futures = [pool.submit(run, i, start) for i, start in enumerate(starts)]
+            try:
+                for n, future in enumerate(as_completed(futures), start=1):
+                    if progress is not None:
+                        progress(n, options.n_starts, future.result())
+            except BaseException:
+                for f in futures:  # the starts not begun are dropped; the running ones end
+                    f.cancel()
+                raise
+            return [f.result() for f in futures]
+    # Agreement is judged on a coarse render (a quarter of the rays of half resolution, or coarser).
+    judge = pyramid[max(lv for lv in pyramid if lv <= min(pyramid) + 2)]
+    out, disparities = [], []
+    for i, start in enumerate(starts):
+        a = run(i, start)
         out.append(a)
         if progress is not None:
             progress(i + 1, options.n_starts, a)

@@ -14,6 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
+import open3d as o3d
 
 from ..align.consensus import Consensus, consensus, frame_confidence
 from ..align.optimise import align_multistart, pixel_scales
@@ -139,8 +140,10 @@ def _alignments(inputs, geometry: FrameGeometry, left, right, stereo, options: B
             poses.append(p)
             costs.append(cost)
     if options.alignment in ("auto", "both"):
+        # as many starts at once as the task has ray-casting threads (pinned_threads)
         automatic = align_multistart(geometry.scene, left, right, stereo, geometry.pose, options.align,
-                                     texture=texture, progress=_start_events(progress))
+                                     texture=texture, progress=_start_events(progress),
+                                     workers=o3d.utility.get_max_threads())
         poses += [a.cam_from_ct for a in automatic]
         costs += [a.cost if a.objective is None else a.objective for a in automatic]
         zncc += [a.texture_zncc for a in automatic]
