@@ -18,6 +18,7 @@ default: its RANSAC is not reproducible across threads even when seeded.
 from __future__ import annotations
 
 import contextlib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -450,11 +451,14 @@ def register_scan(scan: ScanMesh, ct_vertices, ct_triangles, options: Registrati
         initial = frames.validate_rigid(np.asarray(initial, dtype=np.float64), "initial ct_from_scan")
     lm = _check_landmarks(landmarks, source) if landmarks is not None else None
 
+    import open3d as o3d
+
+    feature_threads = o3d.utility.get_max_threads()  # the caller's (the task's) thread count
     with _open3d_threads(options.threads):
-        return _register(scan, ct_v, ct_t.astype(np.int64), options, lm, initial)
+        return _register(scan, ct_v, ct_t.astype(np.int64), options, lm, initial, feature_threads)
 
 
-def _register(scan, ct_v, ct_t, options, lm, initial):
+def _register(scan, ct_v, ct_t, options, lm, initial, feature_threads):
     source = scan.source
     ct_n = _mesh_normals(ct_v, ct_t)
     tgt_full = _pcd(ct_v, ct_n)
@@ -479,7 +483,10 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
         coarse, _, _ = _icp(src_small, tgt_full, coarse, options.voxel_mm, 30)
         method = "initial+icp"
     else:
-        fs, ft = _features(src_small, options), _features(tgt_small, options)
+        # FPFH describes each point on its own: the same features with any thread
+        # count, so they take the task's threads (ICP and RANSAC keep options.threads).
+        with _open3d_threads(feature_threads):
+            fs, ft = _features(src_small, options), _features(tgt_small, options)
         runs = []
         small = np.asarray(src_small.points)
 
@@ -493,13 +500,19 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             d = distance(frames.apply(t2, small))
             return t2, float(np.mean(np.abs(d) <= options.icp_max_distance_mm))
 
-        for k in range(options.hypotheses):
-            seed = options.seed + k
-            # FGR is deterministic whatever the seed: its rivals are seeded RANSAC runs.
-            how = options.global_method if k == 0 else "ransac"
-            iterations = options.ransac_iterations if k == 0 else options.rival_ransac_iterations
-            t1, fit = refine(_global(src_small, tgt_small, fs, ft, options, seed, how, iterations))
-            runs.append((seed, t1, fit))
+        # Each global step's refinement (ICP and distances, no random numbers) runs on a
+        # thread beside the next global step (Open3D releases the GIL), which alone
+        # draws from Open3D's seeded generator: the same poses as one after another.
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="registration") as pool:
+            refined = []
+            for k in range(options.hypotheses):
+                seed = options.seed + k
+                # FGR is deterministic whatever the seed: its rivals are seeded RANSAC runs.
+                how = options.global_method if k == 0 else "ransac"
+                iterations = options.ransac_iterations if k == 0 else options.rival_ransac_iterations
+                refined.append((seed, pool.submit(refine, _global(src_small, tgt_small, fs, ft, options, seed, how,
+                                                                  iterations))))
+            runs = [(seed, *future.result()) for seed, future in refined]
         best = max(range(len(runs)), key=lambda i: (runs[i][2], -i))
         coarse, best_fit = runs[best][1], runs[best][2]
         # Rival starts: the best pose turned 180 degrees about each principal axis of
@@ -508,7 +521,7 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
         pts = np.asarray(src_small.points)
         centre = pts.mean(0)
         axes = np.linalg.eigh(np.cov((pts - centre).T))[1]
-        for j in range(3):
+        def rival(j):
             flip = frames.rigid(axes @ np.diag([-1.0 if i != j else 1.0 for i in range(3)]) @ axes.T, np.zeros(3))
             turned = coarse @ frames.rigid(np.eye(3), centre) @ flip @ frames.rigid(np.eye(3), -centre)
             # voxel grids only: a turned start far from any fit wanders through all its
@@ -516,7 +529,10 @@ def _register(scan, ct_v, ct_t, options, lm, initial):
             t1, fit = refine(turned, full=False)
             if fit >= options.ambiguity_fitness * best_fit:  # a real rival: refine it as the others
                 t1, fit = refine(t1)
-            runs.append((f"flip{j}", t1, fit))
+            return f"flip{j}", t1, fit
+
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="registration") as pool:  # ICP only: any order
+            runs += list(pool.map(rival, range(3)))
         best = max(range(len(runs)), key=lambda i: (runs[i][2], -i))  # a turned start may fit better
         coarse, best_fit = runs[best][1], runs[best][2]
         if best_fit < options.min_overlap:  # nothing fits: an overlap problem, not an ambiguity
