@@ -17,6 +17,7 @@ from servct_reg.align.consensus import consensus
 from servct_reg.align.motion import disparity_derivatives, image_motion, jump_mask, pose_twists
 from servct_reg.align.optimise import AlignOptions, agreeing, align_multistart, align_once, pixel_scales, start_points
 from servct_reg.align.refine import RefineOptions
+from servct_reg.align.texture import TextureTarget
 from servct_reg.align.photo import PhotoOptions, build_pyramid, photo_score, visible_in_right
 from servct_reg.errors import InputError
 from servct_reg.phantom.scoring import reference_error, scoring_mask, true_maps
@@ -25,6 +26,7 @@ from servct_reg.pipeline import BuildOptions, build_frame, case_options, load_ca
 from servct_reg.pose import ConstrainedPose
 from servct_reg.reference import render_reference
 from servct_reg.render import SurfaceScene
+from servct_reg.scan.mesh import ScanMesh
 
 # --------------------------------------------------------------------------
 # Analytic: a textured height field seen by the analytic rig
@@ -197,6 +199,45 @@ def test_multistart_stops_once_starts_agree(textured):
     # nor one whose cost exceeds the best one's by more than agree_cost
     worse = replace(early[1], cost=early[0].cost + 2 * base.agree_cost)
     assert agreeing([early[0], worse], maps, base).tolist() == [True, False]
+
+
+def test_multistart_on_threads_gives_the_same_poses(textured):
+    """Analytic: two starts at a time (``workers=2``) give every start's pose to the bit, in
+    start order, and the progress callback hears of each start once, counting up."""
+    scene, rig, truth, left, right, axis = textured
+    pose = ConstrainedPose(truth, axis)
+    options = AlignOptions(levels=(2,), steps=(8.0,), max_evals=(120,), refine_levels=(1,), n_starts=4,
+                           start_spread_deg=0.5, start_spread_mm=0.5)
+    alone = align_multistart(scene, left, right, rig, pose, options)
+    heard = []
+    together = align_multistart(scene, left, right, rig, pose, options, workers=2,
+                                progress=lambda i, n, a: heard.append((i, n, a)))
+    assert [np.array_equal(a.cam_from_ct, b.cam_from_ct) and a.cost == b.cost for a, b in zip(alone, together)] \
+        == [True] * 4
+    assert [(i, n) for i, n, _ in heard] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert sorted(id(a) for _, _, a in heard) == sorted(id(a) for a in together)
+    with pytest.raises(InputError, match="workers"):
+        align_multistart(scene, left, right, rig, pose, options, workers=0)
+
+
+def test_texture_levels_skip_the_combined_search_where_photo_consistency_holds(textured):
+    """Analytic height field, its scan the same mesh with the texture as vertex colours: the
+    relief holds the pose, so at the texture level photo-consistency alone ends in the
+    texture's basin (texture cost below ``texture_capture_cost``) and the combined search is
+    skipped: a fraction of its rays there, the same accuracy after the finish."""
+    scene, rig, truth, left, right, axis = textured
+    V, F = _terrain()
+    points = frames.apply(analytic.ct_from_cam_example(), V)
+    grey = np.clip(_texture(points), 0, 255).astype(np.uint8)
+    target = TextureTarget(ScanMesh(points, F, vertex_colors=np.repeat(grey[:, None], 3, axis=1)))
+    pose = ConstrainedPose(truth, axis)
+    start = np.r_[np.deg2rad([0.5, -0.4, 0.8]), 0.5]
+    options = AlignOptions(levels=(2,), steps=(8.0,), max_evals=(120,), refine_levels=(1,))
+    runs = {cap: align_once(scene, build_pyramid(left, right, rig, (2, 1), options.photo), pose, start,
+                            replace(options, texture_capture_cost=cap), texture=target) for cap in (0.8, None)}
+    for a in runs.values():
+        assert np.rad2deg(np.abs(a.params[:3])).max() < 0.05 and abs(a.params[3]) < 0.05
+    assert runs[0.8].level_rays[2] < 0.5 * runs[None].level_rays[2]
 
 
 def test_start_points_are_seeded():

@@ -249,9 +249,12 @@ def test_values_come_back_with_their_types_and_shared_arrays():
         encode_value({"f": lambda: 0})
 
 
-def _store_many(root, key, n):
+def _store_many(root, key, n, read):
     cache = StageCache(root, source="s")
     value = {"x": np.arange(200_000, dtype=np.float64)}
+    for _ in range(n):
+        assert cache.store("race", key, value)
+    read.wait(60)  # until the reader has read an entry: the second half is stored while it reads
     for _ in range(n):
         assert cache.store("race", key, value)
 
@@ -260,7 +263,8 @@ def test_two_processes_storing_one_key_at_once_leave_a_valid_entry(tmp_path):
     cache = StageCache(tmp_path, source="s")
     key = cache.key("race", x=1)
     ctx = multiprocessing.get_context("spawn")
-    writers = [ctx.Process(target=_store_many, args=(tmp_path, key, 10)) for _ in range(2)]
+    read = ctx.Event()
+    writers = [ctx.Process(target=_store_many, args=(tmp_path, key, 10, read)) for _ in range(2)]
     for w in writers:
         w.start()
     seen = 0
@@ -269,9 +273,11 @@ def test_two_processes_storing_one_key_at_once_leave_a_valid_entry(tmp_path):
         if found is not cache_module._MISSING:
             seen += 1
             assert found[0]["x"][-1] == 199_999
+            read.set()
     for w in writers:
         w.join()
         assert w.exitcode == 0
+    assert seen > 0  # entries were read (whole) while the two processes wrote
     assert cache.rejected == {} and cache.load("race", key)[0]["x"].size == 200_000
     assert not list(cache.path("race", key).parent.glob(".*.tmp"))  # no temporaries left
 

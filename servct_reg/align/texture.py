@@ -371,8 +371,8 @@ class TextureTarget:
             weight = (hit & ok).astype(np.float32)
             wsum = cv2.boxFilter(weight, cv2.CV_32F, (o.window, o.window), normalize=False,
                                  borderType=cv2.BORDER_CONSTANT)
-            m_a, v_a = window_moments(image, o.window, weight)
-            m_b, v_b = window_moments(feat, o.window, weight)
+            m_a, v_a = window_moments(image, o.window, weight, wsum)
+            m_b, v_b = window_moments(feat, o.window, weight, wsum)
             s_a, s_b = np.sqrt(v_a), np.sqrt(v_b)
             good = (weight > 0) & (wsum >= 0.5 * o.window**2) & (s_a >= o.min_contrast) & (s_b >= o.min_contrast)
             with np.errstate(invalid="ignore", divide="ignore"):
