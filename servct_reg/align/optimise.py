@@ -405,12 +405,12 @@ def _align_with_texture(scene, pyramid, pose, start_params, options, texture, sc
     t0 = time.perf_counter()
     scales, bounds, x = _search_space(scales, pyramid, pose, start_params)
     level_costs, n_evals, rays, render_s = {}, 0, Counter(), 0.0
-    search = list(zip(options.levels, options.steps, options.max_evals))
-    if options.texture_finish == "nelder-mead":
-        search += [(lv, options.texture_finish_step * 0.5**i, options.texture_finish_evals)
+    search = [(lv, step, evals, True) for lv, step, evals in zip(options.levels, options.steps, options.max_evals)]
+    if options.texture_finish == "nelder-mead":  # the finish always searches the combined cost
+        search += [(lv, options.texture_finish_step * 0.5**i, options.texture_finish_evals, False)
                    for i, lv in enumerate(options.refine_levels)]
-    for level, step, max_evals in search:
-        photo_only = level > options.texture_max_level or options.texture_capture_cost is not None
+    for level, step, max_evals, may_capture in search:
+        photo_only = level > options.texture_max_level or (may_capture and options.texture_capture_cost is not None)
         if photo_only:
             fn = _Counted(scene, pose, pyramid[level], options.photo, scales)
             res = _nelder_mead(lambda z, fn=fn: fn(z).cost, x, step, max_evals, bounds, level, options)
