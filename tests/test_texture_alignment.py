@@ -185,7 +185,7 @@ def test_texture_derivative_leaves_out_the_scans_depth_jumps(plane_scene, plane_
     pose = ConstrainedPose(s["truth"], s["axis"])
     level = plane_pyramid[0]
     left, _ = target.residuals(s["truth"], level)
-    residual, usable, jac = left.residual, left.usable, left.jacobian(pose_twists(pose, np.zeros(4)))
+    usable, jac = left.usable, left.jacobian(pose_twists(pose, np.zeros(4)))
     depth = target.scene.render_view(s["truth"], level.stereo.K1, level.stereo.image_size).depth
     jump = np.zeros(depth.shape, bool)
     for axis in (0, 1):
