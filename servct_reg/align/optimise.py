@@ -94,8 +94,9 @@ class AlignOptions:
     texture_finish_evals : int
         Cost evaluations of that finish per level.
     texture_max_level : int
-        The texture cost enters the Nelder-Mead levels up to this one; the
-        coarser levels search on photo-consistency alone. Away from its optimum
+        The texture cost may enter the Nelder-Mead levels up to this one (see
+        ``texture_capture_cost``); the coarser levels search on photo-consistency
+        alone. Away from its optimum
         the texture cost is a plateau with shallow local minima (thin vessels
         decorrelate within a few pixels) that trap the simplex, while the
         photo-consistency brings every start into the texture's basin
@@ -338,9 +339,11 @@ def align_once(scene: SurfaceScene, pyramid: dict, pose: ConstrainedPose, start_
     options : AlignOptions
     texture : TextureTarget, optional
         The registered scan of the frame: its texture cost is added with
-        ``options.texture_weight`` at every Nelder-Mead level, and the finish
-        at ``options.refine_levels`` is Nelder-Mead on the combined cost.
-        None (the default) aligns on photo-consistency alone.
+        ``options.texture_weight`` at the Nelder-Mead levels up to
+        ``options.texture_max_level`` (unless ``texture_capture_cost`` finds the
+        pose already in its basin) and in the finish at ``options.refine_levels``
+        (``options.texture_finish``). None (the default) aligns on
+        photo-consistency alone.
     scales : (4,) array_like, optional
         :func:`pixel_scales` of the pose (computed here when not given; a
         multi-start set computes it once).

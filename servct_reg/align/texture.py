@@ -152,12 +152,12 @@ class _GreyLookup:
             r0 = np.minimum(row.astype(np.int64), max(h - 2, 0))  # floor: both are >= 0
             c0 = np.minimum(col.astype(np.int64), max(w - 2, 0))
             r1, c1 = np.minimum(r0 + 1, h - 1) - r0, np.minimum(c0 + 1, w - 1) - c0  # 1, or 0 on a 1-pixel side
-            fr, fc = (row - r0).astype(np.float32), (col - c0).astype(np.float32)
+            fr, fc = row - r0, col - c0  # float64: the blend rounds once, to float32 below
             flat = self.atlas.ravel()
             i = r0 * w + c0
             top = flat[i] * (1 - fc) + flat[i + c1] * fc
             bottom = flat[i + r1 * w] * (1 - fc) + flat[i + r1 * w + c1] * fc
-            out = top * (1 - fr) + bottom * fr
+            out = (top * (1 - fr) + bottom * fr).astype(np.float32)
         out[~hit] = np.nan
         return out
 

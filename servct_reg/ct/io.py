@@ -337,8 +337,8 @@ def _checked_read(path: Path, source: str) -> sitk.Image:
     pool.shutdown(wait=False)
     try:
         image = sitk.ReadImage(source)
-    except RuntimeError:
-        checked.result()
+    except BaseException:
+        checked.result()  # the check's verdict first
         raise
     checked.result()
     return image

@@ -11,8 +11,9 @@ Fast Global Registration or RANSAC, or three or more landmark pairs, or a given
 initial transform), a coarse point-to-plane ICP at the voxel size, then a robust
 (Tukey) point-to-plane ICP of a seeded random subsample of the scan against the
 full-resolution CT vertices with the CT mesh's normals. Residuals are measured on
-every scan vertex (to the CT vertices' tangent planes). Open3D runs single-threaded here by
-default: its RANSAC is not reproducible across threads even when seeded.
+every scan vertex (to the CT vertices' tangent planes). Open3D's RANSAC, FGR and ICP run
+single-threaded here by default (RANSAC is not reproducible across threads even when
+seeded); the FPFH features, the same with any thread count, take the caller's threads.
 """
 
 from __future__ import annotations
